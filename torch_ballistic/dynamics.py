@@ -1,0 +1,232 @@
+"""Rigid-body dynamics of a serial arm, in torch.
+
+- :func:`mass_matrix_from_frames`: M(θ) = Σ_links m Jᵥᵀ Jᵥ + J_ωᵀ R I Rᵀ J_ω from
+  one forward-kinematics pass over all frames.
+- :func:`rnea`: recursive Newton–Euler inverse dynamics (Luh, Walker & Paul
+  1980), τ = M θ̈ + C(θ, θ̇) θ̇ + g(θ), equation (13.1) in joint space.
+- :func:`forward_dynamics`: θ̈ = M⁻¹ (τ − C θ̇ − g) (Walker & Orin's method 1:
+  the bias by Newton–Euler, then a solve with M).
+- :func:`simulate`: Runge–Kutta integration through a finite torque pulse.
+
+All functions take flat, validated inputs ``(B, n)``; :class:`~torch_ballistic.arm.Arm`
+does the checking and reshaping.  Everything is in the base (world) frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+
+if TYPE_CHECKING:
+    from .arm import Arm
+
+__all__ = ["Trajectory", "mass_matrix_from_frames", "rnea", "forward_dynamics", "simulate"]
+
+
+def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.linalg.cross(a, b, dim=-1)
+
+
+def mass_matrix_from_frames(arm: Arm, R: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
+    """Joint-space inertia matrix from the frames of one FK pass.
+
+    M = Σ_l m_l Jᵥ,ₗᵀ Jᵥ,ₗ + J_ω,ₗᵀ (R_l I_l R_lᵀ) J_ω,ₗ, where Jᵥ,ₗ is the linear
+    Jacobian of link l's centre of mass and J_ω,ₗ its angular Jacobian.
+
+    Args:
+        R: (F, B, 3, 3) frame orientations; o: (F, B, 3) frame origins.
+    Returns:
+        (B, n, n) M(θ).
+    """
+    z, p = arm._joint_axes(R, o)  # (n, B, 3) each
+    bf = arm._body_frames
+    c = o[bf]  # (L, B, 3) link origins
+    Rl = R[bf]  # (L, B, 3, 3)
+    if not arm._com_at_origin:
+        c = c + (Rl * arm._body_com[:, None, None, :]).sum(-1)  # + R c_local
+    mask = arm._body_dof_mask[:, :, None, None]  # (L, n, 1, 1)
+    Jv = arm._point_jacobian(z, p, c) * mask  # (L, n, B, 3)
+    # Σ_l m_l Jv_lᵀ Jv_l: (B, n, n)
+    M = torch.einsum("l,libk,ljbk->bij", arm._body_mass, Jv, Jv)
+    if arm._has_rotational_inertia:
+        Jw = z * arm._revolute_mask[:, None, None].to(z.dtype)  # (n, B, 3) angular columns
+        Jw = Jw.unsqueeze(0) * mask  # (L, n, B, 3)
+        Iw = Rl @ arm._body_inertia[:, None] @ Rl.transpose(-1, -2)  # (L, B, 3, 3)
+        M = M + torch.einsum("libk,lbkm,ljbm->bij", Jw, Iw, Jw)
+    return M
+
+
+def rnea(arm: Arm, theta: torch.Tensor, dtheta: torch.Tensor, ddtheta: torch.Tensor) -> torch.Tensor:
+    """Recursive Newton–Euler inverse dynamics in the base frame.
+
+    Forward pass (frames k = 1 … F−1, parent k−1, r = o_k − o_{k−1}):
+        revolute:  ω_k = ω_p + z θ̇,  ω̇_k = ω̇_p + z θ̈ + ω_p × z θ̇
+        prismatic: ω_k = ω_p, ω̇_k = ω̇_p, a_k += 2 ω_p × z ḋ + z d̈
+        a_k = a_p + ω̇_p × r + ω_p × (ω_p × r),   a_0 = −g (gravity)
+        a_c = a_k + ω̇_k × ρ + ω_k × (ω_k × ρ),   ρ = com − o_k
+        f_k = m a_c,   n_k = I ω̇_k + ω_k × I ω_k     (I = R I_local Rᵀ)
+    Backward pass (moments about o_k):
+        F_k = f_k + F_{k+1},  N_k = n_k + ρ × f_k + N_{k+1} + (o_{k+1} − o_k) × F_{k+1}
+        τ = z · N_k (revolute) or z · F_k (prismatic).
+
+    Args:
+        theta, dtheta, ddtheta: (B, n).
+    Returns:
+        (B, n) τ = M θ̈ + C θ̇ + g [N·m or N].
+    """
+    R, o = arm.frames(theta)
+    F, B = o.shape[0], o.shape[1]
+    zero = torch.zeros(B, 3, dtype=theta.dtype, device=theta.device)
+    w, dw = zero, zero
+    a = (-arm.gravity).expand(B, 3)
+    body_of = {f: i for i, f in enumerate(arm._body_frames)}
+    forces: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * F
+    axes_w: list[torch.Tensor | None] = [None] * F
+    for k in range(F):
+        if k > 0:
+            r = o[k] - o[k - 1]
+            a = a + _cross(dw, r) + _cross(w, _cross(w, r))
+            j = arm._frame_dof[k]
+            if j >= 0:
+                z = (R[k] * arm._axes[j]).sum(-1)  # (B, 3)
+                axes_w[k] = z
+                qd, qdd = dtheta[:, j : j + 1], ddtheta[:, j : j + 1]
+                if arm._revolute[j]:
+                    dw = dw + z * qdd + _cross(w, z * qd)
+                    w = w + z * qd
+                else:
+                    a = a + 2.0 * _cross(w, z * qd) + z * qdd
+        i = body_of.get(k)
+        if i is not None:
+            rho = (R[k] * arm._body_com[i]).sum(-1)  # (B, 3) R c_local
+            ac = a + _cross(dw, rho) + _cross(w, _cross(w, rho))
+            f = arm._body_mass[i] * ac
+            n = _cross(rho, f)
+            if arm._has_rotational_inertia:
+                Iw = R[k] @ arm._body_inertia[i] @ R[k].transpose(-1, -2)  # (B, 3, 3)
+                n = n + (Iw @ dw.unsqueeze(-1)).squeeze(-1) + _cross(w, (Iw @ w.unsqueeze(-1)).squeeze(-1))
+            forces[k] = (f, n)
+    tau = [zero[:, 0]] * arm.n_joints
+    Fc, Nc = zero, zero  # force/moment that frame k+1 and beyond exert, about o_{k+1}
+    for k in range(F - 1, 0, -1):
+        if k < F - 1:
+            Nc = Nc + _cross(o[k + 1] - o[k], Fc)  # move the moment to o_k
+        if forces[k] is not None:
+            f, n = forces[k]
+            Fc, Nc = Fc + f, Nc + n
+        j = arm._frame_dof[k]
+        if j >= 0:
+            z = axes_w[k]
+            tau[j] = ((Nc if arm._revolute[j] else Fc) * z).sum(-1)
+    return torch.stack(tau, dim=-1)
+
+
+def forward_dynamics(arm: Arm, theta: torch.Tensor, dtheta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    """θ̈ = M(θ)⁻¹ (τ − C(θ, θ̇) θ̇ − g(θ)).
+
+    Args: theta, dtheta, tau: (B, n).  Returns: (B, n).
+    """
+    bias = rnea(arm, theta, dtheta, torch.zeros_like(dtheta))
+    R, o = arm.frames(theta)
+    M = mass_matrix_from_frames(arm, R, o)
+    return torch.linalg.solve(M, (tau - bias).unsqueeze(-1)).squeeze(-1)
+
+
+@dataclass
+class Trajectory:
+    """A simulated motion.
+
+    Attributes:
+        t: (T,) times [s], t[0] = 0.
+        theta, dtheta: (T, ..., n) joint values and velocities.
+        tip, tip_velocity: (T, ..., 3) end-effector position [m] and velocity [m/s].
+        pulse_index: index into t where the pulse ends (t = Δt).
+    """
+
+    t: torch.Tensor
+    theta: torch.Tensor
+    dtheta: torch.Tensor
+    tip: torch.Tensor
+    tip_velocity: torch.Tensor
+    pulse_index: int
+
+
+def _rk4_step(arm: Arm, th: torch.Tensor, dth: torch.Tensor, torque: torch.Tensor, h: float):
+    def f(q, qd):
+        return qd, forward_dynamics(arm, q, qd, torque)
+
+    k1q, k1v = f(th, dth)
+    k2q, k2v = f(th + 0.5 * h * k1q, dth + 0.5 * h * k1v)
+    k3q, k3v = f(th + 0.5 * h * k2q, dth + 0.5 * h * k2v)
+    k4q, k4v = f(th + h * k3q, dth + h * k3v)
+    th = th + h / 6.0 * (k1q + 2 * k2q + 2 * k3q + k4q)
+    dth = dth + h / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+    return th, dth
+
+
+def simulate(
+    arm: Arm,
+    theta: torch.Tensor,
+    dtheta: torch.Tensor,
+    tau: torch.Tensor,
+    pulse_duration: float,
+    batch: tuple[int, ...],
+    *,
+    t_end: float | None = None,
+    steps_per_pulse: int = 16,
+    dt: float | None = None,
+) -> Trajectory:
+    """Integrate (13.1) with torque τ/Δt on [0, Δt], then zero torque to ``t_end``.
+
+    Args: theta, dtheta, tau: (B, n) flat; batch: the shape B unflattens to.
+    """
+    if not isinstance(pulse_duration, (int, float)) or not (pulse_duration > 0 and math.isfinite(pulse_duration)):
+        raise ValueError(f"pulse_duration must be a finite number > 0 [s], got {pulse_duration!r}")
+    if not isinstance(steps_per_pulse, int) or steps_per_pulse < 1:
+        raise ValueError(f"steps_per_pulse must be an int >= 1, got {steps_per_pulse!r}")
+    t_end = float(pulse_duration) if t_end is None else t_end
+    if not (math.isfinite(t_end) and t_end >= pulse_duration):
+        raise ValueError(f"t_end must be >= pulse_duration = {pulse_duration}, got {t_end!r}")
+    h_pulse = pulse_duration / steps_per_pulse
+    h_free = h_pulse if dt is None else dt
+    if not (h_free > 0 and math.isfinite(h_free)):
+        raise ValueError(f"dt must be a finite number > 0 [s], got {dt!r}")
+
+    n_free = math.ceil((t_end - pulse_duration) / h_free - 1e-9)
+    times, ths, dths = [0.0], [theta], [dtheta]
+    th, dth = theta, dtheta
+    torque = tau / pulse_duration
+    for i in range(steps_per_pulse):
+        th, dth = _rk4_step(arm, th, dth, torque, h_pulse)
+        times.append((i + 1) * h_pulse)
+        ths.append(th)
+        dths.append(dth)
+    zero = torch.zeros_like(tau)
+    t = float(pulse_duration)
+    for _ in range(n_free):
+        h = min(h_free, t_end - t)
+        th, dth = _rk4_step(arm, th, dth, zero, h)
+        t += h
+        times.append(t)
+        ths.append(th)
+        dths.append(dth)
+
+    theta_t = torch.stack(ths)  # (T, B, n)
+    dtheta_t = torch.stack(dths)
+    T, B, n = theta_t.shape
+    flat = theta_t.reshape(T * B, n)
+    R, o = arm.frames(flat)
+    tip = o[arm._tip_frame]
+    J = arm._tip_jacobian(R, o)  # (T*B, 3, n)
+    vel = (J @ dtheta_t.reshape(T * B, n, 1)).squeeze(-1)
+    return Trajectory(
+        t=torch.tensor(times, dtype=theta.dtype, device=theta.device),
+        theta=theta_t.reshape(T, *batch, n),
+        dtheta=dtheta_t.reshape(T, *batch, n),
+        tip=tip.reshape(T, *batch, 3),
+        tip_velocity=vel.reshape(T, *batch, 3),
+        pulse_index=steps_per_pulse,
+    )
