@@ -72,6 +72,55 @@ def _read_urdf(urdf: str | os.PathLike) -> str:
     return urdf
 
 
+def _urdf_axis(joint) -> np.ndarray:
+    axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), dtype=float)
+    norm = np.linalg.norm(axis)
+    if not norm > 0:
+        raise ValueError(f"joint {joint.name!r} has a zero axis")
+    return axis / norm
+
+
+def _urdf_origin(joint) -> np.ndarray:
+    """(4, 4) float64 transform of a URDF joint origin."""
+    T = np.eye(4)
+    if joint.origin is not None:
+        T[:3, :3] = _rpy_matrix(joint.origin.rpy or (0.0, 0.0, 0.0))
+        T[:3, 3] = np.asarray(joint.origin.xyz or (0.0, 0.0, 0.0), dtype=float)
+    return T
+
+
+def _refine_chain(chain: pk.SerialChain, frames: list, robot: URDF) -> None:
+    """Recompute the chain's constant transforms and joint axes in the chain's dtype.
+
+    pytorch-kinematics parses URDF numbers in float32 (and normalizes axes
+    there), so a float64 chain would carry rotations that are orthogonal only
+    to ~1e-7.  Rebuilding the static offsets and axes from the URDF's own
+    numbers makes a float64 arm exact.  (Only for the pytorch-kinematics
+    layout that keeps them in ``_static_offsets``; otherwise nothing changes.)
+    """
+    if not hasattr(chain, "_static_offsets") or chain._static_offsets.shape[0] != len(frames):
+        return
+    offsets = [np.eye(4)]
+    for f in frames[1:]:
+        if f.link.offset is not None and not torch.allclose(
+            f.link.offset.get_matrix().double(), torch.eye(4, dtype=torch.float64)
+        ):
+            return
+        offsets.append(_urdf_origin(robot.joint_map[f.joint.name]))
+    kw = dict(dtype=chain.dtype, device=chain.device)
+    chain._static_offsets = torch.tensor(np.stack(offsets), **kw)
+    axes = chain.axes.clone()
+    for f in frames[1:]:
+        if f.joint.joint_type != "fixed":
+            j = chain.get_joint_parameter_names().index(f.joint.name)
+            axes[j] = torch.tensor(_urdf_axis(robot.joint_map[f.joint.name]), **kw)
+    chain.axes = axes
+    if hasattr(chain, "_serial_dof_axes"):
+        chain._serial_dof_axes = torch.stack(
+            [axes[chain.get_joint_parameter_names().index(f.joint.name)] for f in frames if f.joint.joint_type != "fixed"]
+        )
+
+
 class Arm:
     """A serial robot arm: kinematics, masses and dynamics, batched in torch.
 
@@ -134,6 +183,7 @@ class Arm:
         self._chain = chain.to(dtype=dtype, device=self.device)
         frames = chain._serial_frames
         self._frame_names = [f.name.strip("\n") for f in frames]
+        _refine_chain(self._chain, frames, robot)
         self.joint_names = [f.joint.name for f in frames if f.joint.joint_type != "fixed"]
         self.n_joints = len(self.joint_names)
         if self.n_joints == 0:
@@ -145,7 +195,7 @@ class Arm:
             if f.joint.joint_type != "fixed":
                 dof_frames.append(k)
                 revolute.append(f.joint.joint_type == "revolute")
-                axes.append(f.joint.axis.detach().double().cpu().numpy())
+                axes.append(_urdf_axis(robot.joint_map[f.joint.name]))
         self._dof_frames = dof_frames
         self._revolute = revolute
         self._frame_dof = [-1] * len(frames)

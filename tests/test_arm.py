@@ -1,0 +1,230 @@
+"""The arm's API: inverse kinematics, batching, dtypes, the table and bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from arms import ARMS, BOX_ARM_URDF, configurations, make_arm
+
+import torch_ballistic as tb
+
+F64 = torch.float64
+
+
+def test_default_arm_geometry():
+    """The Ritter arm of DESIGN.md §1, read back from the packaged URDF."""
+    arm = tb.Arm.default()
+    assert arm.n_joints == 3
+    assert arm.joint_names == ["yaw", "shoulder", "elbow"]
+    assert "<robot" in arm.urdf
+    zero = torch.zeros(3, dtype=F64)
+    torch.testing.assert_close(arm.forward_kinematics(zero), torch.tensor([1.5, 0.0, 0.5], dtype=F64))
+    # a positive shoulder angle raises the upper arm; yaw turns about +z
+    up = arm.forward_kinematics(torch.tensor([0.0, math.pi / 2, 0.0], dtype=F64))
+    torch.testing.assert_close(up, torch.tensor([0.0, 0.0, 2.0], dtype=F64), atol=1e-15, rtol=0)
+    turned = arm.forward_kinematics(torch.tensor([math.pi / 2, 0.0, 0.0], dtype=F64))
+    torch.testing.assert_close(turned, torch.tensor([0.0, 1.5, 0.5], dtype=F64), atol=1e-15, rtol=0)
+    # the shoulder mass sits on the yaw axis: M(0) = diag of the elbow and tip masses' lever arms
+    M = arm.mass_matrix(zero)
+    expected = torch.tensor([[0.75**2 + 1.5**2, 0, 0], [0, 0.75**2 + 1.5**2, 1.5 * 0.75], [0, 1.5 * 0.75, 0.75**2]], dtype=F64)
+    torch.testing.assert_close(M, expected, atol=1e-14, rtol=0)
+
+
+def test_inverse_kinematics_round_trip_on_the_table():
+    arm = tb.Arm.default()
+    pts = tb.Table().sample(1000, generator=torch.Generator().manual_seed(0))
+    theta = arm.inverse_kinematics(pts)
+    assert theta.shape == (1000, 3)
+    assert bool((theta[:, 2] < 0).all()), "elbow up: θ3 < 0"
+    assert float((arm.forward_kinematics(theta) - pts).abs().max()) < 1e-9
+
+
+def test_numeric_inverse_kinematics_agrees_with_closed_form():
+    closed = tb.Arm.default()
+    numeric = tb.Arm.from_urdf(closed.urdf, "tip")  # same arm, no closed form
+    pts = tb.Table().sample(200, generator=torch.Generator().manual_seed(1))
+    exact = closed.inverse_kinematics(pts)
+    noise = 0.2 * torch.rand(200, 3, generator=torch.Generator().manual_seed(2), dtype=F64) - 0.1
+    theta = numeric.inverse_kinematics(pts, initial=exact + noise)  # local: start near the branch
+    assert float((numeric.forward_kinematics(theta) - pts).abs().max()) < 1e-9
+    torch.testing.assert_close(theta, exact, atol=1e-8, rtol=0)
+
+
+def test_numeric_inverse_kinematics_of_a_user_arm():
+    arm = make_arm("boxes")
+    q = configurations("boxes", 50, seed=3)
+    pts = arm.forward_kinematics(q)
+    theta = arm.inverse_kinematics(pts, initial=q + 0.1)
+    assert float((arm.forward_kinematics(theta) - pts).abs().max()) < 1e-9
+
+
+@pytest.mark.parametrize("arm", [tb.Arm.default(), make_arm("boxes")], ids=["closed-form", "numeric"])
+def test_unreachable_points_are_named(arm):
+    pts = torch.tensor([[0.0, 0.5, 0.0], [0.0, 5.0, 0.0], [3.0, 3.0, 3.0]], dtype=F64)
+    with pytest.raises(ValueError, match=r"2 of 3 points are out of the arm's reach \(flat indices \[1, 2\]"):
+        arm.inverse_kinematics(pts)
+
+
+def test_table_sampling_and_reachability():
+    arm = tb.Arm.default()
+    table = tb.Table(arm=arm)
+    p = table.sample(500, generator=torch.Generator().manual_seed(0))
+    assert p.shape == (500, 3)
+    assert float(p[:, 0].min()) >= -0.25 and float(p[:, 0].max()) <= 0.25
+    assert float(p[:, 1].min()) >= 0.10 and float(p[:, 1].max()) <= 0.90
+    assert bool((p[:, 2] == 0).all())
+    same = table.sample(500, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(p, same)
+    with pytest.raises(ValueError, match="not all within reach"):
+        tb.Table(x=(-0.25, 0.25), y=(0.1, 2.0), arm=arm)
+    with pytest.raises(ValueError, match=r"Table.x must be \(low, high\)"):
+        tb.Table(x=(0.3, -0.3))
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_batched_equals_per_sample_loop(name):
+    arm = make_arm(name)
+    q = configurations(name, 8, seed=4).reshape(2, 4, 3)
+    tau = torch.randn(2, 4, 3, generator=torch.Generator().manual_seed(5), dtype=F64)
+    for fn, args in [
+        (arm.forward_kinematics, (q,)),
+        (arm.jacobian, (q,)),
+        (arm.mass_matrix, (q,)),
+        (arm.impulse_matrix, (q,)),
+        (arm.pulse_response, (q, tau)),
+        (arm.bias_forces, (q, tau)),
+        (arm.forward_dynamics, (q, tau, tau)),
+    ]:
+        batched = fn(*args)
+        assert batched.shape[:2] == (2, 4)
+        for i in range(2):
+            for j in range(4):
+                one = fn(*(a[i, j] for a in args))
+                torch.testing.assert_close(batched[i, j], one, rtol=1e-13, atol=1e-13)
+
+
+def test_broadcasting_of_batch_shapes():
+    arm = tb.Arm.default()
+    q = configurations("ritter", 5)
+    tau = torch.randn(3, 1, 3, dtype=F64)
+    v = arm.pulse_response(q, tau)
+    assert v.shape == (3, 5, 3)
+    torch.testing.assert_close(v[2, 4], arm.pulse_response(q[4], tau[2, 0]))
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_float32_agrees_with_float64(name):
+    a64, a32 = make_arm(name), make_arm(name, dtype=torch.float32)
+    q = configurations(name, 64, seed=6)
+    tau = torch.randn(64, 3, generator=torch.Generator().manual_seed(7), dtype=F64)
+    for f64, f32, args in [
+        (a64.forward_kinematics, a32.forward_kinematics, (q,)),
+        (a64.mass_matrix, a32.mass_matrix, (q,)),
+        (a64.impulse_matrix, a32.impulse_matrix, (q,)),
+        (a64.pulse_response, a32.pulse_response, (q, tau)),
+        (a64.bias_forces, a32.bias_forces, (q, tau)),
+    ]:
+        r64 = f64(*args)
+        r32 = f32(*(a.float() for a in args))
+        assert r32.dtype == torch.float32
+        scale = r64.abs().amax(dim=tuple(range(1, r64.dim())), keepdim=True).clamp_min(1e-30)
+        assert float(((r32.double() - r64).abs() / scale).max()) < 1e-4
+
+
+def test_to_moves_dtype_and_keeps_the_model():
+    arm = tb.Arm.default()
+    arm32 = arm.to(dtype=torch.float32)
+    assert arm32.dtype == torch.float32 and arm32.n_joints == 3
+    q = configurations("ritter", 4)
+    torch.testing.assert_close(arm32.impulse_matrix(q.float()).double(), arm.impulse_matrix(q), rtol=1e-4, atol=1e-5)
+
+
+def test_differentiable():
+    arm = tb.Arm.default()
+    q = configurations("ritter", 3).requires_grad_(True)
+    u = torch.randn(3, 3, dtype=F64)
+    loss = (arm.impulse_matrix(q) @ u.unsqueeze(-1)).square().sum()
+    (g,) = torch.autograd.grad(loss, q)
+    assert g.shape == (3, 3) and bool(torch.isfinite(g).all()) and float(g.abs().max()) > 0
+    assert torch.autograd.gradcheck(lambda x: arm.impulse_matrix(x), (q[:1].detach().requires_grad_(),))
+
+
+# ----------------------------------------------------------------- bad input
+def test_wrong_last_dimension():
+    arm = tb.Arm.default()
+    with pytest.raises(ValueError, match=r"theta must have shape \(\.\.\., 3\), got shape \(5, 4\)"):
+        arm.mass_matrix(torch.zeros(5, 4, dtype=F64))
+    with pytest.raises(ValueError, match=r"tau must have shape \(\.\.\., 3\), got shape \(2,\)"):
+        arm.pulse_response(torch.zeros(3, dtype=F64), torch.zeros(2, dtype=F64))
+
+
+def test_batch_shapes_that_do_not_broadcast():
+    arm = tb.Arm.default()
+    with pytest.raises(ValueError, match=r"batch shapes do not broadcast: theta \(4, 3\), tau \(5, 3\)"):
+        arm.pulse_response(torch.zeros(4, 3, dtype=F64), torch.zeros(5, 3, dtype=F64))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_input(bad):
+    arm = tb.Arm.default()
+    q = configurations("ritter", 4)
+    q[2, 1] = bad
+    with pytest.raises(ValueError, match=r"theta contains NaN or inf \(in 1 of its 4 rows\)"):
+        arm.impulse_matrix(q)
+    with pytest.raises(ValueError, match="points contains NaN or inf"):
+        arm.inverse_kinematics(torch.tensor([0.0, bad, 0.0], dtype=F64))
+
+
+def test_wrong_type_and_dtype():
+    arm = tb.Arm.default()
+    with pytest.raises(TypeError, match="theta must be a torch.Tensor, got list"):
+        arm.mass_matrix([0.0, 0.0, 0.0])
+    with pytest.raises(TypeError, match="theta has dtype torch.float32 but the arm is torch.float64"):
+        arm.mass_matrix(torch.zeros(3))
+
+
+def test_urdf_without_the_end_link():
+    with pytest.raises(ValueError, match=r"end_link 'gripper' is not a link of the URDF; its links are \['base'"):
+        tb.Arm.from_urdf(BOX_ARM_URDF, "gripper")
+
+
+def test_urdf_without_masses():
+    massless = BOX_ARM_URDF
+    while "<inertial>" in massless:
+        a = massless.index("<inertial>")
+        b = massless.index("</inertial>") + len("</inertial>")
+        massless = massless[:a] + massless[b:]
+    with pytest.raises(ValueError, match="gives no link on the chain a mass"):
+        tb.Arm.from_urdf(massless, "hand")
+
+
+def test_urdf_path_and_garbage(tmp_path):
+    path = tmp_path / "box.urdf"
+    path.write_text(BOX_ARM_URDF)
+    assert tb.Arm.from_urdf(path, "hand").n_joints == 3
+    assert tb.Arm.from_urdf(str(path), "hand").n_joints == 3
+    with pytest.raises(ValueError, match="must be URDF text"):
+        tb.Arm.from_urdf(tmp_path / "missing.urdf")
+
+
+def test_impulse_matrix_needs_three_joints():
+    two = """<robot name="two"><link name="a"/><link name="b"><inertial><mass value="1"/>
+    <inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial></link><link name="tip"/>
+    <joint name="j1" type="continuous"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/></joint>
+    <joint name="j2" type="fixed"><parent link="b"/><child link="tip"/><origin xyz="1 0 0"/></joint></robot>"""
+    arm = tb.Arm.from_urdf(two, "tip")
+    assert arm.n_joints == 1
+    assert arm.mass_matrix(torch.zeros(1, dtype=F64)).shape == (1, 1)
+    with pytest.raises(ValueError, match="impulse_matrix needs an arm with 3 joints"):
+        arm.impulse_matrix(torch.zeros(1, dtype=F64))
+
+
+def test_simulate_rejects_bad_durations():
+    arm = tb.Arm.default()
+    q, tau = configurations("ritter", 1)[0], torch.ones(3, dtype=F64)
+    with pytest.raises(ValueError, match=r"pulse_duration must be a finite number > 0 \[s\], got 0"):
+        arm.simulate(q, tau, 0)
+    with pytest.raises(ValueError, match="t_end must be >= pulse_duration"):
+        arm.simulate(q, tau, 0.01, t_end=0.001)

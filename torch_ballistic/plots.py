@@ -1,0 +1,588 @@
+"""Figures of the chapter: lattice maps, test movements, error surfaces, learning curves.
+
+Every function builds a fresh :class:`matplotlib.figure.Figure` with its own Agg
+canvas and never touches ``matplotlib.pyplot``, so plotting is headless and safe
+from several threads at once (one figure per thread). Such figures are not
+registered anywhere global: they are freed as soon as the caller drops the last
+reference, and there is nothing to ``close``.
+
+Inputs may be torch tensors (any device, with or without grad) or anything
+:func:`numpy.asarray` accepts. Positions are in metres in the arm's base frame:
+origin at the base, the xy-plane is the table (DESIGN.md §1).
+
+=============================  ==================================================
+function                       reproduces
+=============================  ==================================================
+:func:`lattice_map`            Figs 13.1, 13.3, 13.5 (tips q(w_r), lattice links)
+:func:`test_movements`         Figs 13.2, 13.4, 13.6, 13.9 (responses to +x, +y)
+:func:`error_surface`          Figs 13.7, 13.8 (e_r above the working surface)
+:func:`velocity_error_curves`  Fig 13.10 (⟨‖v − u‖⟩ vs number of trials)
+=============================  ==================================================
+
+Importing ``pytorch_kinematics`` (as the rest of the package does) imports
+``matplotlib.pyplot`` as a side effect; nothing here uses it.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch
+from matplotlib import ticker
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Rectangle
+from mpl_toolkits.mplot3d import art3d
+
+__all__ = [
+    "error_surface",
+    "figure_to_array",
+    "lattice_links",
+    "lattice_map",
+    "save_figure",
+    "test_movements",
+    "velocity_error_curves",
+]
+
+FIGSIZE_TABLE = (5.0, 6.0)  # inches; the table is 0.5 × 0.8 m, the base 0.1 m below it
+FIGSIZE_SURFACE = (6.0, 5.0)
+FIGSIZE_CURVES = (6.0, 4.5)
+DPI = 100
+
+COLOR_X = "tab:red"
+COLOR_Y = "tab:blue"
+COLOR_LATTICE = "tab:blue"
+COLOR_TABLE = "0.45"
+COLOR_TABLE_FILL = "0.95"
+COLOR_BASE = "black"
+
+ERROR_LABEL = r"$e_r = \|A_r - A(w_r)\|_F$"
+VELOCITY_ERROR_LABEL = r"$\langle\|v - u\|\rangle$"
+
+
+class _Area(NamedTuple):
+    x: tuple[float, float]
+    y: tuple[float, float]
+
+
+DEFAULT_TABLE = _Area(x=(-0.25, 0.25), y=(0.10, 0.90))
+"""The chapter's working area (DESIGN.md §1): x ∈ [−0.25, 0.25], y ∈ [0.10, 0.90] m."""
+
+
+# --------------------------------------------------------------------------- inputs
+
+
+def _as_array(value: Any, name: str) -> np.ndarray:
+    """Any tensor or array-like as a float64 numpy array; non-finite entries rejected."""
+    if isinstance(value, torch.Tensor):
+        array = value.detach().to(device="cpu", dtype=torch.float64).numpy()
+    else:
+        try:
+            array = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"{name} must be a tensor or an array of numbers; got {type(value).__name__}"
+            ) from err
+    bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
+    if bad:
+        raise ValueError(
+            f"{name} must be finite; got {bad} non-finite value(s) (NaN or inf) "
+            f"in an array of shape {tuple(array.shape)}"
+        )
+    return array
+
+
+def _check_shape(shape: Any) -> tuple[int, ...]:
+    """A 1-D (R,) or 2-D (n, m) lattice shape of positive ints."""
+    if isinstance(shape, int | np.integer):
+        shape = (shape,)
+    try:
+        dims = tuple(shape)
+    except TypeError as err:
+        raise ValueError(f"shape must be a lattice shape (R,) or (n, m); got {shape!r}") from err
+    if (
+        len(dims) not in (1, 2)
+        or not all(isinstance(d, int | np.integer) and not isinstance(d, bool) for d in dims)
+        or not all(d >= 1 for d in dims)
+    ):
+        raise ValueError(
+            f"shape must be a lattice shape (R,) or (n, m) of positive ints; got {shape!r}"
+        )
+    return tuple(int(d) for d in dims)
+
+
+def _check_points(value: Any, name: str, num: int | None = None) -> np.ndarray:
+    """(R, 2) or (R, 3) positions or velocities; returns the (R, 2) xy part."""
+    array = _as_array(value, name)
+    expected = "(R, 2) or (R, 3)" if num is None else f"({num}, 2) or ({num}, 3)"
+    if array.ndim != 2 or array.shape[1] not in (2, 3) or (num is not None and len(array) != num):
+        meaning = "" if num is None else f" (R = {num} lattice sites)"
+        raise ValueError(f"{name} must have shape {expected}{meaning}; got {tuple(array.shape)}")
+    if len(array) == 0:
+        raise ValueError(f"{name} must hold at least one site; got shape {tuple(array.shape)}")
+    return array[:, :2]
+
+
+def _check_tips(tips: Any, shape: tuple[int, ...]) -> np.ndarray:
+    num = int(np.prod(shape))
+    array = _as_array(tips, "tips")
+    if array.ndim != 2 or array.shape[1] not in (2, 3) or len(array) != num:
+        raise ValueError(
+            f"tips must have shape ({num}, 2) or ({num}, 3) (R = prod(shape) = {num} for "
+            f"shape {shape}); got {tuple(array.shape)}"
+        )
+    return array[:, :2]
+
+
+def _check_table(table: Any) -> _Area:
+    """Any object with ``x = (xmin, xmax)`` and ``y = (ymin, ymax)`` [m]."""
+    if table is None:
+        return DEFAULT_TABLE
+    edges = []
+    for axis in ("x", "y"):
+        if not hasattr(table, axis):
+            raise ValueError(
+                f"table must have attributes x=(xmin, xmax) and y=(ymin, ymax); "
+                f"{type(table).__name__} has no attribute {axis!r}"
+            )
+        lo_hi = _as_array(getattr(table, axis), f"table.{axis}").reshape(-1)
+        if lo_hi.shape != (2,) or not lo_hi[0] < lo_hi[1]:
+            raise ValueError(
+                f"table.{axis} must be ({axis}min, {axis}max) with {axis}min < {axis}max; "
+                f"got {getattr(table, axis)!r}"
+            )
+        edges.append((float(lo_hi[0]), float(lo_hi[1])))
+    return _Area(x=edges[0], y=edges[1])
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _new_figure(figsize: tuple[float, float]) -> Figure:
+    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def lattice_links(shape: Sequence[int]) -> np.ndarray:
+    """Index pairs of lattice neighbours for sites numbered row-major over ``shape``.
+
+    Args:
+        shape: (R,) or (n, m) lattice shape.
+
+    Returns:
+        (L, 2) int64 site indices, L = R − 1 for (R,), L = n(m − 1) + m(n − 1) for (n, m):
+        first all links along the last axis, then those along the first.
+    """
+    dims = _check_shape(shape)
+    index = np.arange(int(np.prod(dims))).reshape(dims)
+    pairs = [np.stack([index[..., :-1].ravel(), index[..., 1:].ravel()], axis=1)]
+    if len(dims) == 2:
+        pairs.append(np.stack([index[:-1, :].ravel(), index[1:, :].ravel()], axis=1))
+    return np.concatenate(pairs).astype(np.int64)
+
+
+def _draw_table_and_base(ax: Any, table: _Area) -> None:
+    (x0, x1), (y0, y1) = table
+    ax.add_patch(
+        Rectangle(
+            (x0, y0),
+            x1 - x0,
+            y1 - y0,
+            facecolor=COLOR_TABLE_FILL,
+            edgecolor=COLOR_TABLE,
+            linewidth=1.2,
+            label="table",
+            zorder=1,
+        )
+    )
+    ax.plot([0.0], [0.0], marker="^", markersize=9, color=COLOR_BASE, linestyle="", label="base")
+    ax.annotate(
+        "base",
+        (0.0, 0.0),
+        xytext=(8, -3),
+        textcoords="offset points",
+        fontsize=9,
+        verticalalignment="center",
+    )
+
+
+def _frame_table_axes(ax: Any, table: _Area, xy: np.ndarray, title: str | None) -> None:
+    """Equal aspect, limits covering table, base and all points, labels in metres."""
+    (x0, x1), (y0, y1) = table
+    xs = np.concatenate([xy[:, 0], [x0, x1, 0.0]])
+    ys = np.concatenate([xy[:, 1], [y0, y1, 0.0]])
+    pad = 0.04 * max(np.ptp(xs), np.ptp(ys), 1e-3)
+    ax.set_xlim(xs.min() - pad, xs.max() + pad)
+    ax.set_ylim(ys.min() - pad, ys.max() + pad)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    if title is not None:
+        ax.set_title(title)
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def lattice_map(
+    tips: Any,
+    shape: Sequence[int],
+    table: Any = None,
+    title: str | None = None,
+) -> Figure:
+    """Tip positions of the lattice sites, joined along lattice neighbours (Figs 13.1/13.3/13.5).
+
+    Args:
+        tips: (R, 3) or (R, 2) tip positions q(w_r) [m], sites row-major over ``shape``.
+        shape: lattice shape, (n, m) with R = n·m, or (R,) for a chain (drawn as a polyline).
+        table: working area with ``x = (xmin, xmax)``, ``y = (ymin, ymax)`` [m];
+            default the chapter's table x ∈ [−0.25, 0.25], y ∈ [0.10, 0.90].
+        title: axes title.
+
+    Returns:
+        A Figure (Agg canvas) with one axes holding a LineCollection of the
+        n(m − 1) + m(n − 1) neighbour links, the sites as dots, the table outline and
+        the base at the origin.
+
+    Raises:
+        ValueError: on a bad ``shape``, ``tips`` not (R, 2|3) with R = prod(shape),
+            non-finite tips or a malformed ``table``.
+    """
+    dims = _check_shape(shape)
+    xy = _check_tips(tips, dims)
+    area = _check_table(table)
+
+    fig = _new_figure(FIGSIZE_TABLE)
+    ax = fig.add_subplot()
+    _draw_table_and_base(ax, area)
+    links = lattice_links(dims)
+    segments = xy[links]  # (L, 2 ends, 2 coordinates)
+    ax.add_collection(
+        LineCollection(segments, colors=COLOR_LATTICE, linewidths=0.8, label="lattice links")
+    )
+    ax.scatter(xy[:, 0], xy[:, 1], s=6, color=COLOR_LATTICE, zorder=3, label="sites")
+    _frame_table_axes(ax, area, xy, title)
+    return fig
+
+
+def test_movements(
+    tips: Any,
+    v_x: Any,
+    v_y: Any,
+    table: Any = None,
+    title: str | None = None,
+    scale: float = 0.03,
+) -> Figure:
+    """Tip velocities produced for desired velocities along +x and +y (Figs 13.2/13.4/13.6/13.9).
+
+    Only the components in the table plane are drawn. A perfect response is an
+    arrow of length ``scale`` pointing along +x (red) and +y (blue) at every site.
+
+    Args:
+        tips: (R, 3) or (R, 2) tip positions q(w_r) [m], where the arrows start.
+        v_x: (R, 3) or (R, 2) tip velocity [m/s] at each site for the desired u = +x.
+        v_y: (R, 3) or (R, 2) tip velocity [m/s] at each site for the desired u = +y.
+        table: working area, as in :func:`lattice_map`.
+        title: axes title.
+        scale: arrow length [m] per unit velocity [m/s], > 0.
+
+    Returns:
+        A Figure with one axes holding two Quiver collections of R arrows each
+        (labels "desired +x", "desired +y"), the sites, the table and the base.
+
+    Raises:
+        ValueError: on shapes other than (R, 2|3) for all three arrays with the same R,
+            non-finite values, a non-positive ``scale`` or a malformed ``table``.
+    """
+    xy = _check_points(tips, "tips")
+    num = len(xy)
+    vx = _check_points(v_x, "v_x", num)
+    vy = _check_points(v_y, "v_y", num)
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be a positive number of metres per m/s; got {scale!r}")
+    area = _check_table(table)
+
+    fig = _new_figure(FIGSIZE_TABLE)
+    ax = fig.add_subplot()
+    _draw_table_and_base(ax, area)
+    ax.scatter(xy[:, 0], xy[:, 1], s=2, color="0.6", zorder=2)
+    quiver_style = dict(
+        angles="xy",
+        scale_units="xy",
+        scale=1.0 / scale,
+        width=0.004,
+        headwidth=3.5,
+        headlength=4.0,
+        headaxislength=3.5,
+        zorder=3,
+    )
+    ax.quiver(*xy.T, *vx.T, color=COLOR_X, label="desired +x", **quiver_style)
+    ax.quiver(*xy.T, *vy.T, color=COLOR_Y, label="desired +y", **quiver_style)
+    _frame_table_axes(ax, area, xy, title)
+    fig.legend(
+        handles=[
+            Line2D([], [], color=COLOR_X, linewidth=2, label="desired +x"),
+            Line2D([], [], color=COLOR_Y, linewidth=2, label="desired +y"),
+        ],
+        loc="outside lower center",
+        ncols=3,
+        fontsize=9,
+        frameon=False,
+        title=f"arrows: {scale:g} m per 1 m/s",
+        title_fontsize=8,
+    )
+    return fig
+
+
+test_movements.__test__ = False  # not a pytest test despite its name
+
+
+def error_surface(
+    tips: Any,
+    errors: Any,
+    shape: Sequence[int],
+    table: Any = None,
+    title: str | None = None,
+) -> Figure:
+    """Site errors as a surface above the working surface (Figs 13.7/13.8).
+
+    The height above each site's tip position is e_r = ‖A_r − A(w_r)‖_F; the mesh
+    follows the lattice's own connectivity, so a disordered map shows as a folded
+    mesh. The table outline and the base are drawn at z = 0 without entering the
+    data limits, so the axes' z data range is exactly [min e_r, max e_r].
+
+    Args:
+        tips: (R, 3) or (R, 2) tip positions q(w_r) [m], sites row-major over ``shape``.
+        errors: (R,) site errors e_r [kg·m] (or an array of shape ``shape``).
+        shape: lattice shape (n, m) or (R,) (a chain: drawn as a 3-D polyline).
+        table: working area, as in :func:`lattice_map`.
+        title: axes title.
+
+    Returns:
+        A Figure with one 3-D axes (z from 0 to above max e_r) and a colour bar of e_r.
+
+    Raises:
+        ValueError: on a bad ``shape``, ``tips`` not (R, 2|3), ``errors`` not (R,),
+            non-finite values or a malformed ``table``.
+    """
+    dims = _check_shape(shape)
+    xy = _check_tips(tips, dims)
+    num = len(xy)
+    err = _as_array(errors, "errors")
+    if err.shape not in ((num,), dims):
+        raise ValueError(
+            f"errors must have shape ({num},) (one e_r per site, R = prod(shape) = {num}); "
+            f"got {tuple(err.shape)}"
+        )
+    err = err.reshape(-1)
+    area = _check_table(table)
+
+    fig = _new_figure(FIGSIZE_SURFACE)
+    ax = fig.add_subplot(projection="3d")
+    lo, hi = float(err.min()), float(err.max())
+    norm_kw = dict(cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1.0)
+
+    if len(dims) == 2:
+        grid_x, grid_y, grid_z = (a.reshape(dims) for a in (xy[:, 0], xy[:, 1], err))
+        mappable = ax.plot_surface(
+            grid_x,
+            grid_y,
+            grid_z,
+            rstride=1,
+            cstride=1,
+            edgecolor="0.15",
+            linewidth=0.3,
+            alpha=0.9,
+            antialiased=True,
+            **norm_kw,
+        )
+    else:
+        ax.plot(xy[:, 0], xy[:, 1], err, color="0.15", linewidth=0.8)
+        mappable = ax.scatter(xy[:, 0], xy[:, 1], err, c=err, s=8, depthshade=False, **norm_kw)
+
+    (x0, x1), (y0, y1) = area
+    outline = [(x0, y0, 0.0), (x1, y0, 0.0), (x1, y1, 0.0), (x0, y1, 0.0), (x0, y0, 0.0)]
+    ax.add_collection3d(
+        art3d.Line3DCollection(
+            [outline], colors=COLOR_TABLE, linewidths=1.2, label="table", zorder=0
+        ),
+        autolim=False,
+    )
+    base = Line2D([0.0], [0.0], marker="^", markersize=8, color=COLOR_BASE, label="base")
+    ax.add_line(base)
+    art3d.line_2d_to_3d(base, zs=0.0)
+    ax.text(0.04, 0.0, 0.0, "base", fontsize=9, verticalalignment="center")
+
+    xs = np.concatenate([xy[:, 0], [x0, x1, 0.0]])
+    ys = np.concatenate([xy[:, 1], [y0, y1, 0.0]])
+    ax.set_xlim(xs.min(), xs.max())
+    ax.set_ylim(ys.min(), ys.max())
+    ax.set_zlim(0.0, hi * 1.05 if hi > 0 else 1.0)
+    ax.set_box_aspect((np.ptp(xs), np.ptp(ys), 0.6 * max(np.ptp(xs), np.ptp(ys))))
+    ax.view_init(elev=30, azim=-60)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel(ERROR_LABEL, labelpad=6)
+    fig.colorbar(mappable, ax=ax, shrink=0.55, pad=0.0, location="left")
+    if title is not None:
+        ax.set_title(title)
+    return fig
+
+
+def _group_of(label: str) -> str:
+    """Ensemble members "<group> seed <k>" share the group's colour."""
+    return label.partition(" seed")[0]
+
+
+def _plain_log_label(value: float, _position: Any = None) -> str:
+    """'0.03' rather than '3 × 10⁻²', and only for 1, 2, 3, 5 × 10^k."""
+    if not value > 0:
+        return ""
+    mantissa = value / 10.0 ** np.floor(np.log10(value))
+    return f"{value:g}" if any(np.isclose(mantissa, (1.0, 2.0, 3.0, 5.0, 10.0))) else ""
+
+
+def velocity_error_curves(
+    curves: Mapping[str, tuple[Any, Any]] | Iterable[tuple[str, Any, Any]],
+    title: str | None = None,
+    logy: bool = True,
+) -> Figure:
+    """Mean velocity error ⟨‖v − u‖⟩ against the number of trials, one line per run (Fig 13.10).
+
+    Runs whose labels agree up to " seed" (e.g. "σ′_i=0.5 seed 0", "σ′_i=0.5 seed 1")
+    are members of one ensemble: they share a colour and one legend entry.
+
+    Args:
+        curves: ``{label: (steps (T,), errors (T,))}`` or a list of
+            ``(label, steps (T,), errors (T,))``; T may differ between runs.
+        title: axes title.
+        logy: logarithmic error axis (then all errors must be > 0).
+
+    Returns:
+        A Figure with one axes holding one Line2D per run, labelled with the run's label.
+
+    Raises:
+        ValueError: on no curves, steps/errors not 1-D of one length, non-finite values
+            or, with ``logy``, non-positive errors.
+    """
+    if isinstance(curves, Mapping):
+        items = []
+        for label, pair in curves.items():
+            if not (isinstance(pair, Sequence) and len(pair) == 2):
+                raise ValueError(
+                    f"curves[{label!r}] must be a pair (steps (T,), errors (T,)); got {pair!r:.80}"
+                )
+            items.append((label, *pair))
+    else:
+        items = list(curves)
+        for k, item in enumerate(items):
+            if not (isinstance(item, Sequence) and len(item) == 3):
+                raise ValueError(
+                    f"curves[{k}] must be a triple (label, steps (T,), errors (T,)); "
+                    f"got {item!r:.80}"
+                )
+    if not items:
+        raise ValueError("curves must hold at least one (label, steps, errors) run; got none")
+
+    runs = []
+    for label, steps, errors in items:
+        label = str(label)
+        t = _as_array(steps, f"steps of curve {label!r}")
+        e = _as_array(errors, f"errors of curve {label!r}")
+        if t.ndim != 1 or e.shape != t.shape or len(t) == 0:
+            raise ValueError(
+                f"curve {label!r} must have steps and errors of the same shape (T,), T ≥ 1; "
+                f"got steps {tuple(t.shape)} and errors {tuple(e.shape)}"
+            )
+        if logy and np.any(e <= 0):
+            raise ValueError(
+                f"errors of curve {label!r} must be > 0 for logy=True; got min {e.min():g} "
+                f"(pass logy=False to plot them on a linear axis)"
+            )
+        runs.append((label, t, e))
+
+    groups = list(dict.fromkeys(_group_of(label) for label, _, _ in runs))
+    colors = [f"C{k % 10}" for k in range(len(groups))]
+    color_of = dict(zip(groups, colors, strict=True))
+    members = {g: sum(_group_of(label) == g for label, _, _ in runs) for g in groups}
+
+    fig = _new_figure(FIGSIZE_CURVES)
+    ax = fig.add_subplot()
+    handles = {}
+    for label, t, e in runs:
+        group = _group_of(label)
+        alpha = 0.85 if members[group] > 1 else 1.0
+        (line,) = ax.plot(t, e, color=color_of[group], linewidth=1.2, alpha=alpha, label=label)
+        handles.setdefault(group, line)
+    legend_labels = [g if members[g] == 1 else f"{g} ({members[g]} seeds)" for g in groups]
+    ax.legend(list(handles.values()), legend_labels, fontsize=9)
+    if logy:
+        ax.set_yscale("log")
+        low = min(float(e.min()) for _, _, e in runs)
+        high = max(float(e.max()) for _, _, e in runs)
+        ax.yaxis.set_major_formatter(ticker.FuncFormatter(_plain_log_label))
+        if high / low <= 100.0:  # label 2, 3, 5 × 10^k too when at most two decades show
+            ax.yaxis.set_minor_formatter(ticker.FuncFormatter(_plain_log_label))
+    ax.set_xlabel("number of trials")
+    ax.set_ylabel(VELOCITY_ERROR_LABEL)
+    ax.grid(True, which="major", alpha=0.3)
+    if title is not None:
+        ax.set_title(title)
+    return fig
+
+
+# --------------------------------------------------------------------------- output
+
+
+def figure_to_array(fig: Figure) -> np.ndarray:
+    """Render a figure to an RGB image, for ``add_image(tag, img, dataformats="HWC")``.
+
+    Draws the figure with its Agg canvas (a figure from elsewhere without one
+    gets an Agg canvas attached). Transparent pixels are composited over white.
+    The result is a fresh array that shares no memory with the renderer; the
+    figure is neither closed nor kept alive, so dropping it frees everything.
+
+    Returns:
+        (H, W, 3) uint8 RGB, H × W = figure size in inches × dpi.
+    """
+    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba(), dtype=np.float32)  # (H, W, 4), straight alpha
+    alpha = rgba[..., 3:] / 255.0
+    rgb = rgba[..., :3] * alpha + 255.0 * (1.0 - alpha)
+    return np.ascontiguousarray(np.rint(rgb).astype(np.uint8))
+
+
+def save_figure(fig: Figure, path: str | os.PathLike[str]) -> None:
+    """Write the figure as a PNG to ``path`` atomically.
+
+    The image goes to a hidden temporary file in the same folder, which then
+    replaces ``path`` in one step (:func:`os.replace`), so readers never see a
+    partial file. Missing parent folders are created. On any failure the
+    temporary file is removed and the error is raised; an existing ``path`` is
+    left untouched. The file is PNG whatever the suffix of ``path``.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    tmp = os.path.join(folder, f".{os.path.basename(path)}.{secrets.token_hex(6)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # umask applies
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            fig.savefig(handle, format="png", dpi="figure")
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
