@@ -28,7 +28,9 @@ def test_default_arm_geometry():
     torch.testing.assert_close(turned, torch.tensor([0.0, 1.5, 0.5], dtype=F64), atol=1e-15, rtol=0)
     # the shoulder mass sits on the yaw axis: M(0) = diag of the elbow and tip masses' lever arms
     M = arm.mass_matrix(zero)
-    expected = torch.tensor([[0.75**2 + 1.5**2, 0, 0], [0, 0.75**2 + 1.5**2, 1.5 * 0.75], [0, 1.5 * 0.75, 0.75**2]], dtype=F64)
+    expected = torch.tensor(
+        [[0.75**2 + 1.5**2, 0, 0], [0, 0.75**2 + 1.5**2, 1.5 * 0.75], [0, 1.5 * 0.75, 0.75**2]], dtype=F64
+    )
     torch.testing.assert_close(M, expected, atol=1e-14, rtol=0)
 
 

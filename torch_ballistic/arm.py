@@ -117,7 +117,11 @@ def _refine_chain(chain: pk.SerialChain, frames: list, robot: URDF) -> None:
     chain.axes = axes
     if hasattr(chain, "_serial_dof_axes"):
         chain._serial_dof_axes = torch.stack(
-            [axes[chain.get_joint_parameter_names().index(f.joint.name)] for f in frames if f.joint.joint_type != "fixed"]
+            [
+                axes[chain.get_joint_parameter_names().index(f.joint.name)]
+                for f in frames
+                if f.joint.joint_type != "fixed"
+            ]
         )
 
 
@@ -163,13 +167,9 @@ class Arm:
             raise ValueError(f"could not parse the URDF: {exc}") from exc
         link_names = [link.name for link in robot.links]
         if end_link not in link_names:
-            raise ValueError(
-                f"end_link {end_link!r} is not a link of the URDF; its links are {link_names}"
-            )
+            raise ValueError(f"end_link {end_link!r} is not a link of the URDF; its links are {link_names}")
         if root_link and root_link not in link_names:
-            raise ValueError(
-                f"root_link {root_link!r} is not a link of the URDF; its links are {link_names}"
-            )
+            raise ValueError(f"root_link {root_link!r} is not a link of the URDF; its links are {link_names}")
         for joint in robot.joints:
             if joint.type not in ("revolute", "continuous", "prismatic", "fixed"):
                 raise ValueError(
@@ -231,25 +231,23 @@ class Arm:
             )
         if not bodies:
             raise ValueError(
-                "the URDF gives no link on the chain a mass (<inertial><mass value=.../>); "
-                "the dynamics need masses"
+                "the URDF gives no link on the chain a mass (<inertial><mass value=.../>); the dynamics need masses"
             )
         self._bodies = bodies
 
         # Tensors the physics uses, on the arm's device and dtype.
         kw = dict(dtype=dtype, device=self.device)
         self._axes = torch.tensor(np.stack(axes), **kw)  # (n, 3) local joint axes
-        self._revolute_mask = torch.tensor(revolute, device=self.device)  # (n,)
+        self._axis_columns = []  # (column, sign) where an axis is ± a coordinate axis
+        for a in axes:
+            nz = np.flatnonzero(a)
+            ok = len(nz) == 1 and abs(a[nz[0]]) == 1.0
+            self._axis_columns.append((int(nz[0]), float(a[nz[0]])) if ok else (None, 0.0))
         self._body_frames = [b.frame for b in bodies]
         self._body_mass = torch.tensor([b.mass for b in bodies], **kw)  # (L,)
         self._body_com = torch.tensor(np.stack([b.com for b in bodies]), **kw)  # (L, 3)
         self._body_inertia = torch.tensor(np.stack([b.inertia for b in bodies]), **kw)  # (L, 3, 3)
-        self._com_at_origin = all(not b.com.any() for b in bodies)
         self._has_rotational_inertia = any(b.inertia.any() for b in bodies)
-        # (L, n) 1 where dof j moves body l (dof frame at or before the body's frame)
-        self._body_dof_mask = torch.tensor(
-            [[1.0 if k <= b.frame else 0.0 for k in dof_frames] for b in bodies], **kw
-        )
         self._tip_frame = len(frames) - 1
         self.gravity = self._as_vector(gravity, "gravity")
         self._ik: Callable[[torch.Tensor], torch.Tensor] | None = None
@@ -365,23 +363,38 @@ class Arm:
         T = self._chain.forward_kinematics_tensor(theta, analytical_grad=False)  # (F, B, 4, 4)
         return T[..., :3, :3], T[..., :3, 3]
 
-    def _joint_axes(self, R: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """World axes z_j (n, B, 3) and origins p_j (n, B, 3) of the joints."""
-        Rd = R[self._dof_frames]  # (n, B, 3, 3)
-        z = (Rd * self._axes[:, None, None, :]).sum(-1)  # R_j a_j
-        return z, o[self._dof_frames]
+    def _joint_axes(self, R: torch.Tensor, o: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """World axes z_j = R_j a_j and origins p_j of the joints: two lists of n (B, 3).
 
-    def _point_jacobian(self, z: torch.Tensor, p: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """Columns of the linear Jacobian of points x moved by every joint.
-
-        Args: z, p: (n, B, 3) joint axes and origins; x: (..., B, 3) points.
-        Returns: (..., n, B, 3): revolute z_j × (x − p_j), prismatic z_j.
+        An axis along ± a coordinate axis is a (signed) column of R, no arithmetic.
         """
-        zx = z.expand(*x.shape[:-2], *z.shape)
-        cols = torch.linalg.cross(zx, x.unsqueeze(-3) - p, dim=-1)
-        if not all(self._revolute):
-            cols = torch.where(self._revolute_mask[:, None, None], cols, zx)
-        return cols
+        zs, ps = [], []
+        for j, k in enumerate(self._dof_frames):
+            col, sign = self._axis_columns[j]
+            if col is None:
+                zs.append((R[k] * self._axes[j]).sum(-1))
+            else:
+                zs.append(R[k, :, :, col] if sign > 0 else -R[k, :, :, col])
+            ps.append(o[k])
+        return zs, ps
+
+    def _point_columns(
+        self, zs: list[torch.Tensor], ps: list[torch.Tensor], x: torch.Tensor, frame: int
+    ) -> torch.Tensor:
+        """Linear Jacobian of a point x (B, 3) rigidly attached to ``frame``.
+
+        Column j: revolute z_j × (x − p_j), prismatic z_j; zero for joints after
+        the frame.  Returns (B, 3, n).
+        """
+        cols = []
+        for j, k in enumerate(self._dof_frames):
+            if k > frame:
+                cols.append(torch.zeros_like(x))
+            elif self._revolute[j]:
+                cols.append(torch.linalg.cross(zs[j], x - ps[j], dim=-1))
+            else:
+                cols.append(zs[j])
+        return torch.stack(cols, dim=-1)
 
     def forward_kinematics(self, theta: torch.Tensor) -> torch.Tensor:
         """Tip position q(θ).
@@ -404,9 +417,15 @@ class Arm:
         return self._tip_jacobian(R, o).reshape(*batch, 3, self.n_joints)
 
     def _tip_jacobian(self, R: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
-        z, p = self._joint_axes(R, o)
-        cols = self._point_jacobian(z, p, o[self._tip_frame])  # (n, B, 3)
-        return cols.permute(1, 2, 0)  # (B, 3, n)
+        """(B, 3, n) linear Jacobian of the tip from the frames of one FK pass."""
+        zs, ps = self._joint_axes(R, o)
+        return self._point_columns(zs, ps, o[self._tip_frame], self._tip_frame)
+
+    def _jacobian_and_mass(self, R: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """J (B, 3, n) and M (B, n, n) from one FK pass, sharing the joint axes."""
+        axes = self._joint_axes(R, o)
+        J = self._point_columns(*axes, o[self._tip_frame], self._tip_frame)
+        return J, dynamics.mass_matrix_from_frames(self, R, o, axes=axes, tip_jacobian=J)
 
     # ------------------------------------------------------------- dynamics
     def mass_matrix(self, theta: torch.Tensor) -> torch.Tensor:
@@ -423,9 +442,7 @@ class Arm:
 
     def _require_square(self, what: str) -> None:
         if self.n_joints != 3:
-            raise ValueError(
-                f"{what} needs an arm with 3 joints (J must be square), this arm has {self.n_joints}"
-            )
+            raise ValueError(f"{what} needs an arm with 3 joints (J must be square), this arm has {self.n_joints}")
 
     def impulse_matrix(self, theta: torch.Tensor) -> torch.Tensor:
         """A(θ) = M(θ) J(θ)⁻¹ of equation (13.3): the torque pulse τ = A v that gives
@@ -437,8 +454,7 @@ class Arm:
         self._require_square("impulse_matrix")
         batch, (th,) = self._broadcast((theta, "theta", self.n_joints))
         R, o = self.frames(th)
-        M = dynamics.mass_matrix_from_frames(self, R, o)
-        J = self._tip_jacobian(R, o)
+        J, M = self._jacobian_and_mass(R, o)
         # A = M J⁻¹  ⇔  Jᵀ Aᵀ = Mᵀ = M
         A = torch.linalg.solve(J.transpose(-1, -2), M).transpose(-1, -2)
         return A.reshape(*batch, 3, 3)
@@ -451,8 +467,7 @@ class Arm:
         """
         batch, (th,) = self._broadcast((theta, "theta", self.n_joints))
         R, o = self.frames(th)
-        M = dynamics.mass_matrix_from_frames(self, R, o)
-        J = self._tip_jacobian(R, o)
+        J, M = self._jacobian_and_mass(R, o)
         # P = J M⁻¹  ⇔  M Pᵀ = Jᵀ  (M symmetric)
         P = torch.linalg.solve(M, J.transpose(-1, -2)).transpose(-1, -2)
         return P.reshape(*batch, 3, self.n_joints)
@@ -467,8 +482,7 @@ class Arm:
         """
         batch, (th, ta) = self._broadcast((theta, "theta", self.n_joints), (tau, "tau", self.n_joints))
         R, o = self.frames(th)
-        M = dynamics.mass_matrix_from_frames(self, R, o)
-        J = self._tip_jacobian(R, o)
+        J, M = self._jacobian_and_mass(R, o)
         dq = torch.linalg.solve(M, ta.unsqueeze(-1))  # (B, n, 1) joint velocity change
         return (J @ dq).squeeze(-1).reshape(*batch, 3)
 
@@ -488,9 +502,7 @@ class Arm:
         Args: theta, dtheta, ddtheta: (..., n).  Returns: (..., n) [N·m].
         """
         n = self.n_joints
-        batch, (th, dth, ddth) = self._broadcast(
-            (theta, "theta", n), (dtheta, "dtheta", n), (ddtheta, "ddtheta", n)
-        )
+        batch, (th, dth, ddth) = self._broadcast((theta, "theta", n), (dtheta, "dtheta", n), (ddtheta, "ddtheta", n))
         return dynamics.rnea(self, th, dth, ddth).reshape(*batch, n)
 
     def forward_dynamics(self, theta: torch.Tensor, dtheta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
@@ -667,7 +679,9 @@ class Table:
             try:
                 self.arm.inverse_kinematics(pts)
             except ValueError as exc:
-                raise ValueError(f"the table x={self.x}, y={self.y}, z={self.z} is not all within reach: {exc}") from None
+                raise ValueError(
+                    f"the table x={self.x}, y={self.y}, z={self.z} is not all within reach: {exc}"
+                ) from None
 
     def sample(
         self,

@@ -30,32 +30,54 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.linalg.cross(a, b, dim=-1)
 
 
-def mass_matrix_from_frames(arm: Arm, R: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
+def mass_matrix_from_frames(
+    arm: Arm,
+    R: torch.Tensor,
+    o: torch.Tensor,
+    *,
+    axes: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None,
+    tip_jacobian: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Joint-space inertia matrix from the frames of one FK pass.
 
     M = Σ_l m_l Jᵥ,ₗᵀ Jᵥ,ₗ + J_ω,ₗᵀ (R_l I_l R_lᵀ) J_ω,ₗ, where Jᵥ,ₗ is the linear
-    Jacobian of link l's centre of mass and J_ω,ₗ its angular Jacobian.
+    Jacobian of link l's centre of mass and J_ω,ₗ its angular Jacobian.  The
+    linear terms are one batched product Gᵀ G with G the stacked √m_l Jᵥ,ₗ.
 
     Args:
         R: (F, B, 3, 3) frame orientations; o: (F, B, 3) frame origins.
+        axes: the joints' world axes and origins, if already computed.
+        tip_jacobian: (B, 3, n) the tip's Jacobian, reused for a body whose
+            centre of mass is the tip.
     Returns:
         (B, n, n) M(θ).
     """
-    z, p = arm._joint_axes(R, o)  # (n, B, 3) each
-    bf = arm._body_frames
-    c = o[bf]  # (L, B, 3) link origins
-    Rl = R[bf]  # (L, B, 3, 3)
-    if not arm._com_at_origin:
-        c = c + (Rl * arm._body_com[:, None, None, :]).sum(-1)  # + R c_local
-    mask = arm._body_dof_mask[:, :, None, None]  # (L, n, 1, 1)
-    Jv = arm._point_jacobian(z, p, c) * mask  # (L, n, B, 3)
-    # Σ_l m_l Jv_lᵀ Jv_l: (B, n, n)
-    M = torch.einsum("l,libk,ljbk->bij", arm._body_mass, Jv, Jv)
+    zs, ps = axes if axes is not None else arm._joint_axes(R, o)
+    blocks = []
+    for i, body in enumerate(arm._bodies):
+        k = body.frame
+        if body.com.any():
+            x = o[k] + (R[k] * arm._body_com[i]).sum(-1)  # o + R c_local
+            Jv = arm._point_columns(zs, ps, x, k)
+        elif k == arm._tip_frame and tip_jacobian is not None:
+            Jv = tip_jacobian
+        else:
+            Jv = arm._point_columns(zs, ps, o[k], k)
+        blocks.append(Jv * math.sqrt(body.mass))  # (B, 3, n)
+    G = torch.cat(blocks, dim=-2) if len(blocks) > 1 else blocks[0]  # (B, 3L, n)
+    M = G.transpose(-1, -2) @ G
     if arm._has_rotational_inertia:
-        Jw = z * arm._revolute_mask[:, None, None].to(z.dtype)  # (n, B, 3) angular columns
-        Jw = Jw.unsqueeze(0) * mask  # (L, n, B, 3)
-        Iw = Rl @ arm._body_inertia[:, None] @ Rl.transpose(-1, -2)  # (L, B, 3, 3)
-        M = M + torch.einsum("libk,lbkm,ljbm->bij", Jw, Iw, Jw)
+        for i, body in enumerate(arm._bodies):
+            if not body.inertia.any():
+                continue
+            k = body.frame
+            cols = [
+                zs[j] if (arm._revolute[j] and f <= k) else torch.zeros_like(zs[j])
+                for j, f in enumerate(arm._dof_frames)
+            ]
+            Jw = torch.stack(cols, dim=-1)  # (B, 3, n)
+            Iw = R[k] @ arm._body_inertia[i] @ R[k].transpose(-1, -2)  # (B, 3, 3)
+            M = M + Jw.transpose(-1, -2) @ Iw @ Jw
     return M
 
 
