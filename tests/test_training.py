@@ -1,0 +1,136 @@
+"""The training loop: fast path against the plain loop, ensembles, resume."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+
+from torch_ballistic import training
+from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
+
+
+def small(preset: str = "ballistic", **kw):
+    base = dict(trials=2000, shape=(6, 8), eval_every=500, block=320, figures_at=())
+    base.update(kw)
+    return config_for(preset, **base)
+
+
+@pytest.mark.parametrize("preset", ["ballistic", "no-lateral", "lateral-range"])
+def test_fast_path_equals_plain_loop(preset):
+    """Blocked physics and the lean step give the plain loop's lattice to 1e-12."""
+    cfg = small(preset, trials=2000, shape=(15, 24) if preset == "ballistic" else (6, 8))
+    fast = Trainer(cfg).run()
+    ref = plain_loop(cfg)
+    assert fast.trial == 2000
+    assert float((fast.lattice.w - ref.w).abs().max()) < 1e-12
+    assert float((fast.lattice.A - ref.A).abs().max()) < 1e-12
+    # and learning happened: the lattice moved away from its start
+    start = Trainer(cfg).lattice
+    assert float((fast.lattice.A - start.A).abs().max()) > 1e-2
+
+
+def test_ensemble_member_equals_single_run():
+    """Member k of an ensemble is bit for bit the single run with member k's seed."""
+    cfg = small(trials=400, seeds=3, seed=5)
+    ens = Trainer(cfg).run()
+    for k in range(3):
+        one = Trainer(small(trials=400, seeds=1, seed=5 + k)).run()
+        assert torch.equal(ens.lattice.w[k], one.lattice.w[0])
+        assert torch.equal(ens.lattice.A[k], one.lattice.A[0])
+        assert ens.history[-1]["velocity_error"][k] == one.history[-1]["velocity_error"][0]
+
+
+def test_sweep_members_share_their_initial_state():
+    """In lateral-range, the σ′_i values start from the same disordered state."""
+    tr = Trainer(small("lateral-range", trials=10, seeds=2))
+    assert tr.config.ensemble == 6
+    A = tr.lattice.A
+    assert torch.equal(A[0], A[2]) and torch.equal(A[0], A[4])  # seed 0 for every σ′_i
+    assert not torch.equal(A[0], A[1])
+
+
+def test_default_is_deterministic():
+    a = Trainer(small(trials=300)).run()
+    b = Trainer(small(trials=300)).run()
+    assert torch.equal(a.lattice.A, b.lattice.A)
+    c = Trainer(small(trials=300, seed=1)).run()
+    assert not torch.equal(a.lattice.A, c.lattice.A)
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    cfg = small(trials=900, eval_every=100, block=400)
+    full = Trainer(cfg).run()
+    part = Trainer(cfg).run(until=500)  # in the middle of the second block
+    save_checkpoint(tmp_path / "ck.pt", part)
+    resumed = load_checkpoint(tmp_path / "ck.pt")
+    assert resumed.trial == 500
+    resumed.run()
+    assert torch.equal(resumed.lattice.w, full.lattice.w)
+    assert torch.equal(resumed.lattice.A, full.lattice.A)
+    assert [h["velocity_error"] for h in resumed.history] == [h["velocity_error"] for h in full.history]
+
+
+def test_interrupted_checkpoint_write_keeps_the_previous(tmp_path, monkeypatch):
+    cfg = small(trials=200, eval_every=100)
+    tr = Trainer(cfg).run(until=100)
+    path = tmp_path / "checkpoint.pt"
+    save_checkpoint(path, tr)
+    before = path.read_bytes()
+    tr.run()
+
+    def broken_save(obj, f):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(training.torch, "save", broken_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, tr)
+    monkeypatch.undo()
+    assert path.read_bytes() == before
+    assert os.listdir(tmp_path) == ["checkpoint.pt"]  # no temporary file left behind
+    assert load_checkpoint(path).trial == 100
+
+
+def test_skip_rule_is_counted():
+    """A lattice whose A is zero produces v = 0: every trial is skipped and counted."""
+    tr = Trainer(small(trials=50, eval_every=50))
+    tr.lattice.A.zero_()
+    tr.run()
+    assert tr.history[-1]["skipped"] == [50]
+    assert bool((tr.lattice.A == 0).all())
+
+
+def test_pulse_physics_runs_and_learns():
+    cfg = small(trials=60, eval_every=30, physics="pulse", pulse_duration=1e-3)
+    tr = Trainer(cfg).run()
+    ref = Trainer(small(trials=60, eval_every=30)).run()
+    # a finite pulse is close to the impulse model: the lattices stay close on the whole
+    assert float((tr.lattice.A - ref.lattice.A).abs().mean()) < 0.02
+    assert not torch.equal(tr.lattice.A, ref.lattice.A)
+    ve, ve_ref = tr.history[-1]["velocity_error"][0], ref.history[-1]["velocity_error"][0]
+    assert ve < tr.history[0]["velocity_error"][0]  # it learns
+    assert abs(ve - ve_ref) < 0.1 * ve_ref
+
+
+@pytest.mark.parametrize(
+    "field, value, message",
+    [
+        ("trials", 0, "trials must be an int > 0"),
+        ("eps_i", 1.5, r"eps_i must be a number in \[0, 1\]"),
+        ("physics", "euler", "physics must be 'impulse' or 'pulse'"),
+        ("sigma_out_i", (0.5, -1.0), "sigma_out_i must be numbers >= 0"),
+        ("shape", (0, 3), "shape must be 1 to 3 positive ints"),
+    ],
+)
+def test_bad_configuration(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        config_for("ballistic", **{field: value})
+
+
+def test_unknown_keys_and_presets():
+    with pytest.raises(ValueError, match=r"unknown configuration keys \['sigmaa'\]; valid keys are"):
+        config_for("ballistic", sigmaa=1.0)
+    with pytest.raises(ValueError, match=r"unknown preset 'fast'; valid presets are \['ballistic'"):
+        config_for("fast")

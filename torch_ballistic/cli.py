@@ -1,0 +1,227 @@
+"""The ``train.py`` command: run a preset, log to TensorBoard, print a summary."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import datetime as _dt
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+
+from .training import PRESETS, TrainConfig, Trainer, load_checkpoint, save_checkpoint, write_json_atomic
+
+__all__ = ["main", "build_parser"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that exits with status 2 and a clear message (its default too)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="train.py",
+        description=(
+            "Learn ballistic movements of the three-link arm with an extended Kohonen map "
+            "(Ritter, Martinetz & Schulten, ch. 13) and log the run to TensorBoard."
+        ),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        default="ballistic",
+        help="ballistic: Figs 13.1-13.8; no-lateral: Fig 13.9 (sigma'=0); "
+        "lateral-range: Fig 13.10 (alpha=2, sigma'_i in {0.5, 1, 2})",
+    )
+    p.add_argument("--trials", type=int, default=None, help="number of trial movements t_max (preset: 10000)")
+    p.add_argument("--seeds", type=int, default=1, help="seeds per setting, run together as one ensemble")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first member (members use seed, seed+1, ...)")
+    p.add_argument("--logdir", default="runs", help="folder that holds the run folders")
+    p.add_argument("--name", default=None, help="run folder name (default: <preset>-<timestamp>)")
+    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float64", help="floating type")
+    p.add_argument("--eval-every", type=int, default=100, help="trials between evaluations")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any configuration field, e.g. --set alpha=0.5 --set shape=(10,16); repeatable",
+    )
+    p.add_argument(
+        "--checkpoint-every",
+        type=int,
+        default=0,
+        help="write checkpoint.pt every N trials (0: only at the end and on Ctrl-C)",
+    )
+    p.add_argument("--resume", default=None, metavar="PATH", help="continue from a checkpoint.pt")
+    p.add_argument("--save-png", action="store_true", help="also save the figures as PNG in the run folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _overrides(parser: argparse.ArgumentParser, items: Sequence[str]) -> dict[str, Any]:
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep:
+            parser.error(f"--set expects KEY=VALUE, got {item!r}")
+        if key not in names:
+            parser.error(f"--set: unknown configuration key {key!r}; valid keys are: {', '.join(names)}")
+        v = _parse_value(value.strip())
+        if key in ("shape", "figures_at") and isinstance(v, int):
+            v = (v,)
+        if key in ("shape", "figures_at", "sigma_out_i") and isinstance(v, list):
+            v = tuple(v)
+        out[key] = v
+    return out
+
+
+def _table(rows: list[tuple[str, ...]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = [
+        "  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths, strict=True)))
+        for r in rows
+    ]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command; returns the exit status (0 ok, 2 bad options, 130 interrupted)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    for name in ("trials", "seeds", "eval_every"):
+        v = getattr(args, name)
+        if v is not None and v <= 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0, got {v}")
+    if args.seed < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.checkpoint_every < 0:
+        parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: CUDA is not available on this machine")
+
+    from tqdm.auto import tqdm
+
+    from .dashboard import TensorBoardLogger
+
+    t_start = time.perf_counter()
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    if args.resume:
+        if not os.path.isfile(args.resume):
+            parser.error(f"--resume: no such checkpoint file {args.resume!r}")
+        try:
+            trainer = load_checkpoint(args.resume)
+        except ValueError as exc:
+            parser.error(f"--resume: {exc}")
+        run_dir = os.path.dirname(os.path.abspath(args.resume))
+    else:
+        fields = dict(
+            trials=args.trials,
+            seeds=args.seeds,
+            seed=args.seed,
+            device=args.device,
+            dtype=args.dtype,
+            eval_every=args.eval_every,
+        )
+        fields = {k: v for k, v in fields.items() if v is not None}
+        over = {**PRESETS[args.preset], "preset": args.preset, **fields, **_overrides(parser, args.set)}
+        try:
+            config = TrainConfig.from_dict(over).validate()
+        except (ValueError, TypeError) as exc:
+            parser.error(str(exc))
+        name = args.name or f"{args.preset}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        run_dir = os.path.join(args.logdir, name)
+        if os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
+            parser.error(f"run folder {run_dir!r} already holds a run; pick another --name or --resume it")
+        trainer = Trainer(config)
+    config = trainer.config
+    os.makedirs(run_dir, exist_ok=True)
+    write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
+    ckpt = os.path.join(run_dir, "checkpoint.pt")
+    logger = TensorBoardLogger(
+        run_dir,
+        trainer,
+        png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
+        purge_step=trainer.trial if args.resume else None,
+    )
+    print(
+        f"torch_ballistic: preset {config.preset!r}, {config.ensemble} lattice(s) of {config.shape}, "
+        f"{config.trials} trials, {config.dtype} on {config.device}\nrun folder: {run_dir}",
+        flush=True,
+    )
+
+    interrupted = False
+
+    def on_sigint(signum, frame):  # finish the current stretch, then checkpoint
+        nonlocal interrupted
+        interrupted = True
+
+    old = signal.signal(signal.SIGINT, on_sigint)
+    bar = tqdm(
+        total=config.trials, initial=trainer.trial, unit="trial", disable=args.no_progress or None, dynamic_ncols=True
+    )
+    try:
+        step = args.checkpoint_every or config.eval_every
+        while trainer.trial < config.trials and not interrupted:
+            trainer.run(until=min(config.trials, (trainer.trial // step + 1) * step), callback=logger, progress=bar)
+            if args.checkpoint_every and trainer.trial % args.checkpoint_every == 0:
+                save_checkpoint(ckpt, trainer)
+    finally:
+        bar.close()
+        signal.signal(signal.SIGINT, old)
+    save_checkpoint(ckpt, trainer)
+    if interrupted:
+        logger.close(trainer)
+        print(
+            f"interrupted at trial {trainer.trial}; checkpoint written to {ckpt}\n"
+            f"continue with: python train.py --resume {ckpt}"
+        )
+        return 130
+    t_fig = time.perf_counter()
+    logger.close(trainer)
+    trainer.timing.logging += time.perf_counter() - t_fig
+    wall = time.perf_counter() - t_start
+
+    first, last = trainer.history[0], trainer.history[-1]
+    rows = [("member", "velocity error: initial", "final", "site error mean", "max", "skipped")]
+    for k, label in enumerate(config.member_labels()):
+        rows.append(
+            (
+                label,
+                f"{first['velocity_error'][k]:.4f}",
+                f"{last['velocity_error'][k]:.4f}",
+                f"{last['site_error_mean'][k]:.4f}",
+                f"{last['site_error_max'][k]:.4f}",
+                f"{last['skipped'][k]}",
+            )
+        )
+    print(_table(rows))
+    tm = trainer.timing
+    print(
+        f"wall time {wall:.1f} s: learning loop {tm.loop:.2f} s, physics {tm.physics:.2f} s, "
+        f"evaluation {tm.evaluation:.2f} s, logging and figures {tm.logging:.2f} s, start-up {tm.startup:.2f} s"
+    )
+    print(f"TensorBoard: tensorboard --logdir {args.logdir if not args.resume else os.path.dirname(run_dir)}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

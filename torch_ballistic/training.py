@@ -1,0 +1,624 @@
+"""Training: trial movements on the table, learning (13.4)–(13.7), evaluation.
+
+The loop reads like DESIGN.md §3:
+
+1. sample trials on the table (a point → θ by IK, a desired velocity u);
+2. find the winner s, send τ = A_s u (13.4) to the arm and observe v;
+3. update the lattice (13.5)–(13.7);
+4. every ``eval_every`` trials, measure ⟨‖v − u‖⟩ and the site errors.
+
+The arm's physics at a trial's configuration does not depend on the lattice,
+so it is evaluated for a whole block of future trials in one batched call
+(θ and the pulse-response matrix P(θ) = J M⁻¹, so that v = P τ); what remains
+per trial is a short, fixed sequence of small tensor operations with no
+host–device synchronisation.  :func:`plain_loop` is the same algorithm done
+the obvious way (per-trial physics, the lattice's own methods) and serves as
+reference and baseline.
+
+Logging hooks in from the side: :func:`train` takes a ``callback`` that sees
+each evaluation; :mod:`torch_ballistic.logging` turns that into TensorBoard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from .arm import Arm, Table
+from .lattice import SKIP_THRESHOLD, ExtendedKohonenMap
+from .schedules import ExponentialSchedule
+
+__all__ = [
+    "TrainConfig",
+    "PRESETS",
+    "config_for",
+    "TrialStream",
+    "Trainer",
+    "plain_loop",
+    "save_checkpoint",
+    "load_checkpoint",
+]
+
+# --------------------------------------------------------------------- config
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run (DESIGN.md §3); the presets fill it in.
+
+    Sequences in ``sigma_out_i`` make a sweep: one ensemble member per value
+    and per seed (``seeds`` seeds each, all sharing seeds across values, so
+    the values start from the same disordered state, as in Fig. 13.10).
+    """
+
+    preset: str = "ballistic"  # the preset this configuration started from
+    trials: int = 10_000  # t_max: number of trial movements
+    shape: tuple[int, ...] = (15, 24)  # lattice shape (R = 360 sites)
+    alpha: float = 0.25  # initial error of A_r (13.8)
+    eps_i: float = 0.8  # ε: learning rate of w_r (13.6), initial → final
+    eps_f: float = 0.02
+    eps_out_i: float = 1.0  # ε′: learning rate of A* (13.5)
+    eps_out_f: float = 0.5
+    sigma_i: float = 3.0  # σ: neighbourhood range of w_r [lattice spacings]
+    sigma_f: float = 0.2
+    sigma_out_i: float | tuple[float, ...] = 3.0  # σ′: range of h′ for A_r (13.7)
+    sigma_out_f: float = 0.2
+    seed: int = 0  # seed of the first member; member seeds are seed, seed+1, …
+    seeds: int = 1  # seeds per setting, run as one ensemble
+    eval_every: int = 100  # trials between evaluations
+    n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
+    physics: str = "impulse"  # "impulse": v = J M⁻¹ τ; "pulse": simulate a finite pulse
+    pulse_duration: float = 1e-3  # Δt of the finite pulse [s] (physics="pulse")
+    block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 16 keeps
+    # ensemble members bit-identical to single runs: vectorized math has no tails inside a member)
+    dtype: str = "float64"
+    device: str = "cpu"
+    figures_at: tuple[int, ...] = (0, 500)  # trials at which figures are drawn (and at the end)
+
+    def settings(self) -> list[float]:
+        """The σ′_i values of the sweep (one for an ordinary run)."""
+        s = self.sigma_out_i
+        return [float(x) for x in s] if isinstance(s, (list, tuple)) else [float(s)]
+
+    @property
+    def ensemble(self) -> int:
+        return len(self.settings()) * self.seeds
+
+    def member_labels(self) -> list[str]:
+        """A label per member: 'seed 0', or 'sigma_out_i=0.5 seed 0' in a sweep."""
+        sweep = isinstance(self.sigma_out_i, (list, tuple))
+        return [
+            (f"sigma_out_i={s:g} " if sweep else "") + f"seed {self.seed + k}"
+            for s in self.settings()
+            for k in range(self.seeds)
+        ]
+
+    def member_seeds(self) -> list[int]:
+        return [self.seed + k for _ in self.settings() for k in range(self.seeds)]
+
+    def validate(self) -> TrainConfig:
+        """Check every field; raises ValueError naming the field and its valid range."""
+
+        def need(ok: bool, name: str, valid: str) -> None:
+            if not ok:
+                raise ValueError(f"{name} must be {valid}, got {getattr(self, name)!r}")
+
+        def pos_int(name: str) -> None:
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v > 0, name, "an int > 0")
+
+        for name in ("trials", "seeds", "eval_every", "n_directions", "block"):
+            pos_int(name)
+        need(isinstance(self.seed, int) and self.seed >= 0, "seed", "an int >= 0")
+        need(
+            isinstance(self.shape, tuple)
+            and 1 <= len(self.shape) <= 3
+            and all(isinstance(n, int) and n > 0 for n in self.shape),
+            "shape",
+            "1 to 3 positive ints, e.g. (15, 24)",
+        )
+        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f", "pulse_duration"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
+        for name in ("eps_i", "eps_f"):
+            v = getattr(self, name)
+            need(isinstance(v, (int, float)) and 0 <= v <= 1, name, "a number in [0, 1]")
+        need(all(math.isfinite(s) and s >= 0 for s in self.settings()), "sigma_out_i", "numbers >= 0")
+        need(self.physics in ("impulse", "pulse"), "physics", "'impulse' or 'pulse'")
+        need(self.physics != "pulse" or self.pulse_duration > 0, "pulse_duration", "> 0 for physics='pulse'")
+        need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
+        need(all(isinstance(t, int) and t >= 0 for t in self.figures_at), "figures_at", "trial counts >= 0")
+        # schedules refuse x_i = 0 with x_f != 0 and the like; build them to check
+        for s in self.settings():
+            ExponentialSchedule(s, self.sigma_out_f, self.trials)
+        ExponentialSchedule(self.eps_i, self.eps_f, self.trials)
+        ExponentialSchedule(self.eps_out_i, self.eps_out_f, self.trials)
+        ExponentialSchedule(self.sigma_i, self.sigma_f, self.trials)
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown configuration keys {unknown}; valid keys are {sorted(names)}")
+        d = dict(d)
+        for key in ("shape", "figures_at"):
+            if key in d:
+                d[key] = tuple(d[key])
+        if isinstance(d.get("sigma_out_i"), list):
+            d["sigma_out_i"] = tuple(d["sigma_out_i"])
+        return cls(**d)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Figs 13.1–13.8: the chapter's main simulation
+    "ballistic": {},
+    # Fig 13.9: no lateral interaction for A_r (h′ = δ_rs)
+    "no-lateral": {"sigma_out_i": 0.0, "sigma_out_f": 0.0},
+    # Fig 13.10: three initial ranges σ′_i from a badly disordered start (α = 2)
+    "lateral-range": {"alpha": 2.0, "sigma_out_i": (0.5, 1.0, 2.0)},
+}
+"""Named configurations, after the figures they reproduce (DESIGN.md §3)."""
+
+
+def config_for(preset: str, **overrides: Any) -> TrainConfig:
+    """The configuration of a preset, with fields overridden."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets are {sorted(PRESETS)}")
+    return TrainConfig.from_dict({**PRESETS[preset], "preset": preset, **overrides}).validate()
+
+
+# ----------------------------------------------------------------- the trials
+
+
+class TrialStream:
+    """The random trial movements of each member, reproducible and resumable.
+
+    Member k draws from its own generator, seeded with its seed, in blocks of
+    ``block`` trials: the block's table points (block × 2 uniforms), then the
+    directions of u (block × 3 normals), then the lengths |u| (block uniforms
+    in [0, 1]).  The stream is the same whatever else the loop does, so the
+    fast path and :func:`plain_loop` see identical trials.
+    """
+
+    def __init__(self, seeds: Sequence[int], table: Table, block: int, dtype: torch.dtype) -> None:
+        self.table = table
+        self.block = block
+        self.dtype = dtype
+        self.generators = [torch.Generator().manual_seed(int(s) + 1_000_003) for s in seeds]
+
+    def state(self) -> list[torch.Tensor]:
+        return [g.get_state() for g in self.generators]
+
+    def set_state(self, states: Sequence[torch.Tensor]) -> None:
+        for g, s in zip(self.generators, states, strict=True):
+            g.set_state(s)
+
+    def next_block(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Returns points (E, block, 3) on the table and u (E, block, 3)."""
+        pts, us = [], []
+        for g in self.generators:
+            p = self.table.sample(self.block, generator=g, dtype=self.dtype)
+            d = torch.randn(self.block, 3, generator=g, dtype=self.dtype)
+            n = torch.rand(self.block, generator=g, dtype=self.dtype)
+            pts.append(p)
+            us.append(d / d.norm(dim=-1, keepdim=True) * n[:, None])
+        return torch.stack(pts), torch.stack(us)
+
+
+def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
+    """The generators that draw each member's initial state (13.8)."""
+    return [torch.Generator().manual_seed(int(s)) for s in seeds]
+
+
+def schedules(config: TrainConfig, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(t_max, E, 4) per-trial learning parameters: ε, ε′ and the neighbourhood
+    coefficients c = −1/(2σ²), c′ = −1/(2σ′²) (−max where σ = 0), so that
+    h_rs = exp(c ‖r − s‖²)."""
+    t_max, E = config.trials, config.ensemble
+    sig_out = torch.tensor([s for s in config.settings() for _ in range(config.seeds)], dtype=torch.float64)
+    cols = [
+        ExponentialSchedule(config.eps_i, config.eps_f, t_max).table(t_max, dtype=torch.float64),
+        ExponentialSchedule(config.eps_out_i, config.eps_out_f, t_max).table(t_max, dtype=torch.float64),
+        ExponentialSchedule(config.sigma_i, config.sigma_f, t_max).table(t_max, dtype=torch.float64),
+        ExponentialSchedule(sig_out, torch.full_like(sig_out, config.sigma_out_f), t_max).table(
+            t_max, dtype=torch.float64
+        ),
+    ]
+    cols = [c.reshape(t_max, -1).expand(t_max, E) for c in cols]
+    cmax = torch.finfo(dtype).max
+
+    def coef(sigma: torch.Tensor) -> torch.Tensor:
+        s2 = sigma.square()
+        return torch.where(s2 > 0, -0.5 / s2.clamp_min(1e-300), torch.full_like(s2, -cmax)).clamp_min(-cmax)
+
+    table = torch.stack([cols[0], cols[1], coef(cols[2]), coef(cols[3])], dim=-1)
+    return table.to(dtype=dtype, device=device).contiguous()
+
+
+# ------------------------------------------------------------------ the step
+
+
+def lean_step(
+    w: torch.Tensor,
+    A: torch.Tensor,
+    dist2: torch.Tensor,
+    members: torch.Tensor,
+    theta: torch.Tensor,
+    u: torch.Tensor,
+    P: torch.Tensor,
+    par: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One trial for every member, in place: (13.4) with v = P τ, then (13.5)–(13.7).
+
+    Args:
+        w: (E, R, n), A: (E, R, n, 3) the lattice buffers (updated in place).
+        dist2: (R, R) squared lattice distances; members: (E,) arange.
+        theta: (E, n) configurations; u: (E, 3) desired velocities;
+        P: (E, 3, n) pulse-response matrices J M⁻¹ at θ;
+        par: (E, 4) ε, ε′, c, c′ of this trial.
+    Returns:
+        v: (E, 3) the velocities produced; skipped: (E,) the ‖v‖² ≤ 1e-12 trials.
+    """
+    diff = theta[:, None, :] - w  # (E, R, n)
+    s = torch.linalg.vector_norm(diff, dim=-1).argmin(-1)  # (E,) winners
+    A_s = A[members, s]  # (E, n, 3)
+    tau = (A_s * u[:, None, :]).sum(-1)  # (13.4) τ = A_s u
+    v = (P * tau[:, None, :]).sum(-1)  # the arm: v = J M⁻¹ τ
+    vv = (v * v).sum(-1)  # ‖v‖²
+    skipped = vv <= SKIP_THRESHOLD
+    gain = torch.where(skipped, 0.0, par[:, 1] / vv)  # ε′/‖v‖²
+    err = tau - (A_s * v[:, None, :]).sum(-1)  # τ − A_s v
+    A_star = torch.addcmul(A_s, (err * gain[:, None])[:, :, None], v[:, None, :])  # (13.5)
+    d2 = dist2[s]  # (E, R) ‖r − s‖²
+    h = torch.exp(d2 * par[:, 2:3])  # h_rs
+    h_out = torch.exp(d2 * par[:, 3:4])  # h′_rs
+    w.add_(diff * (h * par[:, 0:1])[:, :, None])  # (13.6)
+    A.lerp_(A_star[:, None], h_out[:, :, None, None])  # (13.7)
+    return v, skipped
+
+
+# ---------------------------------------------------------------- the trainer
+
+
+@dataclass
+class Evaluation:
+    """What :class:`Trainer` measures every ``eval_every`` trials (per member)."""
+
+    trial: int
+    velocity_error: torch.Tensor  # (E,) ⟨‖v − u‖⟩ over sites and unit directions
+    site_errors: torch.Tensor  # (E, R) e_r
+    train_velocity_error: torch.Tensor | None  # (E,) mean ‖v − u‖ of the trials since the last one
+    skipped: torch.Tensor  # (E,) trials skipped so far by the ‖v‖² rule
+    schedule: dict[str, torch.Tensor]  # eps, eps_out, sigma, sigma_out (E,) at this trial
+
+
+@dataclass
+class Timing:
+    startup: float = 0.0
+    loop: float = 0.0
+    physics: float = 0.0
+    evaluation: float = 0.0
+    logging: float = 0.0
+
+
+class Trainer:
+    """Runs a configuration: one ensemble of lattices learning on one arm.
+
+    Args:
+        config: the run's :class:`TrainConfig` (validated here).
+        arm: the arm (default: :meth:`Arm.default` in the config's dtype).
+        table: the working area (default: :class:`Table`).
+    """
+
+    def __init__(self, config: TrainConfig, arm: Arm | None = None, table: Table | None = None) -> None:
+        t0 = time.perf_counter()
+        self.config = config.validate()
+        self.dtype = getattr(torch, config.dtype)
+        self.device = torch.device(config.device)
+        self.arm = arm if arm is not None else Arm.default(dtype=self.dtype, device=self.device)
+        self.table = table if table is not None else Table()
+        E = config.ensemble
+        self.lattice = ExtendedKohonenMap(
+            config.shape, self.arm.n_joints, self.arm.n_joints, ensemble=E, dtype=self.dtype, device=self.device
+        )
+        alpha = config.alpha
+        self.lattice.initialize_(self.arm, self.table, alpha=alpha, generator=initial_generators(config.member_seeds()))
+        self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype)
+        self.params = schedules(config, self.dtype, self.device)  # (t_max, E, 4)
+        self.trial = 0
+        self.skipped = torch.zeros(E, dtype=torch.long, device=self.device)
+        self.history: list[dict[str, Any]] = []
+        self.timing = Timing()
+        self._block: dict[str, torch.Tensor] | None = None
+        self._block_start = 0
+        self._block_state = self.stream.state()
+        self._since_eval = torch.zeros(E, dtype=self.dtype, device=self.device)
+        if self.lattice.grid_dist2 is None:
+            raise ValueError(f"lattices of more than 2048 sites are not supported by the trainer, got {config.shape}")
+        self.timing.startup = time.perf_counter() - t0
+
+    # -- blocks of physics
+    def _physics_block(self) -> dict[str, torch.Tensor]:
+        t0 = time.perf_counter()
+        self._block_state = self.stream.state()
+        self._block_start = self.trial
+        pts, u = self.stream.next_block()  # (E, N, 3) each
+        E, N = pts.shape[:2]
+        pts, u = pts.to(self.device), u.to(self.device)
+        theta = self.arm.inverse_kinematics(pts.reshape(E * N, 3)).reshape(E, N, -1)
+        block = {"theta": theta.transpose(0, 1).contiguous(), "u": u.transpose(0, 1).contiguous()}
+        if self.config.physics == "impulse":
+            P = self.arm.pulse_matrix(theta.reshape(E * N, -1)).reshape(E, N, 3, -1)
+            block["P"] = P.transpose(0, 1).contiguous()  # (N, E, 3, n)
+        block["v"] = torch.empty(N, E, 3, dtype=self.dtype, device=self.device)
+        block["skipped"] = torch.zeros(N, E, dtype=torch.bool, device=self.device)
+        self.timing.physics += time.perf_counter() - t0
+        return block
+
+    def evaluate(self) -> Evaluation:
+        from .metrics import site_errors, velocity_error
+
+        t0 = time.perf_counter()
+        lat = self.lattice
+        t = min(self.trial, self.config.trials - 1)
+        par = self.params[t]
+        sig = (-0.5 / par[:, 2:4]).sqrt()
+        ev = Evaluation(
+            trial=self.trial,
+            velocity_error=velocity_error(lat, self.arm, n_directions=self.config.n_directions),
+            site_errors=site_errors(lat, self.arm),
+            train_velocity_error=None,
+            skipped=self.skipped.clone(),
+            schedule={"eps": par[:, 0], "eps_out": par[:, 1], "sigma": sig[:, 0], "sigma_out": sig[:, 1]},
+        )
+        self.timing.evaluation += time.perf_counter() - t0
+        return ev
+
+    def _flush_block_stats(self, upto: int) -> torch.Tensor | None:
+        """Mean ‖v − u‖ of the block's trials [last, upto) and the skip count."""
+        if self._block is None:
+            return None
+        k0 = self._stats_from - self._block_start
+        k1 = upto - self._block_start
+        if k1 <= k0:
+            return None
+        b = self._block
+        err = (b["v"][k0:k1] - b["u"][k0:k1]).norm(dim=-1)  # (k, E)
+        self.skipped += b["skipped"][k0:k1].sum(0)
+        self._stats_from = upto
+        return err.sum(0)
+
+    def run(
+        self,
+        until: int | None = None,
+        callback: Callable[[Trainer, Evaluation], None] | None = None,
+        progress: Any = None,
+    ) -> Trainer:
+        """Learn until trial ``until`` (default: the end), evaluating every
+        ``eval_every`` trials and at the end, and calling ``callback`` then.
+
+        ``progress``: an object with ``update(n)`` (e.g. a tqdm bar) or None.
+        """
+        cfg = self.config
+        until = cfg.trials if until is None else min(until, cfg.trials)
+        lat = self.lattice
+        w, A, dist2, members = lat.w, lat.A, lat.grid_dist2, lat._members
+        # Late in training the tails of h underflow into subnormals, which are very
+        # slow on x86; flushing them to zero changes results only below 1e-308.
+        flush = torch.set_flush_denormal(True)
+        try:
+            if self.trial == 0 and not self.history:
+                self._stats_from = 0
+                self._emit(self.evaluate(), None, callback)
+            since, count = torch.zeros_like(self._since_eval), 0
+            while self.trial < until:
+                if self._block is None or self.trial - self._block_start >= cfg.block:
+                    part = self._flush_block_stats(self.trial)
+                    if part is not None:
+                        since += part
+                    self._block = self._physics_block()
+                    self._stats_from = self.trial
+                b = self._block
+                k = self.trial - self._block_start
+                stop = min(until, self._block_start + cfg.block, (self.trial // cfg.eval_every + 1) * cfg.eval_every)
+                t0 = time.perf_counter()
+                with torch.no_grad():
+                    if cfg.physics == "impulse":
+                        P, th, uu, V, S, par = b["P"], b["theta"], b["u"], b["v"], b["skipped"], self.params
+                        for t in range(self.trial, stop):
+                            k = t - self._block_start
+                            V[k], S[k] = lean_step(w, A, dist2, members, th[k], uu[k], P[k], par[t])
+                    else:
+                        for t in range(self.trial, stop):
+                            k = t - self._block_start
+                            b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], self.params[t])
+                self.timing.loop += time.perf_counter() - t0
+                count += stop - self.trial
+                if progress is not None:
+                    progress.update(stop - self.trial)
+                self.trial = stop
+                if self.trial % cfg.eval_every == 0 or self.trial == cfg.trials:
+                    part = self._flush_block_stats(self.trial)
+                    if part is not None:
+                        since += part
+                    self._emit(self.evaluate(), since / max(count, 1), callback)
+                    since, count = torch.zeros_like(since), 0
+        finally:
+            if flush:
+                torch.set_flush_denormal(False)
+        return self
+
+    def _pulse_step(self, theta: torch.Tensor, u: torch.Tensor, par: torch.Tensor):
+        """A trial with the finite-pulse simulation as the arm (physics="pulse")."""
+        lat = self.lattice
+        tau = lat(theta, u)
+        traj = self.arm.simulate(theta, tau, self.config.pulse_duration)
+        v = traj.tip_velocity[traj.pulse_index]
+        sig = (-0.5 / par[:, 2:4]).sqrt().nan_to_num(0.0)
+        skipped = lat.update_(
+            theta, u, tau, v, eps=par[:, 0], eps_out=par[:, 1], sigma=sig[:, 0], sigma_out=sig[:, 1], validate=False
+        )
+        return v, skipped
+
+    def _emit(self, ev: Evaluation, train_err: torch.Tensor | None, callback) -> None:
+        ev.train_velocity_error = train_err
+        ev.skipped = self.skipped.clone()
+        t0 = time.perf_counter()
+        self.history.append(
+            {
+                "trial": ev.trial,
+                "velocity_error": ev.velocity_error.tolist(),
+                "site_error_mean": ev.site_errors.mean(-1).tolist(),
+                "site_error_max": ev.site_errors.amax(-1).tolist(),
+                "train_velocity_error": None if train_err is None else train_err.tolist(),
+                "skipped": ev.skipped.tolist(),
+            }
+        )
+        if callback is not None:
+            callback(self, ev)
+        self.timing.logging += time.perf_counter() - t0
+
+    # -- checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue the run exactly."""
+        return {
+            "config": self.config.to_dict(),
+            "trial": self.trial,
+            "lattice": self.lattice.state_dict(),
+            "stream_state": self._block_state,
+            "block_start": self._block_start,
+            "skipped": self.skipped,
+            "history": self.history,
+            "stats_from": getattr(self, "_stats_from", 0),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.lattice.load_state_dict(state["lattice"])
+        self.trial = int(state["trial"])
+        self.history = list(state["history"])
+        self.skipped = state["skipped"].to(self.device)
+        # rebuild the block the run was in from the stream state at its start
+        self.stream.set_state(state["stream_state"])
+        self._block = None
+        self._block_start = int(state["block_start"])
+        if self.trial > self._block_start or self.trial % self.config.block:
+            start = self._block_start
+            self._block = self._physics_block()
+            self._block_start = start
+        self._stats_from = int(state.get("stats_from", self.trial))
+
+
+def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
+    """Write the trainer's state atomically: a temporary file, then a rename."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".checkpoint-", suffix=".tmp", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(trainer.state_dict(), f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, arm: Arm | None = None, table: Table | None = None) -> Trainer:
+    """A trainer continued from a checkpoint written by :func:`save_checkpoint`."""
+    try:
+        state = torch.load(os.fspath(path), map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"could not read the checkpoint {os.fspath(path)!r}: {exc}") from exc
+    if not isinstance(state, dict) or "config" not in state or "lattice" not in state:
+        raise ValueError(f"{os.fspath(path)!r} is not a torch_ballistic checkpoint")
+    trainer = Trainer(TrainConfig.from_dict(state["config"]), arm=arm, table=table)
+    trainer.load_state_dict(state)
+    return trainer
+
+
+def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
+    """JSON to a temporary file in the same folder, then renamed into place."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=folder)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(data, f, indent=2)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# ------------------------------------------------------------ the plain loop
+
+
+def plain_loop(
+    config: TrainConfig,
+    until: int | None = None,
+    arm: Arm | None = None,
+    table: Table | None = None,
+) -> ExtendedKohonenMap:
+    """The reference: the algorithm done the obvious way, one trial at a time.
+
+    Per trial: θ by inverse kinematics of the trial's point, τ = A_s u by
+    ``lattice(θ, u)``, v by ``arm.pulse_response(θ, τ)`` (impulse physics),
+    and ``lattice.update_`` with the schedules evaluated at t.  Same seeds and
+    trial stream as :class:`Trainer`; no blocks, no fused step.
+    """
+    config = config.validate()
+    dtype = getattr(torch, config.dtype)
+    arm = arm if arm is not None else Arm.default(dtype=dtype, device=config.device)
+    table = table if table is not None else Table()
+    E = config.ensemble
+    lat = ExtendedKohonenMap(config.shape, arm.n_joints, arm.n_joints, ensemble=E, dtype=dtype, device=config.device)
+    lat.initialize_(arm, table, alpha=config.alpha, generator=initial_generators(config.member_seeds()))
+    stream = TrialStream(config.member_seeds(), table, config.block, dtype)
+    t_max = config.trials
+    sig_out = torch.tensor([s for s in config.settings() for _ in range(config.seeds)], dtype=torch.float64)
+    eps = ExponentialSchedule(config.eps_i, config.eps_f, t_max)
+    eps_out = ExponentialSchedule(config.eps_out_i, config.eps_out_f, t_max)
+    sigma = ExponentialSchedule(config.sigma_i, config.sigma_f, t_max)
+    sigma_out = ExponentialSchedule(sig_out, torch.full_like(sig_out, config.sigma_out_f), t_max)
+    until = t_max if until is None else until
+    pts = u = None
+    for t in range(until):
+        if t % config.block == 0:
+            pts, u = stream.next_block()
+        k = t % config.block
+        theta = arm.inverse_kinematics(pts[:, k])  # (E, n)
+        tau = lat(theta, u[:, k])  # (E, n)
+        v = arm.pulse_response(theta, tau)  # (E, 3)
+        lat.update_(
+            theta,
+            u[:, k],
+            tau,
+            v,
+            eps=float(eps(t)),
+            eps_out=float(eps_out(t)),
+            sigma=float(sigma(t)),
+            sigma_out=sigma_out(t).to(dtype),
+        )
+    return lat
+
+
+__all__ += ["Evaluation", "Timing", "lean_step", "schedules", "initial_generators", "write_json_atomic"]
