@@ -1,0 +1,205 @@
+"""The train.py command and what it writes: config, checkpoint, TensorBoard events."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import train
+from torch_ballistic.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--trials", "300", "--eval-every", "100", "--set", "shape=(6,8)", "--set", "block=160", "--no-progress"]
+
+SCALAR_TAGS = {
+    "eval/velocity_error",
+    "eval/site_error_mean",
+    "eval/site_error_max",
+    "train/velocity_error",
+    "schedule/eps",
+    "schedule/eps_out",
+    "schedule/sigma",
+    "schedule/sigma_out",
+}
+IMAGE_TAGS = {"figures/lattice_map", "figures/test_movements", "figures/error_surface"}
+
+
+def _events(folder: Path) -> EventAccumulator:
+    acc = EventAccumulator(str(folder), size_guidance={"images": 0, "scalars": 0, "histograms": 0, "tensors": 0})
+    acc.Reload()
+    return acc
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    logdir = tmp_path_factory.mktemp("runs")
+    status = train.main([*SMALL, "--logdir", str(logdir), "--name", "short", "--save-png"])
+    return status, logdir / "short"
+
+
+def test_short_run_writes_config_events_and_checkpoint(short_run, capsys):
+    status, run = short_run
+    assert status == 0
+    config = json.loads((run / "config.json").read_text())
+    assert config["trials"] == 300 and config["shape"] == [6, 8] and config["preset"] == "ballistic"
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["trial"] == 300 and TrainConfig.from_dict(ck["config"]) == TrainConfig.from_dict(config)
+    assert list(run.glob("events.out.tfevents.*"))
+    pngs = sorted(p.name for p in (run / "figures").glob("*.png"))
+    assert "lattice_map_00000.png" in pngs and "error_surface_00300.png" in pngs
+    assert not list(run.rglob(".*tmp*"))
+
+
+def test_event_files_hold_every_tag(short_run):
+    _, run = short_run
+    acc = _events(run)
+    tags = acc.Tags()
+    assert SCALAR_TAGS <= set(tags["scalars"])
+    assert "eval/site_error" in tags["histograms"]
+    assert IMAGE_TAGS <= set(tags["images"])
+    steps = [e.step for e in acc.Scalars("eval/velocity_error")]
+    assert steps == [0, 100, 200, 300]
+    values = [e.value for e in acc.Scalars("eval/velocity_error")]
+    assert values[-1] < values[0]
+    assert "config/text_summary" in tags["tensors"]  # the configuration as text
+    assert "_hparams_/experiment" in acc.PluginTagToContent("hparams")  # and as hparams
+
+
+def test_lateral_range_writes_one_run_per_member(tmp_path):
+    status = train.main(
+        ["--preset", "lateral-range", "--seeds", "2", *SMALL, "--logdir", str(tmp_path), "--name", "sweep"]
+    )
+    assert status == 0
+    members = sorted(p.name for p in (tmp_path / "sweep").iterdir() if p.is_dir())
+    assert members == [
+        "sigma_out_i=0.5-seed0",
+        "sigma_out_i=0.5-seed1",
+        "sigma_out_i=1-seed0",
+        "sigma_out_i=1-seed1",
+        "sigma_out_i=2-seed0",
+        "sigma_out_i=2-seed1",
+    ]
+    for m in members:
+        assert SCALAR_TAGS <= set(_events(tmp_path / "sweep" / m).Tags()["scalars"])
+    assert "figures/velocity_error_curves" in _events(tmp_path / "sweep").Tags()["images"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--preset", "fast"], "invalid choice: 'fast'"),
+        (["--set", "sigmaa=2"], "unknown configuration key 'sigmaa'; valid keys are: preset, trials"),
+        (["--set", "alpha"], "--set expects KEY=VALUE"),
+        (["--set", "eps_i=3"], r"eps_i must be a number in \[0, 1\]"),
+        (["--trials", "0"], "--trials must be > 0"),
+        (["--resume", "/nonexistent/checkpoint.pt"], "no such checkpoint file"),
+        (["--dtype", "float16"], "invalid choice: 'float16'"),
+    ],
+)
+def test_bad_options_exit_with_status_2(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        train.main([*argv, "--logdir", str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message.replace("\\", "") in err or __import__("re").search(message, err), err
+    assert not any(tmp_path.iterdir())  # nothing written
+
+
+def test_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
+    args = ["--trials", "400", "--eval-every", "100", "--set", "shape=(6,8)", "--set", "block=160", "--no-progress"]
+    assert train.main([*args, "--logdir", str(tmp_path), "--name", "full"]) == 0
+    # a run stopped at trial 200 (as Ctrl-C or --checkpoint-every leave it) ...
+    config = TrainConfig.from_dict(json.loads((tmp_path / "full" / "config.json").read_text()))
+    part = Trainer(config).run(until=200)
+    save_checkpoint(tmp_path / "part" / "checkpoint.pt", part)
+    # ... continued by --resume
+    assert train.main(["--resume", str(tmp_path / "part" / "checkpoint.pt"), "--no-progress"]) == 0
+    full = load_checkpoint(tmp_path / "full" / "checkpoint.pt")
+    resumed = load_checkpoint(tmp_path / "part" / "checkpoint.pt")
+    assert resumed.trial == 400
+    assert torch.equal(full.lattice.A, resumed.lattice.A) and torch.equal(full.lattice.w, resumed.lattice.w)
+    steps = [e.step for e in _events(tmp_path / "part").Scalars("eval/velocity_error")]
+    assert steps == [300, 400]
+
+
+def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
+    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "200000", "--eval-every", "1000",
+           "--set", "figures_at=()", "--logdir", str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        events = tmp_path / "int"
+        deadline = time.time() + 120
+        while time.time() < deadline and not list(events.glob("events.out.tfevents.*")):
+            time.sleep(0.2)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, out
+    assert "interrupted at trial" in out
+    tr = load_checkpoint(events / "checkpoint.pt")
+    assert 0 < tr.trial < 200000
+    assert tr.trial % 1000 == 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_tensorboard_server_serves_the_velocity_error(short_run):
+    """A real TensorBoard server on 127.0.0.1 reads the run back through its HTTP API."""
+    _, run = short_run
+    port = _free_port()
+    exe = [sys.executable, "-m", "tensorboard.main", "--logdir", str(run.parent), "--host", "127.0.0.1",
+           "--port", str(port), "--reload_interval", "1"]  # fmt: skip
+    proc = subprocess.Popen(exe, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    url = f"http://127.0.0.1:{port}/data/plugin/scalars/scalars?run=short&tag=eval/velocity_error"
+    try:
+        data, deadline = None, time.time() + 90
+        while time.time() < deadline:
+            try:
+                with urllib.request.urlopen(url, timeout=5) as r:
+                    data = json.loads(r.read())
+                if data:
+                    break
+            except (OSError, ValueError):
+                pass
+            if proc.poll() is not None:
+                pytest.fail(f"tensorboard exited: {proc.stderr.read()}")
+            time.sleep(0.5)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    assert data, "no scalars served"
+    steps = [row[1] for row in data]
+    values = [row[2] for row in data]
+    assert steps == [0, 100, 200, 300]
+    acc = _events(run)
+    assert values == pytest.approx([e.value for e in acc.Scalars("eval/velocity_error")])
+
+
+def test_train_py_help_documents_each_option():
+    out = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], capture_output=True, text=True,
+                         cwd=ROOT, check=True).stdout  # fmt: skip
+    for opt in ["--preset", "--trials", "--seeds", "--seed", "--logdir", "--name", "--device", "--dtype",
+                "--eval-every", "--set", "--checkpoint-every", "--resume", "--save-png"]:  # fmt: skip
+        assert opt in out
+    assert os.path.basename("train.py") in out
