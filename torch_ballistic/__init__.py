@@ -8,5 +8,18 @@ from .arm import DEFAULT_GRAVITY as DEFAULT_GRAVITY
 from .arm import Arm as Arm
 from .arm import Table as Table
 from .dynamics import Trajectory as Trajectory
+from .lattice import SKIP_THRESHOLD as SKIP_THRESHOLD
+from .lattice import ExtendedKohonenMap as ExtendedKohonenMap
+from .metrics import fibonacci_sphere as fibonacci_sphere
+from .metrics import site_errors as site_errors
+from .metrics import velocity_error as velocity_error
+from .schedules import ExponentialSchedule as ExponentialSchedule
+from .training import PRESETS as PRESETS
+from .training import TrainConfig as TrainConfig
+from .training import Trainer as Trainer
+from .training import config_for as config_for
+from .training import load_checkpoint as load_checkpoint
+from .training import plain_loop as plain_loop
+from .training import save_checkpoint as save_checkpoint
 
 __version__ = "0.1.0"

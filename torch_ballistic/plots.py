@@ -86,9 +86,7 @@ def _as_array(value: Any, name: str) -> np.ndarray:
         try:
             array = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError) as err:
-            raise ValueError(
-                f"{name} must be a tensor or an array of numbers; got {type(value).__name__}"
-            ) from err
+            raise ValueError(f"{name} must be a tensor or an array of numbers; got {type(value).__name__}") from err
     bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
     if bad:
         raise ValueError(
@@ -111,9 +109,7 @@ def _check_shape(shape: Any) -> tuple[int, ...]:
         or not all(isinstance(d, int | np.integer) and not isinstance(d, bool) for d in dims)
         or not all(d >= 1 for d in dims)
     ):
-        raise ValueError(
-            f"shape must be a lattice shape (R,) or (n, m) of positive ints; got {shape!r}"
-        )
+        raise ValueError(f"shape must be a lattice shape (R,) or (n, m) of positive ints; got {shape!r}")
     return tuple(int(d) for d in dims)
 
 
@@ -154,8 +150,7 @@ def _check_table(table: Any) -> _Area:
         lo_hi = _as_array(getattr(table, axis), f"table.{axis}").reshape(-1)
         if lo_hi.shape != (2,) or not lo_hi[0] < lo_hi[1]:
             raise ValueError(
-                f"table.{axis} must be ({axis}min, {axis}max) with {axis}min < {axis}max; "
-                f"got {getattr(table, axis)!r}"
+                f"table.{axis} must be ({axis}min, {axis}max) with {axis}min < {axis}max; got {getattr(table, axis)!r}"
             )
         edges.append((float(lo_hi[0]), float(lo_hi[1])))
     return _Area(x=edges[0], y=edges[1])
@@ -264,9 +259,7 @@ def lattice_map(
     _draw_table_and_base(ax, area)
     links = lattice_links(dims)
     segments = xy[links]  # (L, 2 ends, 2 coordinates)
-    ax.add_collection(
-        LineCollection(segments, colors=COLOR_LATTICE, linewidths=0.8, label="lattice links")
-    )
+    ax.add_collection(LineCollection(segments, colors=COLOR_LATTICE, linewidths=0.8, label="lattice links"))
     ax.scatter(xy[:, 0], xy[:, 1], s=6, color=COLOR_LATTICE, zorder=3, label="sites")
     _frame_table_axes(ax, area, xy, title)
     return fig
@@ -378,8 +371,7 @@ def error_surface(
     err = _as_array(errors, "errors")
     if err.shape not in ((num,), dims):
         raise ValueError(
-            f"errors must have shape ({num},) (one e_r per site, R = prod(shape) = {num}); "
-            f"got {tuple(err.shape)}"
+            f"errors must have shape ({num},) (one e_r per site, R = prod(shape) = {num}); got {tuple(err.shape)}"
         )
     err = err.reshape(-1)
     area = _check_table(table)
@@ -410,9 +402,7 @@ def error_surface(
     (x0, x1), (y0, y1) = area
     outline = [(x0, y0, 0.0), (x1, y0, 0.0), (x1, y1, 0.0), (x0, y1, 0.0), (x0, y0, 0.0)]
     ax.add_collection3d(
-        art3d.Line3DCollection(
-            [outline], colors=COLOR_TABLE, linewidths=1.2, label="table", zorder=0
-        ),
+        art3d.Line3DCollection([outline], colors=COLOR_TABLE, linewidths=1.2, label="table", zorder=0),
         autolim=False,
     )
     base = Line2D([0.0], [0.0], marker="^", markersize=8, color=COLOR_BASE, label="base")
@@ -476,18 +466,13 @@ def velocity_error_curves(
         items = []
         for label, pair in curves.items():
             if not (isinstance(pair, Sequence) and len(pair) == 2):
-                raise ValueError(
-                    f"curves[{label!r}] must be a pair (steps (T,), errors (T,)); got {pair!r:.80}"
-                )
+                raise ValueError(f"curves[{label!r}] must be a pair (steps (T,), errors (T,)); got {pair!r:.80}")
             items.append((label, *pair))
     else:
         items = list(curves)
         for k, item in enumerate(items):
             if not (isinstance(item, Sequence) and len(item) == 3):
-                raise ValueError(
-                    f"curves[{k}] must be a triple (label, steps (T,), errors (T,)); "
-                    f"got {item!r:.80}"
-                )
+                raise ValueError(f"curves[{k}] must be a triple (label, steps (T,), errors (T,)); got {item!r:.80}")
     if not items:
         raise ValueError("curves must hold at least one (label, steps, errors) run; got none")
 

@@ -251,6 +251,8 @@ def schedules(config: TrainConfig, dtype: torch.dtype, device: torch.device) -> 
 
 # ------------------------------------------------------------------ the step
 
+_PHYSICS_BATCH = 65_536  # configurations per batched physics call
+
 
 def lean_step(
     w: torch.Tensor,
@@ -359,11 +361,19 @@ class Trainer:
         pts, u = self.stream.next_block()  # (E, N, 3) each
         E, N = pts.shape[:2]
         pts, u = pts.to(self.device), u.to(self.device)
-        theta = self.arm.inverse_kinematics(pts.reshape(E * N, 3)).reshape(E, N, -1)
-        block = {"theta": theta.transpose(0, 1).contiguous(), "u": u.transpose(0, 1).contiguous()}
-        if self.config.physics == "impulse":
-            P = self.arm.pulse_matrix(theta.reshape(E * N, -1)).reshape(E, N, 3, -1)
-            block["P"] = P.transpose(0, 1).contiguous()  # (N, E, 3, n)
+        n = self.arm.n_joints
+        theta = torch.empty(N, E, n, dtype=self.dtype, device=self.device)
+        P = torch.empty(N, E, 3, n, dtype=self.dtype, device=self.device) if self.config.physics == "impulse" else None
+        group = max(1, _PHYSICS_BATCH // N)  # members per batched call, bounding memory
+        for e0 in range(0, E, group):
+            e1 = min(E, e0 + group)
+            th = self.arm.inverse_kinematics(pts[e0:e1].reshape(-1, 3))  # ((e1-e0) N, n)
+            theta[:, e0:e1] = th.reshape(e1 - e0, N, n).transpose(0, 1)
+            if P is not None:
+                P[:, e0:e1] = self.arm.pulse_matrix(th).reshape(e1 - e0, N, 3, n).transpose(0, 1)
+        block = {"theta": theta, "u": u.transpose(0, 1).contiguous()}
+        if P is not None:
+            block["P"] = P  # (N, E, 3, n) J M⁻¹ at each trial's θ
         block["v"] = torch.empty(N, E, 3, dtype=self.dtype, device=self.device)
         block["skipped"] = torch.zeros(N, E, dtype=torch.bool, device=self.device)
         self.timing.physics += time.perf_counter() - t0

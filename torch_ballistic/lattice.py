@@ -1,0 +1,536 @@
+"""The extended Kohonen map of Chapter 13 (equations 13.4–13.8).
+
+A lattice of R sites r with integer coordinates. Each site holds a joint
+configuration w_r and a matrix A_r that turns a desired end-effector velocity u
+into a torque pulse τ = A_r u. Trial movements move w towards the visited
+configurations (a self-organizing map in joint space) and A towards the true
+inverse of the arm's pulse response (an error-correction rule), both with a
+Gaussian neighbourhood on the lattice.
+
+One module can hold an ensemble of E independent lattices (member k is an
+ordinary lattice; members share nothing but the grid). With per-member
+learning parameters this runs a whole parameter sweep in one set of tensor ops.
+
+Feature names:
+
+- ``in_features``: components of θ and w_r (the joint configuration, n = 3);
+- ``velocity_features``: components of the velocities u and v (Cartesian, 3);
+- ``out_features``: components of the torque τ (one per joint, n = 3).
+
+A_r has shape (out_features, velocity_features). For the chapter all three are 3.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["ExtendedKohonenMap", "SKIP_THRESHOLD"]
+
+#: A trial with ‖v‖² at or below this teaches A nothing (DESIGN.md §3, step 4).
+SKIP_THRESHOLD = 1e-12
+
+# Lattices up to this many sites keep an (R, R) table of squared lattice
+# distances (8 MiB in float64 at R = 1024 … 32 MiB at R = 2048); larger ones
+# compute the winner's row on the fly.
+_MAX_TABLE_SITES = 2048
+
+
+def _is_real(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
+def _grid(shape: tuple[int, ...]) -> Tensor:
+    """(R, d) integer coordinates of the sites, row-major (last index fastest)."""
+    axes = [torch.arange(n) for n in shape]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(shape))
+
+
+class ExtendedKohonenMap(nn.Module):
+    """An ensemble of E extended Kohonen maps on a lattice of the given shape.
+
+    Args:
+        shape: lattice shape, 1 to 3 positive ints, e.g. (15, 24) for the
+            chapter's 360 sites; R = prod(shape).
+        in_features: components of θ and w_r (joint angles).
+        out_features: components of τ (joint torques).
+        velocity_features: components of u and v (end-effector velocity).
+        ensemble: the number E of independent members.
+        dtype, device: of the floating buffers.
+
+    Buffers:
+        w: (E, R, in_features) joint configurations w_r [rad].
+        A: (E, R, out_features, velocity_features) matrices A_r [kg·m for the
+            chapter's arm: torque pulse per velocity].
+        grid: (R, d) int64 lattice coordinates r, row-major over ``shape``.
+        grid_dist2: (R, R) ‖r − r′‖² in the floating dtype (not saved; absent,
+            i.e. ``None``, for lattices of more than 2048 sites).
+
+    Inputs carry a leading ensemble dimension of size E, or of size 1 that
+    broadcasts to every member; a 1-D input (features,) means the same for every
+    member. Floating inputs of another dtype or device are cast to the lattice's.
+    Both buffers start at zero: call :meth:`initialize_` (13.8) or fill them.
+    """
+
+    def __init__(
+        self,
+        shape: Sequence[int] = (15, 24),
+        in_features: int = 3,
+        out_features: int = 3,
+        *,
+        velocity_features: int = 3,
+        ensemble: int = 1,
+        dtype: torch.dtype = torch.float64,
+        device=None,
+    ):
+        super().__init__()
+        if isinstance(shape, numbers.Integral) and not isinstance(shape, bool):
+            shape = (shape,)
+        shape = tuple(shape) if isinstance(shape, Sequence) else shape
+        if (
+            not isinstance(shape, tuple)
+            or not 1 <= len(shape) <= 3
+            or not all(isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in shape)
+            or not all(n > 0 for n in shape)
+        ):
+            raise ValueError(
+                f"shape must be 1 to 3 positive ints (a 1-, 2- or 3-dimensional lattice, e.g. (15, 24)); got {shape!r}"
+            )
+        for name, n in (
+            ("in_features", in_features),
+            ("out_features", out_features),
+            ("velocity_features", velocity_features),
+            ("ensemble", ensemble),
+        ):
+            if not isinstance(n, numbers.Integral) or isinstance(n, bool) or n <= 0:
+                raise ValueError(f"{name} must be a positive int; got {n!r}")
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise TypeError(f"dtype must be a floating torch.dtype; got {dtype!r}")
+        self.shape = tuple(int(n) for n in shape)
+        self.in_features = int(in_features)
+        self.out_features = int(out_features)
+        self.velocity_features = int(velocity_features)
+        self.ensemble = int(ensemble)
+        self.n_sites = math.prod(self.shape)
+        E, R = self.ensemble, self.n_sites
+        factory = {"dtype": dtype, "device": device}
+        self.register_buffer("w", torch.zeros(E, R, self.in_features, **factory))
+        self.register_buffer("A", torch.zeros(E, R, self.out_features, self.velocity_features, **factory))
+        grid = _grid(self.shape).to(device)
+        self.register_buffer("grid", grid)
+        dist2 = None
+        if R <= _MAX_TABLE_SITES:
+            dist2 = (grid[:, None, :] - grid[None, :, :]).square().sum(-1).to(dtype)
+        self.register_buffer("grid_dist2", dist2, persistent=False)
+        self.register_buffer("_members", torch.arange(E, device=device), persistent=False)
+
+    # ------------------------------------------------------------------ basics
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.w.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.w.device
+
+    def extra_repr(self) -> str:
+        return (
+            f"shape={self.shape}, in_features={self.in_features}, "
+            f"out_features={self.out_features}, velocity_features={self.velocity_features}, "
+            f"ensemble={self.ensemble}, n_sites={self.n_sites}, dtype={self.dtype}"
+        )
+
+    def _load_from_state_dict(
+        self, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+    ):
+        grid = state_dict.get(prefix + "grid")
+        if grid is not None and (
+            grid.shape != self.grid.shape or not torch.equal(grid.to(self.grid.device), self.grid)
+        ):
+            error_msgs.append(
+                f"lattice grid mismatch: the checkpoint's grid (shape {tuple(grid.shape)}) is not "
+                f"the grid of this lattice of shape {self.shape} (grid {tuple(self.grid.shape)})"
+            )
+            return
+        super()._load_from_state_dict(
+            state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        )
+
+    # ------------------------------------------------------------ input checks
+
+    def _floating(self, x, name: str, like: Tensor) -> Tensor:
+        """x as a tensor of ``like``'s dtype and device; TypeError unless x is floating."""
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor; got {type(x).__name__}")
+        if x.dtype is not like.dtype or x.device != like.device:
+            if not x.is_floating_point():
+                raise TypeError(
+                    f"{name} must be a floating tensor (it is cast to the lattice's {like.dtype}); got dtype {x.dtype}"
+                )
+            x = x.to(device=like.device, dtype=like.dtype)
+        return x
+
+    def _batched(self, x, name: str, features: int, meaning: str) -> Tensor:
+        """Returns x as (E or 1, *batch, features)."""
+        x = self._floating(x, name, self.w)
+        if x.ndim == 0 or x.shape[-1] != features:
+            got = x.shape[-1] if x.ndim else 0
+            raise ValueError(
+                f"{name} must have shape (E, ..., {features}) or ({features},) ({features} "
+                f"{meaning} components); got shape {tuple(x.shape)} (meaning {got} components)"
+            )
+        if x.ndim == 1:
+            return x[None]
+        if x.shape[0] not in (1, self.ensemble):
+            raise ValueError(
+                f"{name} must have a leading ensemble dimension of size {self.ensemble} (or 1, "
+                f"broadcast to every member); got shape {tuple(x.shape)} (meaning "
+                f"{x.shape[0]} members)"
+            )
+        return x
+
+    def _trial(self, x, name: str, features: int, meaning: str, like: Tensor) -> Tensor:
+        """Returns one trial per member as (E or 1, features)."""
+        x = self._floating(x, name, like)
+        shape, E = x.shape, self.ensemble
+        if len(shape) == 2 and shape[1] == features and (shape[0] == E or shape[0] == 1):
+            return x
+        if len(shape) == 1 and shape[0] == features:
+            return x[None]
+        got = shape[-1] if len(shape) else 0
+        raise ValueError(
+            f"{name} must have shape (E, {features}) = ({E}, {features}), (1, {features}) or "
+            f"({features},) (one trial per member, {features} {meaning} components); got shape "
+            f"{tuple(shape)} (meaning {got} components" + (f" for {shape[0]} members)" if len(shape) == 2 else ")")
+        )
+
+    def _param(self, x, name: str, upper: float | None):
+        """A python float, or a column tensor of shape (E, 1) or (1, 1) in the lattice's dtype."""
+        valid = f"[0, {upper}]" if upper is not None else "[0, inf)"
+        if _is_real(x):
+            x = float(x)
+            if not (math.isfinite(x) and x >= 0 and (upper is None or x <= upper)):
+                raise ValueError(f"{name} must be a finite number in {valid}; got {x!r}")
+            return x
+        if isinstance(x, Tensor):
+            if not x.is_floating_point():
+                raise TypeError(f"{name} must be a floating tensor; got dtype {x.dtype}")
+            if x.ndim > 1 or (x.ndim == 1 and x.shape[0] not in (1, self.ensemble)):
+                raise ValueError(
+                    f"{name} must be a python number or a tensor of shape ({self.ensemble},) "
+                    f"(one value per member) or (); got shape {tuple(x.shape)}"
+                )
+            return self._floating(x, name, self.w).reshape(-1, 1)
+        raise TypeError(
+            f"{name} must be a python number or a tensor of shape ({self.ensemble},); got {type(x).__name__}"
+        )
+
+    @staticmethod
+    def _check_values(arrays: dict[str, Tensor], params: dict[str, tuple]) -> None:
+        """Non-finite inputs and out-of-range tensor parameters: one fused check, one sync.
+
+        ``params`` maps a name to (value, upper bound or None); python-number values
+        were checked already.
+        """
+        tensor_params = {k: (p.reshape(-1), up) for k, (p, up) in params.items() if isinstance(p, Tensor)}
+        flat = [x.reshape(-1) for x in arrays.values()] + [p for p, _ in tensor_params.values()]
+        ok = torch.isfinite(torch.cat(flat)).all()
+        if tensor_params:
+            ok = ok & (torch.cat([p for p, _ in tensor_params.values()]) >= 0).all()
+            for p, upper in tensor_params.values():
+                if upper is not None:
+                    ok = ok & (p <= upper).all()
+        if bool(ok):
+            return
+        # Slow path, only on error: say which argument is wrong.
+        for name, x in arrays.items():
+            bad = ~torch.isfinite(x)
+            if bool(bad.any()):
+                raise ValueError(
+                    f"{name} must be finite; got {int(bad.sum())} non-finite value(s) (nan or "
+                    f"inf) in {name} of shape {tuple(x.shape)}: {x.tolist()}"
+                )
+        for name, (p, upper) in tensor_params.items():
+            valid = f"[0, {upper}]" if upper is not None else "[0, inf)"
+            top = math.inf if upper is None else upper
+            if not bool((torch.isfinite(p) & (p >= 0) & (p <= top)).all()):
+                raise ValueError(f"{name} must be finite and in {valid}; got {p.tolist()}")
+
+    def _neighbourhood_coefficient(self, sigma):
+        """c = −1 / (2σ²), so that h = exp(c ‖r − s‖²); σ = 0 gives c = −max finite.
+
+        With c finite, c · 0 = 0 at the winner (h = 1) and c · d² = −inf elsewhere
+        (h = 0): h = δ_rs without NaNs. Returns a float, or for σ of shape (E|1, 1) a
+        tensor of that shape.
+        """
+        cmax = torch.finfo(self.w.dtype).max
+        if isinstance(sigma, Tensor):
+            return torch.div(-0.5, sigma.square()).clamp_(min=-cmax)
+        s2 = sigma * sigma
+        return max(-0.5 / s2, -cmax) if s2 > 0 else -cmax
+
+    def _dist2_row(self, s: Tensor) -> Tensor:
+        """(*s.shape, R) squared lattice distances ‖r − s‖² to the sites s."""
+        if self.grid_dist2 is not None:
+            return self.grid_dist2[s]
+        return (self.grid - self.grid[s][..., None, :]).square().sum(-1).to(self.w.dtype)
+
+    # ------------------------------------------------------------ the learner
+
+    @torch.no_grad()
+    def winner(self, theta: Tensor) -> Tensor:
+        """The winning site s = argmin_r ‖w_r − θ‖ (Euclidean, joint space).
+
+        Args:
+            theta: (E, ..., in_features), (1, ..., in_features) or (in_features,)
+                joint configurations θ [rad].
+
+        Returns:
+            (E, ...) int64 site indices into the R sites (row-major over ``shape``);
+            ties go to the lowest index.
+
+        Memory: an (E, B, R, in_features) intermediate for B batch points; split very
+        large batches.
+        """
+        theta = self._batched(theta, "theta", self.in_features, "joint")
+        return self._winner(theta)
+
+    def _winner(self, theta: Tensor) -> Tensor:
+        lead, batch = theta.shape[0], theta.shape[1:-1]
+        points = theta.reshape(lead, -1, 1, self.in_features)  # (E', B, 1, in)
+        dist = torch.linalg.vector_norm(self.w[:, None] - points, dim=-1)  # (E, B, R) ‖w_r − θ‖
+        return dist.argmin(-1).reshape(self.ensemble, *batch)
+
+    def forward(self, theta: Tensor, u: Tensor) -> Tensor:
+        """The torque pulse of the winning site, τ = A_s u (13.4).
+
+        Plain torch, differentiable in u (the winner search is not).
+
+        Args:
+            theta: (E, *batch, in_features), leading 1 or 1-D as in the class
+                docstring; joint configurations θ [rad].
+            u: (E, *batch_u, velocity_features), leading 1 or 1-D; desired
+                end-effector velocities [m/s]. ``batch`` and ``batch_u`` broadcast.
+
+        Returns:
+            (E, *broadcast(batch, batch_u), out_features) torques τ = A_s u [N·m·s].
+        """
+        theta = self._batched(theta, "theta", self.in_features, "joint")
+        u = self._batched(u, "u", self.velocity_features, "velocity")
+        with torch.no_grad():
+            s = self._winner(theta)  # (E, *batch)
+        members = self._members.reshape(-1, *([1] * (s.ndim - 1)))
+        A_s = self.A[members, s]  # (E, *batch, out, vel)
+        # Align the batch dimensions of A_s and u (inserted after the ensemble dimension).
+        n_u, n_t = u.ndim - 2, s.ndim - 1
+        if n_u > n_t:
+            A_s = A_s.reshape(A_s.shape[0], *([1] * (n_u - n_t)), *A_s.shape[1:])
+        elif n_t > n_u:
+            u = u.reshape(u.shape[0], *([1] * (n_t - n_u)), *u.shape[1:])
+        return (A_s * u[..., None, :]).sum(-1)
+
+    @torch.no_grad()
+    def update_(
+        self,
+        theta: Tensor,
+        u: Tensor,
+        tau: Tensor,
+        v: Tensor,
+        *,
+        eps,
+        eps_out,
+        sigma,
+        sigma_out,
+        validate: bool = True,
+    ) -> Tensor:
+        """One learning step per member, in place (equations 13.5–13.7).
+
+        With s = argmin_r ‖w_r − θ‖ the winner of θ,
+
+            A* = A_s + ε′ / ‖v‖² (τ − A_s v) vᵀ                        (13.5)
+            w_r ← w_r + ε h_rs (θ − w_r)                                (13.6)
+            A_r ← A_r + h′_rs (A* − A_r)                                (13.7)
+            h_rs = exp(−‖r − s‖² / (2σ²)),  h′_rs likewise with σ′,
+
+        ‖r − s‖ the distance of lattice coordinates, and σ = 0 meaning h_rs = δ_rs.
+        A member whose ‖v‖² ≤ 1e-12 takes A* = A_s (the trial teaches A nothing);
+        its w is still updated.
+
+        Args:
+            theta: (E, in_features), (1, in_features) or (in_features,) the trial's
+                joint configuration θ [rad].
+            u: (E, velocity_features) (or leading 1, or 1-D) the desired velocity
+                [m/s]. (13.5)–(13.7) do not use it; it is checked with the rest of
+                the trial.
+            tau: (E, out_features) (or leading 1, or 1-D) the torque pulse τ that
+                was executed [N·m·s].
+            v: (E, velocity_features) (or leading 1, or 1-D) the end-effector
+                velocity it produced [m/s].
+            eps: ε ∈ [0, 1], a python number or a tensor of shape (E,).
+            eps_out: ε′ ≥ 0, likewise.
+            sigma: σ ≥ 0 [lattice spacings], likewise.
+            sigma_out: σ′ ≥ 0 [lattice spacings], likewise.
+            validate: check θ, u, τ, v for non-finite values and tensor parameters
+                for their ranges (one fused check, one host sync). A loop that has
+                checked its inputs in bulk may pass ``False``. Shapes, dtypes and
+                python-number parameters are always checked (no sync).
+
+        Returns:
+            (E,) bool: which members' trial was skipped by the ‖v‖² ≤ 1e-12 rule.
+
+        Nothing is written unless every check passes.
+        """
+        buffers = self._buffers
+        w, A, dist2 = buffers["w"], buffers["A"], buffers["grid_dist2"]
+        theta = self._trial(theta, "theta", self.in_features, "joint", w)
+        u = self._trial(u, "u", self.velocity_features, "velocity", w)
+        tau = self._trial(tau, "tau", self.out_features, "torque", w)
+        v = self._trial(v, "v", self.velocity_features, "velocity", w)
+        eps = self._param(eps, "eps", 1.0)
+        eps_out = self._param(eps_out, "eps_out", None)
+        sigma = self._param(sigma, "sigma", None)
+        sigma_out = self._param(sigma_out, "sigma_out", None)
+        if validate:
+            self._check_values(
+                {"theta": theta, "u": u, "tau": tau, "v": v},
+                {
+                    "eps": (eps, 1.0),
+                    "eps_out": (eps_out, None),
+                    "sigma": (sigma, None),
+                    "sigma_out": (sigma_out, None),
+                },
+            )
+        c = self._neighbourhood_coefficient(sigma)
+        c_out = self._neighbourhood_coefficient(sigma_out)
+
+        E, R = self.ensemble, self.n_sites  # w: (E, R, in), A: (E, R, out, vel)
+        theta_row = theta[:, None, :]  # (E|1, 1, in)
+        v_row = v[:, None, :]  # (E|1, 1, vel)
+        s = torch.linalg.vector_norm(w - theta_row, dim=-1).argmin(-1)  # (E,) winners
+        A_s = A[buffers["_members"], s]  # (E, out, vel)
+        # (13.5): A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ, or A_s where ‖v‖² ≤ 1e-12.
+        vv = (v * v).sum(-1, keepdim=True)  # (E|1, 1) ‖v‖²
+        skipped = vv <= SKIP_THRESHOLD
+        # torch.div rounds once for a python ε′ too (``ε′ / vv`` would compute ε′ · (1/vv)),
+        # so python-number and tensor parameters give bit-identical results.
+        gain = torch.div(eps_out, vv).masked_fill_(skipped, 0.0)  # (E|1, 1) ε′/‖v‖²
+        error = tau - torch.linalg.vecdot(A_s, v_row)  # (E, out) τ − A_s v
+        A_star = torch.addcmul(A_s, (error * gain)[:, :, None], v_row)  # (E, out, vel)
+        # Neighbourhoods over the lattice, h_rs = exp(c ‖r − s‖²) with c = −1/(2σ²).
+        d2 = dist2[s] if dist2 is not None else self._dist2_row(s)  # (E, R) ‖r − s‖²
+        h = torch.mul(d2, c).exp_()  # (E, R)
+        h_out = torch.mul(d2, c_out).exp_()  # (E, R)
+        # (13.6) and (13.7) as lerps, x ← x + weight (target − x).
+        w.lerp_(theta_row, (h * eps).view(E, R, 1))
+        A.lerp_(A_star[:, None], h_out.view(E, R, 1, 1))
+        skipped = skipped.view(-1)
+        return skipped if skipped.shape[0] == E else skipped.expand(E)
+
+    # --------------------------------------------------------- initialization
+
+    def _generators(self, generator) -> list:
+        E = self.ensemble
+        if generator is None or isinstance(generator, torch.Generator):
+            return [generator] * E
+        if isinstance(generator, Sequence) and not isinstance(generator, str | bytes):
+            gens = list(generator)
+            if len(gens) != E or not all(isinstance(g, torch.Generator) for g in gens):
+                raise ValueError(
+                    f"generator must be None, a torch.Generator, or a sequence of {E} "
+                    f"torch.Generators (one per member); got a sequence of {len(gens)} "
+                    f"({', '.join(sorted({type(g).__name__ for g in gens}))})"
+                )
+            return gens
+        raise TypeError(
+            f"generator must be None, a torch.Generator, or a sequence of {E} of them; got {type(generator).__name__}"
+        )
+
+    @torch.no_grad()
+    def initialize_(self, arm, table, alpha=0.25, generator=None) -> ExtendedKohonenMap:
+        """The random initial state of Section 13.2, in place (equation 13.8).
+
+        For every member and site, w_r = IK(p_r) of a point p_r uniform on the
+        table, and
+
+            (A_r)_ij = A(w_r)_ij + α ‖A(w_r)‖_F η_ij,    η_ij uniform in [−1, 1],   (13.8)
+
+        with A(θ) = ``arm.impulse_matrix(θ)`` and η independent per element.
+
+        Args:
+            arm: provides ``n_joints``, ``inverse_kinematics(points (..., 3)) ->
+                (..., n_joints)`` and ``impulse_matrix(theta) -> (..., n_joints, 3)``
+                (and optionally ``dtype``, ``device`` for its computations).
+            table: provides ``sample(n, generator=, dtype=, device=) -> (n, 3)``.
+            alpha: α ≥ 0, a python number or a tensor of shape (E,).
+            generator: ``None``, a ``torch.Generator`` or a sequence of E of them.
+                Member k draws its R table points, then its η, from generator k,
+                so member k equals a single lattice initialized with the same
+                generator state; one generator is drawn from by members 0 … E−1
+                in turn.
+
+        Returns:
+            self.
+        """
+        E, R = self.ensemble, self.n_sites
+        n_joints = getattr(arm, "n_joints", None)
+        if n_joints != self.in_features or n_joints != self.out_features:
+            raise ValueError(
+                f"the arm does not fit this lattice: arm.n_joints = {n_joints!r}, but w_r has "
+                f"in_features = {self.in_features} and τ has out_features = "
+                f"{self.out_features} components (both must equal n_joints)"
+            )
+        if _is_real(alpha):
+            if not (math.isfinite(alpha) and alpha >= 0):
+                raise ValueError(f"alpha must be a finite number >= 0; got {alpha!r}")
+            alphas = [float(alpha)] * E
+        elif isinstance(alpha, Tensor) and alpha.shape in ((E,), (1,), ()):
+            alphas = torch.broadcast_to(alpha.detach().to("cpu", torch.float64), (E,)).tolist()
+            if not all(math.isfinite(a) and a >= 0 for a in alphas):
+                raise ValueError(f"alpha must be finite and >= 0; got {alphas}")
+        else:
+            raise TypeError(
+                f"alpha must be a python number or a tensor of shape ({E},); got "
+                f"{type(alpha).__name__}{tuple(alpha.shape) if isinstance(alpha, Tensor) else ''}"
+            )
+        gens = self._generators(generator)
+        arm_dtype = getattr(arm, "dtype", self.dtype)
+        arm_device = torch.device(getattr(arm, "device", self.device))
+        matrix_shape = (R, self.out_features, self.velocity_features)
+        ws, As = [], []
+        for k, g in enumerate(gens):
+            draw_device = g.device if g is not None else arm_device
+            points = table.sample(R, generator=g, dtype=arm_dtype, device=draw_device)
+            w_k = arm.inverse_kinematics(points.to(arm_device))
+            if tuple(w_k.shape) != (R, self.in_features):
+                raise ValueError(
+                    f"arm.inverse_kinematics returned shape {tuple(w_k.shape)} for {R} table "
+                    f"points of shape {tuple(points.shape)}; expected ({R}, {self.in_features})"
+                )
+            A_k = arm.impulse_matrix(w_k)
+            if tuple(A_k.shape) != matrix_shape:
+                raise ValueError(
+                    f"arm.impulse_matrix returned shape {tuple(A_k.shape)} for {R} "
+                    f"configurations; expected {matrix_shape} (out_features x "
+                    f"velocity_features per site)"
+                )
+            w_k = w_k.to(self.device, self.dtype)
+            A_k = A_k.to(self.device, self.dtype)
+            eta = torch.rand(matrix_shape, generator=g, dtype=self.dtype, device=draw_device)
+            eta = eta.to(self.device) * 2 - 1  # uniform in [−1, 1]
+            norm = torch.linalg.matrix_norm(A_k)[:, None, None]  # (R, 1, 1) ‖A(w_r)‖_F
+            A_k = A_k + alphas[k] * norm * eta
+            if not (bool(torch.isfinite(w_k).all()) and bool(torch.isfinite(A_k).all())):
+                raise ValueError(
+                    f"initial state of member {k} is not finite: inverse kinematics or "
+                    f"impulse_matrix gave nan/inf (table points outside the arm's reach?)"
+                )
+            ws.append(w_k)
+            As.append(A_k)
+        self.w.copy_(torch.stack(ws))
+        self.A.copy_(torch.stack(As))
+        return self

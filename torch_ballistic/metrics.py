@@ -1,0 +1,116 @@
+"""How well a lattice has learned the arm (DESIGN.md §4).
+
+- velocity error ⟨‖v − u‖⟩: mean over all sites r and a fixed, even set of unit
+  directions u of the error of the movement that A_r produces (Fig. 13.10);
+- site error e_r = ‖A_r − A(w_r)‖_F (Figs 13.7–13.8).
+
+Both are evaluated without gradients, per ensemble member.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import torch
+from torch import Tensor
+
+from .lattice import ExtendedKohonenMap
+
+__all__ = ["fibonacci_sphere", "site_errors", "velocity_error"]
+
+
+def fibonacci_sphere(n: int, *, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
+    """n unit vectors spread evenly over the sphere (a Fibonacci lattice).
+
+    Point i has z_i = 1 − (2i + 1)/n and azimuth i·π(3 − √5) (the golden angle), so
+    the z_i are equally spaced (equal areas) and symmetric about z = 0.
+
+    Args:
+        n: the number of points, n >= 1.
+        dtype, device: of the result.
+
+    Returns:
+        (n, 3) unit vectors.
+    """
+    if not isinstance(n, numbers.Integral) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"n must be a positive int (the number of directions); got {n!r}")
+    i = torch.arange(n, dtype=torch.float64)
+    z = 1.0 - (2.0 * i + 1.0) / n
+    radius = torch.sqrt((1.0 - z * z).clamp_min(0.0))
+    phi = i * (math.pi * (3.0 - math.sqrt(5.0)))
+    points = torch.stack([radius * torch.cos(phi), radius * torch.sin(phi), z], dim=-1)
+    return points.to(dtype=dtype, device=device)
+
+
+def _check(lattice, arm, what: str) -> tuple[torch.dtype, torch.device]:
+    if not isinstance(lattice, ExtendedKohonenMap):
+        raise TypeError(f"lattice must be an ExtendedKohonenMap; got {type(lattice).__name__}")
+    n_joints = getattr(arm, "n_joints", None)
+    if n_joints != lattice.in_features or n_joints != lattice.out_features or lattice.velocity_features != 3:
+        raise ValueError(
+            f"{what}: the arm does not fit the lattice: arm.n_joints = {n_joints!r}, lattice "
+            f"in_features = {lattice.in_features}, out_features = {lattice.out_features}, "
+            f"velocity_features = {lattice.velocity_features} (need n_joints = in_features = "
+            f"out_features and 3 velocity components)"
+        )
+    dtype = getattr(arm, "dtype", lattice.dtype)
+    device = torch.device(getattr(arm, "device", lattice.device))
+    return dtype, device
+
+
+@torch.no_grad()
+def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) -> Tensor:
+    """The mean velocity error ⟨‖v − u‖⟩ of every member (the quantity of Fig. 13.10).
+
+    For each site r and each of ``n_directions`` unit vectors u of
+    :func:`fibonacci_sphere`, the site's torque pulse τ = A_r u (13.4) is executed
+    at w_r, v = ``arm.pulse_response(w_r, τ)``, and ‖v − u‖ = ‖(A(w_r)⁻¹ A_r − I) u‖
+    is averaged over all sites and directions.
+
+    The pulse response of an arm at rest is linear in τ (v = J M⁻¹ τ), so it is
+    evaluated once per site for the unit pulses e_j, giving P(w_r) = J M⁻¹, and
+    v = P(w_r) A_r u for all directions from that: 3 instead of ``n_directions``
+    arm evaluations per site.
+
+    Args:
+        lattice: the map; its buffers are cast to the arm's dtype and device.
+        arm: provides ``n_joints`` (= 3), ``pulse_response(theta (..., 3), tau
+            (..., 3)) -> (..., 3)`` and optionally ``dtype``, ``device``.
+        n_directions: the number of unit directions u (DESIGN.md asks for >= 64).
+
+    Returns:
+        (E,) the velocity error of each member [m/s per m/s, dimensionless], in the
+        lattice's dtype and on its device.
+    """
+    dtype, device = _check(lattice, arm, "velocity_error")
+    u = fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (n, 3)
+    w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
+    A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
+    pulses = torch.eye(lattice.out_features, dtype=dtype, device=device)  # (3, 3) rows e_j
+    response = arm.pulse_response(w[:, :, None, :], pulses)  # (E, R, 3, 3): row j = P e_j
+    G = response.mT @ A  # (E, R, 3, 3) P A_r: velocity per desired velocity
+    v = torch.einsum("erij,nj->erni", G, u)  # (E, R, n, 3)
+    error = torch.linalg.vector_norm(v - u, dim=-1)  # (E, R, n)
+    return error.mean(dim=(1, 2)).to(device=lattice.device, dtype=lattice.dtype)
+
+
+@torch.no_grad()
+def site_errors(lattice: ExtendedKohonenMap, arm) -> Tensor:
+    """The site errors e_r = ‖A_r − A(w_r)‖_F (Figs 13.7–13.8).
+
+    Args:
+        lattice: the map; its buffers are cast to the arm's dtype and device.
+        arm: provides ``n_joints`` (= 3), ``impulse_matrix(theta (..., 3)) ->
+            (..., 3, 3)`` A(θ) = M J⁻¹ and optionally ``dtype``, ``device``.
+
+    Returns:
+        (E, R) e_r of every member and site [units of A], in the lattice's dtype and
+        on its device.
+    """
+    dtype, device = _check(lattice, arm, "site_errors")
+    w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
+    A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
+    exact = arm.impulse_matrix(w)  # (E, R, 3, 3) A(w_r)
+    error = torch.linalg.matrix_norm(A - exact)  # (E, R), Frobenius
+    return error.to(device=lattice.device, dtype=lattice.dtype)
