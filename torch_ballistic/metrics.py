@@ -19,6 +19,9 @@ from .lattice import ExtendedKohonenMap
 
 __all__ = ["fibonacci_sphere", "site_errors", "velocity_error"]
 
+_EVAL_ELEMENTS = 1 << 21  # velocity components evaluated at once
+_EVAL_CONFIGS = 1 << 14  # arm configurations per batched arm call
+
 
 def fibonacci_sphere(n: int, *, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
     """n unit vectors spread evenly over the sphere (a Fibonacci lattice).
@@ -88,11 +91,21 @@ def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) ->
     w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
     A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
     pulses = torch.eye(lattice.out_features, dtype=dtype, device=device)  # (3, 3) rows e_j
-    response = arm.pulse_response(w[:, :, None, :], pulses)  # (E, R, 3, 3): row j = P e_j
-    G = response.mT @ A  # (E, R, 3, 3) P A_r: velocity per desired velocity
-    v = torch.einsum("erij,nj->erni", G, u)  # (E, R, n, 3)
-    error = torch.linalg.vector_norm(v - u, dim=-1)  # (E, R, n)
-    return error.mean(dim=(1, 2)).to(device=lattice.device, dtype=lattice.dtype)
+    R = w.shape[1]
+    # members in chunks, so that the arm's batches and the (chunk, R, n, 3) velocities stay small
+    chunk = max(1, min(_EVAL_CONFIGS // R, _EVAL_ELEMENTS // (R * n_directions * 3)))
+    means = []
+    for e0 in range(0, w.shape[0], chunk):
+        w_c, A_c = w[e0 : e0 + chunk], A[e0 : e0 + chunk]
+        if hasattr(arm, "pulse_matrix"):
+            P = arm.pulse_matrix(w_c)  # (c, R, 3, 3) J M⁻¹
+        else:
+            P = arm.pulse_response(w_c[:, :, None, :], pulses).mT  # column j = P e_j
+        G = P @ A_c  # (c, R, 3, 3) P A_r: velocity per desired velocity
+        v = torch.einsum("erij,nj->erni", G, u)  # (c, R, n, 3)
+        error = torch.linalg.vector_norm(v - u, dim=-1)  # (c, R, n)
+        means.append(error.mean(dim=(1, 2)))
+    return torch.cat(means).to(device=lattice.device, dtype=lattice.dtype)
 
 
 @torch.no_grad()
@@ -111,6 +124,11 @@ def site_errors(lattice: ExtendedKohonenMap, arm) -> Tensor:
     dtype, device = _check(lattice, arm, "site_errors")
     w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
     A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
-    exact = arm.impulse_matrix(w)  # (E, R, 3, 3) A(w_r)
-    error = torch.linalg.matrix_norm(A - exact)  # (E, R), Frobenius
+    chunk = max(1, _EVAL_CONFIGS // w.shape[1])
+    error = torch.cat(
+        [
+            torch.linalg.matrix_norm(A[e0 : e0 + chunk] - arm.impulse_matrix(w[e0 : e0 + chunk]))  # (c, R)
+            for e0 in range(0, w.shape[0], chunk)
+        ]
+    )  # (E, R) Frobenius norms of A_r − A(w_r)
     return error.to(device=lattice.device, dtype=lattice.dtype)

@@ -251,46 +251,51 @@ def schedules(config: TrainConfig, dtype: torch.dtype, device: torch.device) -> 
 
 # ------------------------------------------------------------------ the step
 
-_PHYSICS_BATCH = 65_536  # configurations per batched physics call
+_PHYSICS_BATCH = 16_384  # configurations per batched physics call
 
 
 def lean_step(
     w: torch.Tensor,
     A: torch.Tensor,
     dist2: torch.Tensor,
-    members: torch.Tensor,
+    offsets: torch.Tensor,
     theta: torch.Tensor,
     u: torch.Tensor,
     P: torch.Tensor,
     par: torch.Tensor,
-) -> tuple[torch.Tensor, torch.Tensor]:
+    v_out: torch.Tensor,
+    skipped_out: torch.Tensor,
+) -> None:
     """One trial for every member, in place: (13.4) with v = P τ, then (13.5)–(13.7).
+
+    The inputs come pre-shaped, so that the step is a short fixed sequence of
+    tensor operations with no host–device synchronisation.
 
     Args:
         w: (E, R, n), A: (E, R, n, 3) the lattice buffers (updated in place).
-        dist2: (R, R) squared lattice distances; members: (E,) arange.
-        theta: (E, n) configurations; u: (E, 3) desired velocities;
+        dist2: (R, R) squared lattice distances; offsets: (E, 1) member × R.
+        theta: (E, 1, n) configurations θ; u: (E, 1, 3) desired velocities;
         P: (E, 3, n) pulse-response matrices J M⁻¹ at θ;
-        par: (E, 4) ε, ε′, c, c′ of this trial.
-    Returns:
-        v: (E, 3) the velocities produced; skipped: (E,) the ‖v‖² ≤ 1e-12 trials.
+        par: (E, 4) ε, ε′, c, c′ of this trial (h = exp(c ‖r − s‖²)).
+        v_out: (E, 3) receives the velocities produced;
+        skipped_out: (E,) receives the ‖v‖² ≤ 1e-12 flags.
     """
-    diff = theta[:, None, :] - w  # (E, R, n)
-    s = torch.linalg.vector_norm(diff, dim=-1).argmin(-1)  # (E,) winners
-    A_s = A[members, s]  # (E, n, 3)
-    tau = (A_s * u[:, None, :]).sum(-1)  # (13.4) τ = A_s u
-    v = (P * tau[:, None, :]).sum(-1)  # the arm: v = J M⁻¹ τ
+    E, R, n = w.shape
+    # winner s = argmin ‖w_r − θ‖, in one pass over w (no (E, R, n) temporary)
+    s = torch.cdist(w, theta, compute_mode="donot_use_mm_for_euclid_dist").argmin(1)  # (E, 1)
+    A_s = A.view(E * R, n, 3).index_select(0, (s + offsets).view(E))  # (E, n, 3)
+    tau = (A_s * u).sum(-1)  # (13.4) τ = A_s u, (E, n)
+    v = torch.sum(P * tau[:, None, :], -1, out=v_out)  # the arm: v = J M⁻¹ τ, (E, 3)
     vv = (v * v).sum(-1)  # ‖v‖²
-    skipped = vv <= SKIP_THRESHOLD
-    gain = torch.where(skipped, 0.0, par[:, 1] / vv)  # ε′/‖v‖²
+    skipped = torch.le(vv, SKIP_THRESHOLD, out=skipped_out)
+    gain = torch.where(skipped, 0.0, par[:, 1] / vv)  # ε′/‖v‖², 0 for skipped trials
     err = tau - (A_s * v[:, None, :]).sum(-1)  # τ − A_s v
     A_star = torch.addcmul(A_s, (err * gain[:, None])[:, :, None], v[:, None, :])  # (13.5)
-    d2 = dist2[s]  # (E, R) ‖r − s‖²
+    d2 = dist2.index_select(0, s.view(E))  # (E, R) ‖r − s‖²
     h = torch.exp(d2 * par[:, 2:3])  # h_rs
     h_out = torch.exp(d2 * par[:, 3:4])  # h′_rs
-    w.add_(diff * (h * par[:, 0:1])[:, :, None])  # (13.6)
-    A.lerp_(A_star[:, None], h_out[:, :, None, None])  # (13.7)
-    return v, skipped
+    w.lerp_(theta, (h * par[:, 0:1])[:, :, None])  # (13.6) w += ε h (θ − w)
+    A.lerp_(A_star[:, None], h_out[:, :, None, None])  # (13.7) A += h′ (A* − A)
 
 
 # ---------------------------------------------------------------- the trainer
@@ -426,7 +431,8 @@ class Trainer:
         cfg = self.config
         until = cfg.trials if until is None else min(until, cfg.trials)
         lat = self.lattice
-        w, A, dist2, members = lat.w, lat.A, lat.grid_dist2, lat._members
+        w, A, dist2 = lat.w, lat.A, lat.grid_dist2
+        offsets = (lat._members * lat.n_sites)[:, None]  # (E, 1) flat index of each member's site 0
         # Late in training the tails of h underflow into subnormals, which are very
         # slow on x86; flushing them to zero changes results only below 1e-308.
         flush = torch.set_flush_denormal(True)
@@ -448,10 +454,18 @@ class Trainer:
                 t0 = time.perf_counter()
                 with torch.no_grad():
                     if cfg.physics == "impulse":
-                        P, th, uu, V, S, par = b["P"], b["theta"], b["u"], b["v"], b["skipped"], self.params
-                        for t in range(self.trial, stop):
-                            k = t - self._block_start
-                            V[k], S[k] = lean_step(w, A, dist2, members, th[k], uu[k], P[k], par[t])
+                        k0, k1 = self.trial - self._block_start, stop - self._block_start
+                        views = zip(
+                            b["theta"][k0:k1, :, None, :].unbind(0),
+                            b["u"][k0:k1, :, None, :].unbind(0),
+                            b["P"][k0:k1].unbind(0),
+                            self.params[self.trial : stop].unbind(0),
+                            b["v"][k0:k1].unbind(0),
+                            b["skipped"][k0:k1].unbind(0),
+                            strict=True,
+                        )
+                        for th, uu, P, par, v_out, s_out in views:
+                            lean_step(w, A, dist2, offsets, th, uu, P, par, v_out, s_out)
                     else:
                         for t in range(self.trial, stop):
                             k = t - self._block_start

@@ -1,0 +1,75 @@
+"""Regenerate the chapter's figures shown in the README: ``python docs/make_figures.py``.
+
+Runs the three presets with their default seed and writes PNGs to
+``docs/figures/``:
+
+- ``ballistic``: lattice map, test movements and error surface after 0, 500
+  and 10 000 trials (Figs 13.1–13.8);
+- ``no-lateral``: the test movements after 10 000 trials (Fig. 13.9);
+- ``lateral-range``: the velocity error of σ′_i = 0.5, 1, 2 against trials
+  (Fig. 13.10), three seeds each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from torch_ballistic import plots
+from torch_ballistic.dashboard import figure_data
+from torch_ballistic.training import Trainer, config_for
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def snapshot(trainer: Trainer, out: str, prefix: str, what: tuple[str, ...]) -> None:
+    d = figure_data(trainer, 0)
+    t, shape, table = trainer.trial, trainer.config.shape, trainer.table
+    figs = {
+        "lattice_map": lambda: plots.lattice_map(d["tips"], shape, table, title=f"Lattice map after {t} trials"),
+        "test_movements": lambda: plots.test_movements(
+            d["tips"], d["v_x"], d["v_y"], table, title=f"Test movements after {t} trials"
+        ),
+        "error_surface": lambda: plots.error_surface(
+            d["tips"], d["errors"], shape, table, title=f"Error surface after {t} trials"
+        ),
+    }
+    for name in what:
+        path = os.path.join(out, f"{prefix}_{name}_{t:05d}.png")
+        plots.save_figure(figs[name](), path)
+        print("wrote", os.path.relpath(path))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default=os.path.join(HERE, "figures"))
+    args = p.parse_args(argv)
+    os.makedirs(args.out, exist_ok=True)
+    everything = ("lattice_map", "test_movements", "error_surface")
+
+    tr = Trainer(config_for("ballistic", figures_at=()))
+    for until in (0, 500, 10_000):
+        tr.run(until=until)
+        snapshot(tr, args.out, "ballistic", everything)
+
+    tr = Trainer(config_for("no-lateral", figures_at=())).run()
+    snapshot(tr, args.out, "no-lateral", ("test_movements",))
+
+    tr = Trainer(config_for("lateral-range", seeds=3, figures_at=())).run()
+    labels = tr.config.member_labels()
+    curves = {
+        lab.replace("sigma_out_i=", "σ′_i = "): (
+            [h["trial"] for h in tr.history],
+            [h["velocity_error"][k] for h in tr.history],
+        )
+        for k, lab in enumerate(labels)
+    }
+    fig = plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)")
+    path = os.path.join(args.out, "lateral-range_velocity_error.png")
+    plots.save_figure(fig, path)
+    print("wrote", os.path.relpath(path))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
