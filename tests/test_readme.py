@@ -1,0 +1,32 @@
+"""The README's quickstart runs as written, and its set-up commands are the two CI uses."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import torch
+
+README = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+
+
+def test_quickstart_runs(capsys):
+    code = re.search(r"```python\n(.*?)```", README, re.S).group(1)
+    namespace: dict = {}
+    exec(compile(code, "README quickstart", "exec"), namespace)
+    # the pulse A(θ) u gives exactly u, and the lattice learned one step
+    torch.testing.assert_close(namespace["arm"].pulse_response(namespace["theta"], namespace["A"] @ namespace["u"]),
+                               namespace["u"].expand(8, 3))  # fmt: skip
+    assert namespace["skipped"].shape == (4,)
+    out = capsys.readouterr().out
+    assert "torch.Size([4, 360])" in out
+
+
+def test_two_setup_commands():
+    bash = re.search(r"```bash\n(.*?)```", README, re.S).group(1)
+    commands = [line for line in bash.splitlines() if line and not line.startswith("#")]
+    assert len(commands) == 2
+    assert commands[0].endswith("python train.py")
+    assert commands[1].endswith("python -m pytest")
+    ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
+    assert "pip install --quiet torch==2.13.0" in ci and "python -m pytest" in ci
