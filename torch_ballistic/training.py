@@ -254,6 +254,18 @@ def schedules(config: TrainConfig, dtype: torch.dtype, device: torch.device) -> 
 _PHYSICS_BATCH = 16_384  # configurations per batched physics call
 
 
+def exp_floor(dtype: torch.dtype) -> float:
+    """The smallest exponent x whose exp(x) is a normal float (≈ −707 in float64, −86 in float32).
+
+    Far from the winner, ‖r − s‖²/(2σ²) grows into the thousands late in training;
+    exp of such arguments takes a slow path (and would be subnormal or zero). The
+    lean step clamps the exponents of h and h′ here, so those sites get weights of
+    about 1e−307 (1e−38 in float32) instead of 0 — a change of A and w far below
+    their rounding (it matters only for values below ~1e−290).
+    """
+    return math.log(torch.finfo(dtype).tiny) + 1.0
+
+
 def lean_step(
     w: torch.Tensor,
     A: torch.Tensor,
@@ -265,6 +277,7 @@ def lean_step(
     par: torch.Tensor,
     v_out: torch.Tensor,
     skipped_out: torch.Tensor,
+    exp_floor: float,
 ) -> None:
     """One trial for every member, in place: (13.4) with v = P τ, then (13.5)–(13.7).
 
@@ -279,6 +292,7 @@ def lean_step(
         par: (E, 4) ε, ε′, c, c′ of this trial (h = exp(c ‖r − s‖²)).
         v_out: (E, 3) receives the velocities produced;
         skipped_out: (E,) receives the ‖v‖² ≤ 1e-12 flags.
+        exp_floor: lower bound of the exponents of h (see :func:`exp_floor`).
     """
     E, R, n = w.shape
     # winner s = argmin ‖w_r − θ‖, in one pass over w (no (E, R, n) temporary)
@@ -292,8 +306,8 @@ def lean_step(
     err = tau - (A_s * v[:, None, :]).sum(-1)  # τ − A_s v
     A_star = torch.addcmul(A_s, (err * gain[:, None])[:, :, None], v[:, None, :])  # (13.5)
     d2 = dist2.index_select(0, s.view(E))  # (E, R) ‖r − s‖²
-    h = torch.exp(d2 * par[:, 2:3])  # h_rs
-    h_out = torch.exp(d2 * par[:, 3:4])  # h′_rs
+    h = torch.exp((d2 * par[:, 2:3]).clamp_min_(exp_floor))  # h_rs
+    h_out = torch.exp((d2 * par[:, 3:4]).clamp_min_(exp_floor))  # h′_rs
     w.lerp_(theta, (h * par[:, 0:1])[:, :, None])  # (13.6) w += ε h (θ − w)
     A.lerp_(A_star[:, None], h_out[:, :, None, None])  # (13.7) A += h′ (A* − A)
 
@@ -433,6 +447,7 @@ class Trainer:
         lat = self.lattice
         w, A, dist2 = lat.w, lat.A, lat.grid_dist2
         offsets = (lat._members * lat.n_sites)[:, None]  # (E, 1) flat index of each member's site 0
+        floor = exp_floor(self.dtype)
         # Late in training the tails of h underflow into subnormals, which are very
         # slow on x86; flushing them to zero changes results only below 1e-308.
         flush = torch.set_flush_denormal(True)
@@ -465,7 +480,7 @@ class Trainer:
                             strict=True,
                         )
                         for th, uu, P, par, v_out, s_out in views:
-                            lean_step(w, A, dist2, offsets, th, uu, P, par, v_out, s_out)
+                            lean_step(w, A, dist2, offsets, th, uu, P, par, v_out, s_out, floor)
                     else:
                         for t in range(self.trial, stop):
                             k = t - self._block_start
