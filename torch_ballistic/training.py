@@ -367,7 +367,8 @@ class Trainer:
         self._block: dict[str, torch.Tensor] | None = None
         self._block_start = 0
         self._block_state = self.stream.state()
-        self._since_eval = torch.zeros(E, dtype=self.dtype, device=self.device)
+        self._since_eval = torch.zeros(E, dtype=self.dtype, device=self.device)  # Σ ‖v − u‖ since the last evaluation
+        self._since_count = 0  # … over this many trials
         if self.lattice.grid_dist2 is None:
             raise ValueError(f"lattices of more than 2048 sites are not supported by the trainer, got {config.shape}")
         self.timing.startup = time.perf_counter() - t0
@@ -455,16 +456,14 @@ class Trainer:
             if self.trial == 0 and not self.history:
                 self._stats_from = 0
                 self._emit(self.evaluate(), None, callback)
-            since, count = torch.zeros_like(self._since_eval), 0
             while self.trial < until:
                 if self._block is None or self.trial - self._block_start >= cfg.block:
                     part = self._flush_block_stats(self.trial)
                     if part is not None:
-                        since += part
+                        self._since_eval += part
                     self._block = self._physics_block()
                     self._stats_from = self.trial
                 b = self._block
-                k = self.trial - self._block_start
                 stop = min(until, self._block_start + cfg.block, (self.trial // cfg.eval_every + 1) * cfg.eval_every)
                 t0 = time.perf_counter()
                 with torch.no_grad():
@@ -486,16 +485,17 @@ class Trainer:
                             k = t - self._block_start
                             b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], self.params[t])
                 self.timing.loop += time.perf_counter() - t0
-                count += stop - self.trial
+                self._since_count += stop - self.trial
                 if progress is not None:
                     progress.update(stop - self.trial)
                 self.trial = stop
                 if self.trial % cfg.eval_every == 0 or self.trial == cfg.trials:
                     part = self._flush_block_stats(self.trial)
                     if part is not None:
-                        since += part
-                    self._emit(self.evaluate(), since / max(count, 1), callback)
-                    since, count = torch.zeros_like(since), 0
+                        self._since_eval += part
+                    mean = self._since_eval / max(self._since_count, 1)
+                    self._since_eval, self._since_count = torch.zeros_like(self._since_eval), 0
+                    self._emit(self.evaluate(), mean, callback)
         finally:
             if flush:
                 torch.set_flush_denormal(False)
@@ -543,6 +543,8 @@ class Trainer:
             "skipped": self.skipped,
             "history": self.history,
             "stats_from": getattr(self, "_stats_from", 0),
+            "since_eval": self._since_eval,
+            "since_count": self._since_count,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -559,6 +561,8 @@ class Trainer:
             self._block = self._physics_block()
             self._block_start = start
         self._stats_from = int(state.get("stats_from", self.trial))
+        self._since_eval = state["since_eval"].to(self.device)
+        self._since_count = int(state["since_count"])
 
 
 def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
