@@ -224,28 +224,43 @@ def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
     return [torch.Generator().manual_seed(int(s)) for s in seeds]
 
 
-def schedules(config: TrainConfig, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """(t_max, E, 4) per-trial learning parameters: ε, ε′ and the neighbourhood
-    coefficients c = −1/(2σ²), c′ = −1/(2σ′²) (−max where σ = 0), so that
-    h_rs = exp(c ‖r − s‖²)."""
-    t_max, E = config.trials, config.ensemble
+def schedules(config: TrainConfig) -> dict[str, ExponentialSchedule]:
+    """The run's four schedules x_i (x_f/x_i)^(t/t_max), per member: eps, eps_out, sigma, sigma_out."""
+    t_max = config.trials
     sig_out = torch.tensor([s for s in config.settings() for _ in range(config.seeds)], dtype=torch.float64)
-    cols = [
-        ExponentialSchedule(config.eps_i, config.eps_f, t_max).table(t_max, dtype=torch.float64),
-        ExponentialSchedule(config.eps_out_i, config.eps_out_f, t_max).table(t_max, dtype=torch.float64),
-        ExponentialSchedule(config.sigma_i, config.sigma_f, t_max).table(t_max, dtype=torch.float64),
-        ExponentialSchedule(sig_out, torch.full_like(sig_out, config.sigma_out_f), t_max).table(
-            t_max, dtype=torch.float64
-        ),
-    ]
-    cols = [c.reshape(t_max, -1).expand(t_max, E) for c in cols]
+    return {
+        "eps": ExponentialSchedule(config.eps_i, config.eps_f, t_max),
+        "eps_out": ExponentialSchedule(config.eps_out_i, config.eps_out_f, t_max),
+        "sigma": ExponentialSchedule(config.sigma_i, config.sigma_f, t_max),
+        "sigma_out": ExponentialSchedule(sig_out, torch.full_like(sig_out, config.sigma_out_f), t_max),
+    }
+
+
+def step_parameters(config: TrainConfig, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(t_max, E, 5) what :func:`lean_step` needs at each trial, per member:
+    ε′, ln ε, 0, c, c′ with c = −1/(2σ²), c′ = −1/(2σ′²) (−max where σ = 0), so that
+    ε h_rs = exp(ln ε + c ‖r − s‖²) and h′_rs = exp(0 + c′ ‖r − s‖²)."""
+    t_max, E = config.trials, config.ensemble
+    cols = {
+        name: sched.table(t_max, dtype=torch.float64).reshape(t_max, -1).expand(t_max, E)
+        for name, sched in schedules(config).items()
+    }
     cmax = torch.finfo(dtype).max
 
     def coef(sigma: torch.Tensor) -> torch.Tensor:
         s2 = sigma.square()
         return torch.where(s2 > 0, -0.5 / s2.clamp_min(1e-300), torch.full_like(s2, -cmax)).clamp_min(-cmax)
 
-    table = torch.stack([cols[0], cols[1], coef(cols[2]), coef(cols[3])], dim=-1)
+    table = torch.stack(
+        [
+            cols["eps_out"],
+            cols["eps"].log(),
+            torch.zeros_like(cols["eps"]),
+            coef(cols["sigma"]),
+            coef(cols["sigma_out"]),
+        ],
+        dim=-1,
+    )
     return table.to(dtype=dtype, device=device).contiguous()
 
 
@@ -289,7 +304,7 @@ def lean_step(
         dist2: (R, R) squared lattice distances; offsets: (E, 1) member × R.
         theta: (E, 1, n) configurations θ; u: (E, 1, 3) desired velocities;
         P: (E, 3, n) pulse-response matrices J M⁻¹ at θ;
-        par: (E, 4) ε, ε′, c, c′ of this trial (h = exp(c ‖r − s‖²)).
+        par: (E, 5) ε′, ln ε, 0, c, c′ of this trial (see :func:`step_parameters`).
         v_out: (E, 3) receives the velocities produced;
         skipped_out: (E,) receives the ‖v‖² ≤ 1e-12 flags.
         exp_floor: lower bound of the exponents of h (see :func:`exp_floor`).
@@ -302,13 +317,15 @@ def lean_step(
     v = torch.sum(P * tau[:, None, :], -1, out=v_out)  # the arm: v = J M⁻¹ τ, (E, 3)
     vv = (v * v).sum(-1)  # ‖v‖²
     skipped = torch.le(vv, SKIP_THRESHOLD, out=skipped_out)
-    gain = torch.where(skipped, 0.0, par[:, 1] / vv)  # ε′/‖v‖², 0 for skipped trials
+    gain = torch.where(skipped, 0.0, par[:, 0] / vv)  # ε′/‖v‖², 0 for skipped trials
     err = tau - (A_s * v[:, None, :]).sum(-1)  # τ − A_s v
     A_star = torch.addcmul(A_s, (err * gain[:, None])[:, :, None], v[:, None, :])  # (13.5)
     d2 = dist2.index_select(0, s.view(E))  # (E, R) ‖r − s‖²
-    h = torch.exp((d2 * par[:, 2:3]).clamp_min_(exp_floor))  # h_rs
-    h_out = torch.exp((d2 * par[:, 3:4]).clamp_min_(exp_floor))  # h′_rs
-    w.lerp_(theta, (h * par[:, 0:1])[:, :, None])  # (13.6) w += ε h (θ − w)
+    # both neighbourhoods in one exp: [ε h_rs, h′_rs] = exp([ln ε, 0] + [c, c′] ‖r − s‖²), (E, 2, R)
+    eh, h_out = torch.exp(
+        torch.addcmul(par[:, 1:3, None], d2[:, None, :], par[:, 3:5, None]).clamp_min_(exp_floor)
+    ).unbind(1)
+    w.lerp_(theta, eh[:, :, None])  # (13.6) w += ε h (θ − w)
     A.lerp_(A_star[:, None], h_out[:, :, None, None])  # (13.7) A += h′ (A* − A)
 
 
@@ -359,7 +376,8 @@ class Trainer:
         alpha = config.alpha
         self.lattice.initialize_(self.arm, self.table, alpha=alpha, generator=initial_generators(config.member_seeds()))
         self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype)
-        self.params = schedules(config, self.dtype, self.device)  # (t_max, E, 4)
+        self.schedules = schedules(config)
+        self.params = step_parameters(config, self.dtype, self.device)  # (t_max, E, 5)
         self.trial = 0
         self.skipped = torch.zeros(E, dtype=torch.long, device=self.device)
         self.history: list[dict[str, Any]] = []
@@ -405,15 +423,16 @@ class Trainer:
         t0 = time.perf_counter()
         lat = self.lattice
         t = min(self.trial, self.config.trials - 1)
-        par = self.params[t]
-        sig = (-0.5 / par[:, 2:4]).sqrt()
+        E = self.config.ensemble
         ev = Evaluation(
             trial=self.trial,
             velocity_error=velocity_error(lat, self.arm, n_directions=self.config.n_directions),
             site_errors=site_errors(lat, self.arm),
             train_velocity_error=None,
             skipped=self.skipped.clone(),
-            schedule={"eps": par[:, 0], "eps_out": par[:, 1], "sigma": sig[:, 0], "sigma_out": sig[:, 1]},
+            schedule={
+                name: torch.as_tensor(sched(t), dtype=torch.float64).expand(E) for name, sched in self.schedules.items()
+            },
         )
         self.timing.evaluation += time.perf_counter() - t0
         return ev
@@ -483,7 +502,7 @@ class Trainer:
                     else:
                         for t in range(self.trial, stop):
                             k = t - self._block_start
-                            b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], self.params[t])
+                            b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
                 self.timing.loop += time.perf_counter() - t0
                 self._since_count += stop - self.trial
                 if progress is not None:
@@ -501,16 +520,17 @@ class Trainer:
                 torch.set_flush_denormal(False)
         return self
 
-    def _pulse_step(self, theta: torch.Tensor, u: torch.Tensor, par: torch.Tensor):
-        """A trial with the finite-pulse simulation as the arm (physics="pulse")."""
+    def _pulse_step(self, theta: torch.Tensor, u: torch.Tensor, t: int):
+        """Trial t with the finite-pulse simulation as the arm (physics="pulse")."""
         lat = self.lattice
         tau = lat(theta, u)
         traj = self.arm.simulate(theta, tau, self.config.pulse_duration)
         v = traj.tip_velocity[traj.pulse_index]
-        sig = (-0.5 / par[:, 2:4]).sqrt().nan_to_num(0.0)
-        skipped = lat.update_(
-            theta, u, tau, v, eps=par[:, 0], eps_out=par[:, 1], sigma=sig[:, 0], sigma_out=sig[:, 1], validate=False
-        )
+        E = self.config.ensemble
+        par = {
+            k: torch.as_tensor(s(t), dtype=self.dtype, device=self.device).expand(E) for k, s in self.schedules.items()
+        }
+        skipped = lat.update_(theta, u, tau, v, **par, validate=False)
         return v, skipped
 
     def _emit(self, ev: Evaluation, train_err: torch.Tensor | None, callback) -> None:
@@ -664,4 +684,12 @@ def plain_loop(
     return lat
 
 
-__all__ += ["Evaluation", "Timing", "lean_step", "schedules", "initial_generators", "write_json_atomic"]
+__all__ += [
+    "Evaluation",
+    "Timing",
+    "lean_step",
+    "schedules",
+    "step_parameters",
+    "initial_generators",
+    "write_json_atomic",
+]
