@@ -65,7 +65,8 @@ def test_numeric_inverse_kinematics_of_a_user_arm():
 @pytest.mark.parametrize("arm", [tb.Arm.default(), make_arm("boxes")], ids=["closed-form", "numeric"])
 def test_unreachable_points_are_named(arm):
     pts = torch.tensor([[0.0, 0.5, 0.0], [0.0, 5.0, 0.0], [3.0, 3.0, 3.0]], dtype=F64)
-    with pytest.raises(ValueError, match=r"2 of 3 points are out of the arm's reach \(flat indices \[1, 2\]"):
+    why = "are out of the arm's reach" if arm._ik is not None else "were not reached within 100 iterations"
+    with pytest.raises(ValueError, match=rf"2 of 3 points {why}.* \(flat indices \[1, 2\]"):
         arm.inverse_kinematics(pts)
 
 
@@ -230,3 +231,32 @@ def test_simulate_rejects_bad_durations():
         arm.simulate(q, tau, 0)
     with pytest.raises(ValueError, match="t_end must be >= pulse_duration"):
         arm.simulate(q, tau, 0.01, t_end=0.001)
+
+
+def test_inverse_kinematics_options_are_checked():
+    arm = make_arm("boxes")
+    pts = arm.forward_kinematics(configurations("boxes", 5, seed=3))
+    with pytest.raises(ValueError, match=r"tol must be a finite number > 0 \[m\], got -1"):
+        arm.inverse_kinematics(pts, tol=-1)
+    with pytest.raises(ValueError, match="max_iter must be an int >= 1, got 0"):
+        arm.inverse_kinematics(pts, max_iter=0)
+    with pytest.raises(ValueError, match="initial must broadcast to the points' batch"):
+        arm.inverse_kinematics(pts, initial=torch.zeros(2, 3, dtype=F64))
+
+
+def test_closed_form_ik_is_refused_for_other_arms():
+    with pytest.raises(ValueError, match="analytic_ik: this arm is not a yaw-pitch-pitch arm"):
+        tb.Arm(BOX_ARM_URDF, "hand", analytic_ik=True)
+
+
+def test_inertia_must_be_positive_semidefinite():
+    bad = BOX_ARM_URDF.replace('ixx="0.021"', 'ixx="-0.5"')
+    with pytest.raises(
+        ValueError, match="link 'link1' has an inertia tensor that is not symmetric positive semidefinite"
+    ):
+        tb.Arm.from_urdf(bad, "hand")
+
+
+def test_table_rejects_malformed_ranges():
+    with pytest.raises(ValueError, match=r"Table.x must be \(low, high\)"):
+        tb.Table(x=0.3)

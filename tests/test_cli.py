@@ -17,6 +17,7 @@ import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import train
+from torch_ballistic.dashboard import TensorBoardLogger
 from torch_ballistic.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,9 +120,13 @@ def test_bad_options_exit_with_status_2(argv, message, capsys, tmp_path):
 def test_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
     args = ["--trials", "400", "--eval-every", "100", "--set", "shape=(6,8)", "--set", "block=160", "--no-progress"]
     assert train.main([*args, "--logdir", str(tmp_path), "--name", "full"]) == 0
-    # a run stopped at trial 200 (as Ctrl-C or --checkpoint-every leave it) ...
+    # a run logged to TensorBoard up to trial 200, then stopped (as Ctrl-C or --checkpoint-every leave it) ...
     config = TrainConfig.from_dict(json.loads((tmp_path / "full" / "config.json").read_text()))
-    part = Trainer(config).run(until=200)
+    part = Trainer(config)
+    logger = TensorBoardLogger(str(tmp_path / "part"), part)
+    part.run(until=200, callback=logger)
+    for wr in logger.writers:
+        wr.flush()
     save_checkpoint(tmp_path / "part" / "checkpoint.pt", part)
     # ... continued by --resume
     assert train.main(["--resume", str(tmp_path / "part" / "checkpoint.pt"), "--no-progress"]) == 0
@@ -130,11 +135,27 @@ def test_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
     assert resumed.trial == 400
     assert torch.equal(full.lattice.A, resumed.lattice.A) and torch.equal(full.lattice.w, resumed.lattice.w)
     steps = [e.step for e in _events(tmp_path / "part").Scalars("eval/velocity_error")]
-    assert steps == [300, 400]
+    assert steps == [0, 100, 200, 300, 400]
+    full_values = [e.value for e in _events(tmp_path / "full").Scalars("eval/velocity_error")]
+    assert [e.value for e in _events(tmp_path / "part").Scalars("eval/velocity_error")] == full_values
+
+
+def test_resume_takes_no_other_run_options(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--resume", str(tmp_path / "x.pt"), "--trials", "5", "--set", "alpha=1"])
+    assert exc.value.code == 2
+    assert "--resume continues a run with its own configuration; it takes no --trials, --set" in capsys.readouterr().err
+
+
+def test_three_dimensional_lattice_runs(tmp_path):
+    assert train.main(["--trials", "200", "--set", "shape=(4,5,6)", "--logdir", str(tmp_path), "--name", "cube",
+                       "--no-progress"]) == 0  # fmt: skip
+    tags = _events(tmp_path / "cube").Tags()
+    assert "figures/test_movements" in tags["images"] and "figures/lattice_map" not in tags["images"]
 
 
 def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
-    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "200000", "--eval-every", "1000",
+    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "30000", "--eval-every", "1000",
            "--set", "figures_at=()", "--logdir", str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -142,7 +163,7 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
         deadline = time.time() + 120
         while time.time() < deadline and not list(events.glob("events.out.tfevents.*")):
             time.sleep(0.2)
-        time.sleep(2.0)
+        time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=120)
     finally:
@@ -151,8 +172,10 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
     assert proc.returncode == 130, out
     assert "interrupted at trial" in out
     tr = load_checkpoint(events / "checkpoint.pt")
-    assert 0 < tr.trial < 200000
+    assert 0 < tr.trial < 30000
     assert tr.trial % 1000 == 0
+    assert train.main(["--resume", str(events / "checkpoint.pt"), "--no-progress"]) == 0
+    assert load_checkpoint(events / "checkpoint.pt").trial == 30000
 
 
 def _free_port() -> int:

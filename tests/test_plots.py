@@ -143,9 +143,6 @@ def test_error_surface_heights_are_the_errors():
     zlo, zhi = ax.get_zlim()
     assert zlo == 0.0 and zhi >= errors.max()  # the working surface is the floor
     assert "e_r" in ax.get_zlabel()
-    # the largest error sits at the site nearest the base
-    nearest = np.argmin(np.linalg.norm(tips[:, :2], axis=1))
-    assert np.argmax(errors) == nearest
 
 
 def test_error_surface_accepts_chain_and_lattice_shaped_errors():

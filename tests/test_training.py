@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from torch_ballistic import training
+from torch_ballistic.arm import Arm, Table
 from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
 
 
@@ -59,17 +60,78 @@ def test_default_is_deterministic():
     assert not torch.equal(a.lattice.A, c.lattice.A)
 
 
-def test_resume_equals_uninterrupted(tmp_path):
-    cfg = small(trials=900, eval_every=100, block=400)
+def _same_run(a: Trainer, b: Trainer) -> None:
+    assert torch.equal(a.lattice.w, b.lattice.w)
+    assert torch.equal(a.lattice.A, b.lattice.A)
+    # evaluations and skip counts exactly; the running training error up to summation order
+    strip = [{k: v for k, v in h.items() if k != "train_velocity_error"} for h in a.history]
+    assert strip == [{k: v for k, v in h.items() if k != "train_velocity_error"} for h in b.history]
+    for ha, hb in zip(a.history, b.history, strict=True):
+        assert (ha["train_velocity_error"] is None) == (hb["train_velocity_error"] is None)
+        if ha["train_velocity_error"] is not None:
+            assert ha["train_velocity_error"] == pytest.approx(hb["train_velocity_error"], rel=1e-12)
+
+
+@pytest.mark.parametrize("stop", [550, 400, 480, 1])  # mid-block and mid-interval, block end, eval, first trial
+def test_resume_equals_uninterrupted(tmp_path, stop):
+    cfg = small(trials=900, eval_every=80, block=400)
     full = Trainer(cfg).run()
-    part = Trainer(cfg).run(until=500)  # in the middle of the second block
+    part = Trainer(cfg).run(until=stop)
     save_checkpoint(tmp_path / "ck.pt", part)
     resumed = load_checkpoint(tmp_path / "ck.pt")
-    assert resumed.trial == 500
+    assert resumed.trial == stop
     resumed.run()
-    assert torch.equal(resumed.lattice.w, full.lattice.w)
-    assert torch.equal(resumed.lattice.A, full.lattice.A)
-    assert [h["velocity_error"] for h in resumed.history] == [h["velocity_error"] for h in full.history]
+    _same_run(resumed, full)
+
+
+def test_an_exception_inside_a_block_leaves_the_trainer_consistent(monkeypatch):
+    cfg = small(trials=700, eval_every=100, block=320)
+    full = Trainer(cfg).run()
+    tr = Trainer(cfg)
+    real = tr.arm.pulse_matrix
+    calls = {"n": 0}
+
+    def flaky(theta):
+        calls["n"] += theta.shape[0] == 320  # a block's physics (evaluations have 48 sites)
+        if calls["n"] == 2:  # the second block's
+            raise KeyboardInterrupt
+        return real(theta)
+
+    monkeypatch.setattr(tr.arm, "pulse_matrix", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        tr.run()
+    assert tr.trial == 320
+    tr.run()  # carries on where it stopped
+    _same_run(tr, full)
+
+
+def test_checkpoint_keeps_a_custom_table_and_refuses_another(tmp_path):
+    table = Table(x=(-0.1, 0.1), y=(0.5, 0.7))
+    cfg = small(trials=300, eval_every=100)
+    full = Trainer(cfg, table=table).run()
+    part = Trainer(cfg, table=table).run(until=150)
+    save_checkpoint(tmp_path / "ck.pt", part)
+    resumed = load_checkpoint(tmp_path / "ck.pt")
+    assert resumed.table.x == (-0.1, 0.1)
+    resumed.run()
+    _same_run(resumed, full)
+    with pytest.raises(ValueError, match="saved with another table"):
+        load_checkpoint(tmp_path / "ck.pt", table=Table())
+    with pytest.raises(ValueError, match="saved with another arm"):
+        load_checkpoint(tmp_path / "ck.pt", arm=Arm.default(gravity=(0.0, 0.0, 0.0)))
+
+
+def test_run_until_is_checked():
+    tr = Trainer(small(trials=100))
+    for bad in (5.5, "10", -3):
+        with pytest.raises(ValueError, match="until must be an int >= 0"):
+            tr.run(until=bad)
+    assert tr.trial == 0 and not tr.history
+
+
+def test_arm_of_another_dtype_is_refused_up_front():
+    with pytest.raises(ValueError, match="the arm is torch.float32 on cpu but the configuration asks for float64"):
+        Trainer(small(), arm=Arm.default(dtype=torch.float32))
 
 
 def test_interrupted_checkpoint_write_keeps_the_previous(tmp_path, monkeypatch):
@@ -120,8 +182,15 @@ def test_pulse_physics_runs_and_learns():
         ("trials", 0, "trials must be an int > 0"),
         ("eps_i", 1.5, r"eps_i must be a number in \[0, 1\]"),
         ("physics", "euler", "physics must be 'impulse' or 'pulse'"),
-        ("sigma_out_i", (0.5, -1.0), "sigma_out_i must be numbers >= 0"),
+        ("sigma_out_i", (0.5, -1.0), "sigma_out_i must be a number >= 0 or a tuple of them"),
         ("shape", (0, 3), "shape must be 1 to 3 positive ints"),
+        ("shape", 10, "shape must be 1 to 3 positive ints"),
+        ("shape", (50, 50), "shape must be a lattice of at most 2048 sites"),
+        ("sigma_out_i", "abc", "sigma_out_i must be a number >= 0 or a tuple of them"),
+        ("seed", True, "seed must be an int >= 0"),
+        ("device", "tpu:x", "device must be a torch device"),
+        ("sigma_out_f", 0.0, "sigma_out_i → sigma_out_f = 3.0 → 0.0"),
+        ("figures_at", 5, "figures_at must be a tuple of trial counts"),
     ],
 )
 def test_bad_configuration(field, value, message):

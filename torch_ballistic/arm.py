@@ -220,6 +220,14 @@ class Arm:
             xyz = inertial.origin.xyz if inertial.origin is not None and inertial.origin.xyz else [0, 0, 0]
             rpy = inertial.origin.rpy if inertial.origin is not None and inertial.origin.rpy else [0, 0, 0]
             inertia = np.array(inertial.inertia.to_matrix() if inertial.inertia else np.zeros((3, 3)), dtype=float)
+            if not (
+                np.allclose(inertia, inertia.T)
+                and np.linalg.eigvalsh(inertia).min() >= -1e-12 * max(1.0, abs(inertia).max())
+            ):
+                raise ValueError(
+                    f"link {link.name!r} has an inertia tensor that is not symmetric positive semidefinite: "
+                    f"{inertia.tolist()}"
+                )
             rot = _rpy_matrix(rpy)
             bodies.append(
                 _Body(
@@ -571,16 +579,29 @@ class Arm:
         Returns: (..., n).
         Raises: ValueError naming how many and which points are out of reach.
         """
+        if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be a finite number > 0 [m], got {tol!r}")
+        if not isinstance(max_iter, int) or isinstance(max_iter, bool) or max_iter < 1:
+            raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
         batch, (pts,) = self._broadcast((points, "points", 3))
         if self._ik is not None:
             theta, ok = self._ik(pts)
+            why = "are out of the arm's reach"
         else:
+            if initial is not None:
+                _, (initial,) = self._broadcast((initial, "initial", self.n_joints))
+                if initial.shape[0] not in (1, pts.shape[0]):
+                    raise ValueError(
+                        f"initial must broadcast to the points' batch {tuple(batch)}: got "
+                        f"{initial.shape[0]} configurations for {pts.shape[0]} points"
+                    )
             theta, ok = self._numeric_ik(pts, initial, tol, max_iter)
+            why = f"were not reached within {max_iter} iterations (out of reach, or too far from `initial`)"
         if not bool(ok.all()):
             bad = (~ok).nonzero().flatten()
             shown = ", ".join(str(tuple(round(v, 4) for v in pts[i].tolist())) for i in bad[:5])
             raise ValueError(
-                f"inverse_kinematics: {len(bad)} of {len(ok)} points are out of the arm's reach "
+                f"inverse_kinematics: {len(bad)} of {len(ok)} points {why} "
                 f"(flat indices {bad[:5].tolist()}{' ...' if len(bad) > 5 else ''}: {shown})"
             )
         return theta.reshape(*batch, self.n_joints)
@@ -594,8 +615,7 @@ class Arm:
         if initial is None:
             theta = torch.zeros(pts.shape[0], n, dtype=self.dtype, device=self.device)
         else:
-            _, (theta,) = self._broadcast((initial, "initial", n))
-            theta = theta.expand(pts.shape[0], n).clone()
+            theta = initial.expand(pts.shape[0], n).clone()
         eye = torch.eye(n, dtype=self.dtype, device=self.device)
         lam = torch.full((pts.shape[0], 1, 1), 1e-3, dtype=self.dtype, device=self.device)
         with torch.no_grad():
@@ -635,8 +655,25 @@ class _YawPitchPitchIK:
     def from_arm(cls, arm: Arm) -> _YawPitchPitchIK:
         zero = torch.zeros(1, arm.n_joints, dtype=arm.dtype, device=arm.device)
         o = arm.frames(zero)[1].double().cpu()  # (F, 1, 3)
+        if arm.n_joints != 3 or not all(arm._revolute):
+            raise ValueError("analytic_ik needs a yaw-pitch-pitch arm with 3 revolute joints")
         sh, el, tip = (o[k, 0] for k in (arm._dof_frames[1], arm._dof_frames[2], arm._tip_frame))
-        return cls(h=float(sh[2]), l1=float((el - sh).norm()), l2=float((tip - el).norm()))
+        ik = cls(h=float(sh[2]), l1=float((el - sh).norm()), l2=float((tip - el).norm()))
+        # check the closed form on a few elbow-up poses: this arm must be of that kind
+        probe = torch.tensor(
+            [[0.3, 0.2, -0.9], [1.7, -0.4, -1.6], [-2.0, 0.6, -0.5], [2.5, 0.1, -2.2]],
+            dtype=arm.dtype,
+            device=arm.device,
+        )
+        pts = arm.frames(probe)[1][arm._tip_frame]
+        theta, ok = ik(pts)
+        err = float((arm.frames(theta)[1][arm._tip_frame] - pts).norm(dim=-1).max())
+        if not bool(ok.all()) or err > (1e-6 if arm.dtype == torch.float64 else 1e-3):
+            raise ValueError(
+                "analytic_ik: this arm is not a yaw-pitch-pitch arm like the default one (the closed form "
+                f"misses the tip by {err:.3g} m); leave analytic_ik off to use the numeric solver"
+            )
+        return ik
 
     def __call__(self, pts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x, y, z = pts.unbind(-1)
@@ -669,7 +706,12 @@ class Table:
     def __post_init__(self) -> None:
         for name in ("x", "y"):
             lo_hi = getattr(self, name)
-            if len(lo_hi) != 2 or not all(math.isfinite(float(v)) for v in lo_hi) or not lo_hi[0] < lo_hi[1]:
+            if (
+                not isinstance(lo_hi, (tuple, list))
+                or len(lo_hi) != 2
+                or not all(math.isfinite(float(v)) for v in lo_hi)
+                or not lo_hi[0] < lo_hi[1]
+            ):
                 raise ValueError(f"Table.{name} must be (low, high) with finite low < high, got {lo_hi!r}")
             object.__setattr__(self, name, (float(lo_hi[0]), float(lo_hi[1])))
         if not math.isfinite(float(self.z)):

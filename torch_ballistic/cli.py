@@ -20,12 +20,8 @@ from .training import PRESETS, TrainConfig, Trainer, load_checkpoint, save_check
 __all__ = ["main", "build_parser"]
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that exits with status 2 and a clear message (its default too)."""
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = argparse.ArgumentParser(
         prog="train.py",
         description=(
             "Learn ballistic movements of the three-link arm with an extended Kohonen map "
@@ -123,8 +119,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .dashboard import TensorBoardLogger
 
     t_start = time.perf_counter()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     if args.resume:
+        run_options = ("preset", "trials", "seeds", "seed", "name", "device", "dtype", "eval_every", "set")
+        given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
+        if given:
+            parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
         if not os.path.isfile(args.resume):
             parser.error(f"--resume: no such checkpoint file {args.resume!r}")
         try:
@@ -160,7 +159,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_dir,
         trainer,
         png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
-        purge_step=trainer.trial if args.resume else None,
+        purge_step=trainer.trial + 1 if args.resume else None,
     )
     print(
         f"torch_ballistic: preset {config.preset!r}, {config.ensemble} lattice(s) of {config.shape}, "

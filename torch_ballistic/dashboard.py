@@ -40,9 +40,10 @@ def member_folder(label: str) -> str:
 
 
 @torch.no_grad()
-def figure_data(trainer: Trainer, member: int) -> dict[str, torch.Tensor]:
+def figure_data(trainer: Trainer, member: int, errors: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """What the chapter's figures show for one member: tip positions q(w_r),
-    the velocities produced for desired +x and +y, and the site errors."""
+    the velocities produced for desired +x and +y, and the site errors (R,)
+    (computed unless given)."""
     from .metrics import site_errors
 
     lat, arm = trainer.lattice, trainer.arm
@@ -53,7 +54,8 @@ def figure_data(trainer: Trainer, member: int) -> dict[str, torch.Tensor]:
     ey = ex.roll(1)
     v_x = arm.pulse_response(w, A @ ex)
     v_y = arm.pulse_response(w, A @ ey)
-    errors = site_errors(lat, arm)[member]
+    if errors is None:
+        errors = site_errors(lat, arm)[member]
     return {"tips": tips.cpu(), "v_x": v_x.cpu(), "v_y": v_y.cpu(), "errors": errors.cpu()}
 
 
@@ -62,10 +64,12 @@ class TensorBoardLogger:
 
     Args:
         logdir: the run folder.
-        config_text: extra text (e.g. the command line) stored with the configuration.
+        trainer: the trainer whose evaluations are logged.
         figure_members: members whose figures are drawn (default: the first seed
             of every setting).
         png_dir: if given, figures are also saved there as PNG.
+        purge_step: when continuing a run, the first step to (re)write: TensorBoard
+            drops events from this step on that an interrupted process left behind.
     """
 
     def __init__(
@@ -92,7 +96,6 @@ class TensorBoardLogger:
         self.figure_members = figure_members if figure_members is not None else list(range(0, E, cfg.seeds))
         self.png_dir = png_dir
         self.figure_at = set(cfg.figures_at) | {cfg.trials}
-        self._curves: dict[int, list[tuple[int, float]]] = {k: [] for k in range(E)}
         config_json = json.dumps(cfg.to_dict(), indent=2)
         if purge_step is None:
             for k, wr in enumerate(self.writers):
@@ -103,9 +106,7 @@ class TensorBoardLogger:
         se_mean = ev.site_errors.mean(-1)
         se_max = ev.site_errors.amax(-1)
         for k, wr in enumerate(self.writers):
-            ve = float(ev.velocity_error[k])
-            self._curves[k].append((t, ve))
-            wr.add_scalar("eval/velocity_error", ve, t)
+            wr.add_scalar("eval/velocity_error", float(ev.velocity_error[k]), t)
             wr.add_scalar("eval/site_error_mean", float(se_mean[k]), t)
             wr.add_scalar("eval/site_error_max", float(se_max[k]), t)
             wr.add_histogram("eval/site_error", ev.site_errors[k].cpu(), t)
@@ -115,33 +116,38 @@ class TensorBoardLogger:
             for name, values in ev.schedule.items():
                 wr.add_scalar(f"schedule/{name}", float(values[k]), t)
         if t in self.figure_at:
-            self.figures(trainer, t)
+            self.figures(trainer, t, ev.site_errors)
 
-    def figures(self, trainer: Trainer, t: int) -> None:
-        """Lattice map, test movements and error surface of the figure members at trial t."""
+    def figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None = None) -> None:
+        """Lattice map, test movements and error surface of the figure members at trial t
+        (the lattice map and error surface only for 1- and 2-dimensional lattices)."""
         cfg = trainer.config
         for k in self.figure_members:
-            d = figure_data(trainer, k)
+            d = figure_data(trainer, k, None if site_errors is None else site_errors[k])
             label = self.labels[k]
             what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
             figs = {
-                "lattice_map": plots.lattice_map(d["tips"], cfg.shape, trainer.table, title=f"Lattice map {what}"),
                 "test_movements": plots.test_movements(
                     d["tips"], d["v_x"], d["v_y"], trainer.table, title=f"Test movements {what}"
-                ),
-                "error_surface": plots.error_surface(
-                    d["tips"], d["errors"], cfg.shape, trainer.table, title=f"Error surface {what}"
-                ),
+                )
             }
+            if len(cfg.shape) <= 2:
+                figs["lattice_map"] = plots.lattice_map(
+                    d["tips"], cfg.shape, trainer.table, title=f"Lattice map {what}"
+                )
+                figs["error_surface"] = plots.error_surface(
+                    d["tips"], d["errors"], cfg.shape, trainer.table, title=f"Error surface {what}"
+                )
             for name, fig in figs.items():
                 self.writers[k].add_image(f"figures/{name}", plots.figure_to_array(fig), t, dataformats="HWC")
                 if self.png_dir:
                     suffix = "" if cfg.ensemble == 1 else f"_{member_folder(label)}"
                     plots.save_figure(fig, os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png"))
 
-    def curves_figure(self):
-        """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member."""
-        curves = {self.labels[k]: ([p[0] for p in pts], [p[1] for p in pts]) for k, pts in self._curves.items() if pts}
+    def curves_figure(self, trainer: Trainer):
+        """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member (the whole run's history)."""
+        steps = [h["trial"] for h in trainer.history]
+        curves = {lab: (steps, [h["velocity_error"][k] for h in trainer.history]) for k, lab in enumerate(self.labels)}
         return plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)")
 
     def close(self, trainer: Trainer) -> None:
@@ -159,8 +165,8 @@ class TensorBoardLogger:
                 }
                 for summary in hparams(h, metrics):
                     wr.file_writer.add_summary(summary)
-        if cfg.ensemble > 1 and any(self._curves.values()):
-            fig = self.curves_figure()
+        if cfg.ensemble > 1 and trainer.history:
+            fig = self.curves_figure(trainer)
             self.root.add_image(
                 "figures/velocity_error_curves", plots.figure_to_array(fig), trainer.trial, dataformats="HWC"
             )

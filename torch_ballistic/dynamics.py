@@ -81,7 +81,13 @@ def mass_matrix_from_frames(
     return M
 
 
-def rnea(arm: Arm, theta: torch.Tensor, dtheta: torch.Tensor, ddtheta: torch.Tensor) -> torch.Tensor:
+def rnea(
+    arm: Arm,
+    theta: torch.Tensor,
+    dtheta: torch.Tensor,
+    ddtheta: torch.Tensor,
+    frames: tuple[torch.Tensor, torch.Tensor] | None = None,
+) -> torch.Tensor:
     """Recursive Newton–Euler inverse dynamics in the base frame.
 
     Forward pass (frames k = 1 … F−1, parent k−1, r = o_k − o_{k−1}):
@@ -96,10 +102,11 @@ def rnea(arm: Arm, theta: torch.Tensor, dtheta: torch.Tensor, ddtheta: torch.Ten
 
     Args:
         theta, dtheta, ddtheta: (B, n).
+        frames: ``arm.frames(theta)`` if already computed.
     Returns:
         (B, n) τ = M θ̈ + C θ̇ + g [N·m or N].
     """
-    R, o = arm.frames(theta)
+    R, o = frames if frames is not None else arm.frames(theta)
     F, B = o.shape[0], o.shape[1]
     zero = torch.zeros(B, 3, dtype=theta.dtype, device=theta.device)
     w, dw = zero, zero
@@ -151,8 +158,8 @@ def forward_dynamics(arm: Arm, theta: torch.Tensor, dtheta: torch.Tensor, tau: t
 
     Args: theta, dtheta, tau: (B, n).  Returns: (B, n).
     """
-    bias = rnea(arm, theta, dtheta, torch.zeros_like(dtheta))
     R, o = arm.frames(theta)
+    bias = rnea(arm, theta, dtheta, torch.zeros_like(dtheta), frames=(R, o))
     M = mass_matrix_from_frames(arm, R, o)
     return torch.linalg.solve(M, (tau - bias).unsqueeze(-1)).squeeze(-1)
 

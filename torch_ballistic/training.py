@@ -15,8 +15,13 @@ host–device synchronisation.  :func:`plain_loop` is the same algorithm done
 the obvious way (per-trial physics, the lattice's own methods) and serves as
 reference and baseline.
 
-Logging hooks in from the side: :func:`train` takes a ``callback`` that sees
-each evaluation; :mod:`torch_ballistic.logging` turns that into TensorBoard.
+Logging hooks in from the side: :meth:`Trainer.run` takes a ``callback`` that
+sees each evaluation; :class:`torch_ballistic.dashboard.TensorBoardLogger` turns
+that into TensorBoard.
+
+The trial stream is drawn in blocks of ``block`` trials, so ``block`` is part of
+the run's definition: another block size draws other (equally distributed)
+random trials.
 """
 
 from __future__ import annotations
@@ -116,33 +121,54 @@ class TrainConfig:
             v = getattr(self, name)
             need(isinstance(v, int) and not isinstance(v, bool) and v > 0, name, "an int > 0")
 
+        def number(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
         for name in ("trials", "seeds", "eval_every", "n_directions", "block"):
             pos_int(name)
-        need(isinstance(self.seed, int) and self.seed >= 0, "seed", "an int >= 0")
+        need(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", "an int >= 0")
         need(
             isinstance(self.shape, tuple)
             and 1 <= len(self.shape) <= 3
-            and all(isinstance(n, int) and n > 0 for n in self.shape),
+            and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in self.shape),
             "shape",
             "1 to 3 positive ints, e.g. (15, 24)",
         )
+        need(math.prod(self.shape) <= 2048, "shape", "a lattice of at most 2048 sites")
         for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f", "pulse_duration"):
             v = getattr(self, name)
-            need(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0, name, "a finite number >= 0")
+            need(number(v) and v >= 0, name, "a finite number >= 0")
         for name in ("eps_i", "eps_f"):
             v = getattr(self, name)
-            need(isinstance(v, (int, float)) and 0 <= v <= 1, name, "a number in [0, 1]")
-        need(all(math.isfinite(s) and s >= 0 for s in self.settings()), "sigma_out_i", "numbers >= 0")
+            need(number(v) and 0 <= v <= 1, name, "a number in [0, 1]")
+        s = self.sigma_out_i
+        values = list(s) if isinstance(s, (list, tuple)) else [s]
+        need(
+            bool(values) and all(number(x) and x >= 0 for x in values),
+            "sigma_out_i",
+            "a number >= 0 or a tuple of them",
+        )
         need(self.physics in ("impulse", "pulse"), "physics", "'impulse' or 'pulse'")
         need(self.physics != "pulse" or self.pulse_duration > 0, "pulse_duration", "> 0 for physics='pulse'")
         need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
-        need(all(isinstance(t, int) and t >= 0 for t in self.figures_at), "figures_at", "trial counts >= 0")
+        need(
+            isinstance(self.figures_at, tuple) and all(isinstance(t, int) and t >= 0 for t in self.figures_at),
+            "figures_at",
+            "a tuple of trial counts >= 0",
+        )
+        try:
+            device = torch.device(self.device)
+        except (RuntimeError, TypeError):
+            need(False, "device", "a torch device such as 'cpu' or 'cuda'")
+        need(device.type != "cuda" or torch.cuda.is_available(), "device", "available (CUDA is not, on this machine)")
         # schedules refuse x_i = 0 with x_f != 0 and the like; build them to check
-        for s in self.settings():
-            ExponentialSchedule(s, self.sigma_out_f, self.trials)
-        ExponentialSchedule(self.eps_i, self.eps_f, self.trials)
-        ExponentialSchedule(self.eps_out_i, self.eps_out_f, self.trials)
-        ExponentialSchedule(self.sigma_i, self.sigma_f, self.trials)
+        pairs = [("eps", self.eps_i, self.eps_f), ("eps_out", self.eps_out_i, self.eps_out_f)]
+        pairs += [("sigma", self.sigma_i, self.sigma_f)] + [("sigma_out", x, self.sigma_out_f) for x in values]
+        for name, initial, final in pairs:
+            try:
+                ExponentialSchedule(initial, final, self.trials)
+            except ValueError as exc:
+                raise ValueError(f"{name}_i → {name}_f = {initial!r} → {final!r}: {exc}") from None
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -156,7 +182,7 @@ class TrainConfig:
             raise ValueError(f"unknown configuration keys {unknown}; valid keys are {sorted(names)}")
         d = dict(d)
         for key in ("shape", "figures_at"):
-            if key in d:
+            if isinstance(d.get(key), list):
                 d[key] = tuple(d[key])
         if isinstance(d.get("sigma_out_i"), list):
             d["sigma_out_i"] = tuple(d["sigma_out_i"])
@@ -353,49 +379,96 @@ class Timing:
     logging: float = 0.0
 
 
+def _flush_denormal_enabled() -> bool:
+    """Whether this thread flushes subnormal floats to zero (torch has no getter)."""
+    return float(torch.tensor([1e-310], dtype=torch.float64).mul(1.0)) == 0.0
+
+
+def _arm_spec(arm: Arm) -> dict[str, Any]:
+    return {
+        "urdf": arm.urdf,
+        "end_link": arm.end_link,
+        "root_link": arm.root_link,
+        "gravity": [float(g) for g in arm.gravity.tolist()],
+        "analytic_ik": arm._ik is not None,
+    }
+
+
+def _table_spec(table: Table) -> dict[str, Any]:
+    return {"x": list(table.x), "y": list(table.y), "z": float(table.z)}
+
+
 class Trainer:
     """Runs a configuration: one ensemble of lattices learning on one arm.
 
     Args:
-        config: the run's :class:`TrainConfig` (validated here).
-        arm: the arm (default: :meth:`Arm.default` in the config's dtype).
+        config: the run's :class:`TrainConfig` (copied and validated here).
+        arm: the arm (default: :meth:`Arm.default` in the config's dtype and device).
         table: the working area (default: :class:`Table`).
+
+    Attributes:
+        lattice: the :class:`~torch_ballistic.lattice.ExtendedKohonenMap` being trained.
+        trial: trials done so far.
+        history: one dict per evaluation (trial, velocity_error, site_error_mean,
+            site_error_max, train_velocity_error, skipped; lists over members).
+        timing: seconds spent in start-up, the learning loop, physics, evaluation, logging.
     """
 
     def __init__(self, config: TrainConfig, arm: Arm | None = None, table: Table | None = None) -> None:
         t0 = time.perf_counter()
-        self.config = config.validate()
+        self.config = dataclasses.replace(config).validate()
+        config = self.config
         self.dtype = getattr(torch, config.dtype)
         self.device = torch.device(config.device)
         self.arm = arm if arm is not None else Arm.default(dtype=self.dtype, device=self.device)
+        if self.arm.dtype != self.dtype or self.arm.device != self.device:
+            raise ValueError(
+                f"the arm is {self.arm.dtype} on {self.arm.device} but the configuration asks for "
+                f"{config.dtype} on {config.device}; use arm.to(dtype=..., device=...)"
+            )
         self.table = table if table is not None else Table()
         E = config.ensemble
         self.lattice = ExtendedKohonenMap(
             config.shape, self.arm.n_joints, self.arm.n_joints, ensemble=E, dtype=self.dtype, device=self.device
         )
-        alpha = config.alpha
-        self.lattice.initialize_(self.arm, self.table, alpha=alpha, generator=initial_generators(config.member_seeds()))
+        self.lattice.initialize_(
+            self.arm, self.table, alpha=config.alpha, generator=initial_generators(config.member_seeds())
+        )
         self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype)
         self.schedules = schedules(config)
         self.params = step_parameters(config, self.dtype, self.device)  # (t_max, E, 5)
         self.trial = 0
-        self.skipped = torch.zeros(E, dtype=torch.long, device=self.device)
         self.history: list[dict[str, Any]] = []
         self.timing = Timing()
+        # The current block of physics: trials [_block_start, _block_start + block).
         self._block: dict[str, torch.Tensor] | None = None
         self._block_start = 0
-        self._block_state = self.stream.state()
+        self._block_state = self.stream.state()  # stream state at the block's start
+        # Training statistics: trials [_stats_from, trial) of the block are not yet counted.
+        self._stats_from = 0
+        self.skipped = torch.zeros(E, dtype=torch.long, device=self.device)  # ‖v‖² ≤ 1e-12 trials so far
         self._since_eval = torch.zeros(E, dtype=self.dtype, device=self.device)  # Σ ‖v − u‖ since the last evaluation
         self._since_count = 0  # … over this many trials
-        if self.lattice.grid_dist2 is None:
-            raise ValueError(f"lattices of more than 2048 sites are not supported by the trainer, got {config.shape}")
         self.timing.startup = time.perf_counter() - t0
 
     # -- blocks of physics
-    def _physics_block(self) -> dict[str, torch.Tensor]:
+    def _physics_block(self, start: int) -> None:
+        """Draw the block of trials that starts at ``start`` and evaluate its physics.
+
+        Nothing changes if this fails (the stream is rewound).
+        """
         t0 = time.perf_counter()
-        self._block_state = self.stream.state()
-        self._block_start = self.trial
+        state = self.stream.state()
+        try:
+            block = self._compute_block()
+        except BaseException:
+            self.stream.set_state(state)
+            raise
+        self._block, self._block_state, self._block_start = block, state, start
+        self._stats_from = max(start, self.trial)
+        self.timing.physics += time.perf_counter() - t0
+
+    def _compute_block(self) -> dict[str, torch.Tensor]:
         pts, u = self.stream.next_block()  # (E, N, 3) each
         E, N = pts.shape[:2]
         pts, u = pts.to(self.device), u.to(self.device)
@@ -412,12 +485,23 @@ class Trainer:
         block = {"theta": theta, "u": u.transpose(0, 1).contiguous()}
         if P is not None:
             block["P"] = P  # (N, E, 3, n) J M⁻¹ at each trial's θ
-        block["v"] = torch.empty(N, E, 3, dtype=self.dtype, device=self.device)
+        block["v"] = torch.zeros(N, E, 3, dtype=self.dtype, device=self.device)
         block["skipped"] = torch.zeros(N, E, dtype=torch.bool, device=self.device)
-        self.timing.physics += time.perf_counter() - t0
         return block
 
+    def _tally(self) -> None:
+        """Count the block's trials [_stats_from, trial) into the training statistics."""
+        if self._block is None or self.trial <= self._stats_from:
+            return
+        k0, k1 = self._stats_from - self._block_start, self.trial - self._block_start
+        b = self._block
+        self._since_eval += (b["v"][k0:k1] - b["u"][k0:k1]).norm(dim=-1).sum(0)
+        self._since_count += k1 - k0
+        self.skipped += b["skipped"][k0:k1].sum(0)
+        self._stats_from = self.trial
+
     def evaluate(self) -> Evaluation:
+        """Measure the lattice now (DESIGN.md §4)."""
         from .metrics import site_errors, velocity_error
 
         t0 = time.perf_counter()
@@ -437,87 +521,78 @@ class Trainer:
         self.timing.evaluation += time.perf_counter() - t0
         return ev
 
-    def _flush_block_stats(self, upto: int) -> torch.Tensor | None:
-        """Mean ‖v − u‖ of the block's trials [last, upto) and the skip count."""
-        if self._block is None:
-            return None
-        k0 = self._stats_from - self._block_start
-        k1 = upto - self._block_start
-        if k1 <= k0:
-            return None
-        b = self._block
-        err = (b["v"][k0:k1] - b["u"][k0:k1]).norm(dim=-1)  # (k, E)
-        self.skipped += b["skipped"][k0:k1].sum(0)
-        self._stats_from = upto
-        return err.sum(0)
-
     def run(
         self,
         until: int | None = None,
         callback: Callable[[Trainer, Evaluation], None] | None = None,
         progress: Any = None,
     ) -> Trainer:
-        """Learn until trial ``until`` (default: the end), evaluating every
-        ``eval_every`` trials and at the end, and calling ``callback`` then.
+        """Learn until trial ``until`` (default: the end), evaluating at trial 0,
+        every ``eval_every`` trials and at the end, and calling ``callback`` then.
 
         ``progress``: an object with ``update(n)`` (e.g. a tqdm bar) or None.
+        An exception (e.g. KeyboardInterrupt) leaves the trainer consistent: the
+        trials done are counted and ``run`` can be called again.
         """
         cfg = self.config
-        until = cfg.trials if until is None else min(until, cfg.trials)
+        if until is None:
+            until = cfg.trials
+        if not isinstance(until, int) or isinstance(until, bool) or until < 0:
+            raise ValueError(f"until must be an int >= 0 (a trial count), got {until!r}")
+        until = min(until, cfg.trials)
         lat = self.lattice
         w, A, dist2 = lat.w, lat.A, lat.grid_dist2
         offsets = (lat._members * lat.n_sites)[:, None]  # (E, 1) flat index of each member's site 0
         floor = exp_floor(self.dtype)
-        # Late in training the tails of h underflow into subnormals, which are very
-        # slow on x86; flushing them to zero changes results only below 1e-308.
-        flush = torch.set_flush_denormal(True)
+        if self.trial == 0 and not self.history:
+            self._emit(self.evaluate(), None, callback)
         try:
-            if self.trial == 0 and not self.history:
-                self._stats_from = 0
-                self._emit(self.evaluate(), None, callback)
             while self.trial < until:
-                if self._block is None or self.trial - self._block_start >= cfg.block:
-                    part = self._flush_block_stats(self.trial)
-                    if part is not None:
-                        self._since_eval += part
-                    self._block = self._physics_block()
-                    self._stats_from = self.trial
-                b = self._block
-                stop = min(until, self._block_start + cfg.block, (self.trial // cfg.eval_every + 1) * cfg.eval_every)
+                if self._block is None or self.trial >= self._block_start + cfg.block:
+                    self._tally()
+                    self._physics_block(self.trial)
+                b, start = self._block, self.trial
+                stop = min(until, self._block_start + cfg.block, (start // cfg.eval_every + 1) * cfg.eval_every)
                 t0 = time.perf_counter()
-                with torch.no_grad():
-                    if cfg.physics == "impulse":
-                        k0, k1 = self.trial - self._block_start, stop - self._block_start
-                        views = zip(
-                            b["theta"][k0:k1, :, None, :].unbind(0),
-                            b["u"][k0:k1, :, None, :].unbind(0),
-                            b["P"][k0:k1].unbind(0),
-                            self.params[self.trial : stop].unbind(0),
-                            b["v"][k0:k1].unbind(0),
-                            b["skipped"][k0:k1].unbind(0),
-                            strict=True,
-                        )
-                        for th, uu, P, par, v_out, s_out in views:
-                            lean_step(w, A, dist2, offsets, th, uu, P, par, v_out, s_out, floor)
-                    else:
-                        for t in range(self.trial, stop):
-                            k = t - self._block_start
-                            b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
-                self.timing.loop += time.perf_counter() - t0
-                self._since_count += stop - self.trial
-                if progress is not None:
-                    progress.update(stop - self.trial)
-                self.trial = stop
+                done = 0
+                # Late in training the tails of h fall towards subnormals, which are very
+                # slow on x86; flushing them to zero changes results only below 1e-308.
+                flush = not _flush_denormal_enabled() and torch.set_flush_denormal(True)
+                try:
+                    with torch.no_grad():
+                        if cfg.physics == "impulse":
+                            k0, k1 = start - self._block_start, stop - self._block_start
+                            views = zip(
+                                b["theta"][k0:k1, :, None, :].unbind(0),
+                                b["u"][k0:k1, :, None, :].unbind(0),
+                                b["P"][k0:k1].unbind(0),
+                                self.params[start:stop].unbind(0),
+                                b["v"][k0:k1].unbind(0),
+                                b["skipped"][k0:k1].unbind(0),
+                                strict=True,
+                            )
+                            for th, uu, P, par, v_out, s_out in views:
+                                lean_step(w, A, dist2, offsets, th, uu, P, par, v_out, s_out, floor)
+                                done += 1
+                        else:
+                            for t in range(start, stop):
+                                k = t - self._block_start
+                                b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
+                                done += 1
+                finally:
+                    if flush:
+                        torch.set_flush_denormal(False)
+                    self.trial = start + done
+                    self.timing.loop += time.perf_counter() - t0
+                    if progress is not None:
+                        progress.update(done)
                 if self.trial % cfg.eval_every == 0 or self.trial == cfg.trials:
-                    part = self._flush_block_stats(self.trial)
-                    if part is not None:
-                        self._since_eval += part
+                    self._tally()
                     mean = self._since_eval / max(self._since_count, 1)
                     self._since_eval, self._since_count = torch.zeros_like(self._since_eval), 0
                     self._emit(self.evaluate(), mean, callback)
         finally:
-            if flush:
-                torch.set_flush_denormal(False)
+            self._tally()
         return self
 
     def _pulse_step(self, theta: torch.Tensor, u: torch.Tensor, t: int):
@@ -535,7 +610,6 @@ class Trainer:
 
     def _emit(self, ev: Evaluation, train_err: torch.Tensor | None, callback) -> None:
         ev.train_velocity_error = train_err
-        ev.skipped = self.skipped.clone()
         t0 = time.perf_counter()
         self.history.append(
             {
@@ -553,36 +627,56 @@ class Trainer:
 
     # -- checkpoints
     def state_dict(self) -> dict[str, Any]:
-        """Everything needed to continue the run exactly."""
+        """Everything needed to continue the run exactly: configuration, arm and
+        table, lattice, random stream, statistics and history."""
+        self._tally()
         return {
+            "format": "torch_ballistic.Trainer/1",
             "config": self.config.to_dict(),
+            "arm": _arm_spec(self.arm),
+            "table": _table_spec(self.table),
             "trial": self.trial,
             "lattice": self.lattice.state_dict(),
-            "stream_state": self._block_state,
             "block_start": self._block_start,
-            "skipped": self.skipped,
-            "history": self.history,
-            "stats_from": getattr(self, "_stats_from", 0),
-            "since_eval": self._since_eval,
+            "stream_at_block_start": self._block_state,
+            "stream_now": self.stream.state(),
+            "skipped": self.skipped.clone(),
+            "since_eval": self._since_eval.clone(),
             "since_count": self._since_count,
+            "history": [dict(h) for h in self.history],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continue from :meth:`state_dict`; refuses a state of another configuration, arm or table."""
+        keys = {"config", "arm", "table", "trial", "lattice", "block_start", "stream_at_block_start", "stream_now",
+                "skipped", "since_eval", "since_count", "history"}  # fmt: skip
+        missing = sorted(keys - set(state))
+        if missing:
+            raise ValueError(f"not a torch_ballistic trainer state: missing {missing}")
+        if TrainConfig.from_dict(state["config"]) != self.config:
+            raise ValueError("the state was saved with another configuration than this trainer's")
+        for what, spec in (("arm", _arm_spec(self.arm)), ("table", _table_spec(self.table))):
+            if state[what] != spec:
+                raise ValueError(f"the state was saved with another {what} than this trainer's")
+        trial = int(state["trial"])
+        if not 0 <= trial <= self.config.trials:
+            raise ValueError(f"the state's trial {trial} is outside [0, {self.config.trials}]")
         self.lattice.load_state_dict(state["lattice"])
-        self.trial = int(state["trial"])
-        self.history = list(state["history"])
-        self.skipped = state["skipped"].to(self.device)
-        # rebuild the block the run was in from the stream state at its start
-        self.stream.set_state(state["stream_state"])
-        self._block = None
-        self._block_start = int(state["block_start"])
-        if self.trial > self._block_start or self.trial % self.config.block:
-            start = self._block_start
-            self._block = self._physics_block()
-            self._block_start = start
-        self._stats_from = int(state.get("stats_from", self.trial))
-        self._since_eval = state["since_eval"].to(self.device)
+        self.trial = trial
+        self.history = [dict(h) for h in state["history"]]
+        self.skipped = state["skipped"].to(self.device).clone()
+        self._since_eval = state["since_eval"].to(self.device, self.dtype).clone()
         self._since_count = int(state["since_count"])
+        start = int(state["block_start"])
+        self._block = None
+        if start <= trial < start + self.config.block and trial > 0:
+            # in the middle of a block: draw it again from the stream state at its start
+            self.stream.set_state(state["stream_at_block_start"])
+            self._physics_block(start)
+        else:
+            self.stream.set_state(state["stream_now"])
+            self._block_start = trial
+        self._stats_from = trial
 
 
 def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
@@ -604,14 +698,35 @@ def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
 
 
 def load_checkpoint(path: str | os.PathLike, arm: Arm | None = None, table: Table | None = None) -> Trainer:
-    """A trainer continued from a checkpoint written by :func:`save_checkpoint`."""
+    """A trainer continued from a checkpoint written by :func:`save_checkpoint`.
+
+    The arm and table are rebuilt from the checkpoint unless given (given ones must
+    match the checkpoint's).
+    """
+    path = os.fspath(path)
     try:
-        state = torch.load(os.fspath(path), map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        raise ValueError(f"could not read the checkpoint {os.fspath(path)!r}: {exc}") from exc
-    if not isinstance(state, dict) or "config" not in state or "lattice" not in state:
-        raise ValueError(f"{os.fspath(path)!r} is not a torch_ballistic checkpoint")
-    trainer = Trainer(TrainConfig.from_dict(state["config"]), arm=arm, table=table)
+        raise ValueError(f"could not read the checkpoint {path!r}: {exc}") from exc
+    if not isinstance(state, dict) or state.get("format") != "torch_ballistic.Trainer/1":
+        raise ValueError(f"{path!r} is not a torch_ballistic checkpoint")
+    config = TrainConfig.from_dict(state["config"])
+    dtype = getattr(torch, config.dtype)
+    if arm is None:
+        spec = state["arm"]
+        arm = Arm(
+            spec["urdf"],
+            spec["end_link"],
+            root_link=spec["root_link"],
+            gravity=spec["gravity"],
+            dtype=dtype,
+            device=config.device,
+            analytic_ik=spec["analytic_ik"],
+        )
+    if table is None:
+        spec = state["table"]
+        table = Table(x=tuple(spec["x"]), y=tuple(spec["y"]), z=spec["z"])
+    trainer = Trainer(config, arm=arm, table=table)
     trainer.load_state_dict(state)
     return trainer
 
@@ -657,12 +772,8 @@ def plain_loop(
     lat.initialize_(arm, table, alpha=config.alpha, generator=initial_generators(config.member_seeds()))
     stream = TrialStream(config.member_seeds(), table, config.block, dtype)
     t_max = config.trials
-    sig_out = torch.tensor([s for s in config.settings() for _ in range(config.seeds)], dtype=torch.float64)
-    eps = ExponentialSchedule(config.eps_i, config.eps_f, t_max)
-    eps_out = ExponentialSchedule(config.eps_out_i, config.eps_out_f, t_max)
-    sigma = ExponentialSchedule(config.sigma_i, config.sigma_f, t_max)
-    sigma_out = ExponentialSchedule(sig_out, torch.full_like(sig_out, config.sigma_out_f), t_max)
-    until = t_max if until is None else until
+    sched = schedules(config)
+    until = t_max if until is None else min(until, t_max)
     pts = u = None
     for t in range(until):
         if t % config.block == 0:
@@ -676,10 +787,10 @@ def plain_loop(
             u[:, k],
             tau,
             v,
-            eps=float(eps(t)),
-            eps_out=float(eps_out(t)),
-            sigma=float(sigma(t)),
-            sigma_out=sigma_out(t).to(dtype),
+            eps=float(sched["eps"](t)),
+            eps_out=float(sched["eps_out"](t)),
+            sigma=float(sched["sigma"](t)),
+            sigma_out=sched["sigma_out"](t).to(dtype),
         )
     return lat
 
