@@ -95,11 +95,12 @@ def profile_step(dtype: str = "float64", ensemble: int = 1) -> None:
     cfg = config_for("ballistic", dtype=dtype, seeds=ensemble, eval_every=10_000, figures_at=())
     tr = Trainer(cfg)
     tr.run(until=1000)
+    before = tr.timing.loop
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         tr.run(until=3000)
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
-    per_trial = tr.timing.loop / 3000 * 1e6
-    print(f"lean step: {per_trial:.1f} µs per trial (profiled, E={ensemble}, {dtype})")
+    per_trial = (tr.timing.loop - before) / 2000 * 1e6
+    print(f"lean step: {per_trial:.1f} µs per trial under the profiler (E={ensemble}, {dtype})")
 
 
 def main(argv=None) -> int:

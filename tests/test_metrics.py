@@ -108,7 +108,7 @@ def test_metrics_refuse_an_arm_that_does_not_fit():
         site_errors(lat, TwoJoints())
     with pytest.raises(TypeError, match=r"lattice must be an ExtendedKohonenMap"):
         site_errors(torch.zeros(3), FakeArm())
-    with pytest.raises(ValueError, match=r"n must be a positive int"):
+    with pytest.raises(ValueError, match=r"n_directions must be a positive int"):
         velocity_error(lat, FakeArm(), n_directions=0)
 
 

@@ -457,7 +457,7 @@ class Arm:
         the tip, at rest at θ, the velocity v.
 
         Args: theta: (..., 3).
-        Returns: (..., 3, 3) [kg·m per s·…; τ·s per m/s].
+        Returns: (..., 3, 3) [kg·m]: N·m·s of torque pulse per m/s of tip velocity.
         """
         self._require_square("impulse_matrix")
         batch, (th,) = self._broadcast((theta, "theta", self.n_joints))

@@ -86,6 +86,8 @@ def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) ->
         (E,) the velocity error of each member [m/s per m/s, dimensionless], in the
         lattice's dtype and on its device.
     """
+    if not isinstance(n_directions, numbers.Integral) or isinstance(n_directions, bool) or n_directions < 1:
+        raise ValueError(f"n_directions must be a positive int (DESIGN.md asks for >= 64); got {n_directions!r}")
     dtype, device = _check(lattice, arm, "velocity_error")
     u = fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (n, 3)
     w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
