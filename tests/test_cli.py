@@ -106,6 +106,7 @@ def test_lateral_range_writes_one_run_per_member(tmp_path):
         (["--trials", "0"], "--trials must be > 0"),
         (["--resume", "/nonexistent/checkpoint.pt"], "no such checkpoint file"),
         (["--dtype", "float16"], "invalid choice: 'float16'"),
+        (["--set", "preset=no-lateral"], "choose the experiment with --preset"),
     ],
 )
 def test_bad_options_exit_with_status_2(argv, message, capsys, tmp_path):
@@ -134,13 +135,15 @@ def test_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
     resumed = load_checkpoint(tmp_path / "part" / "checkpoint.pt")
     assert resumed.trial == 400
     assert torch.equal(full.lattice.A, resumed.lattice.A) and torch.equal(full.lattice.w, resumed.lattice.w)
-    steps = [e.step for e in _events(tmp_path / "part").Scalars("eval/velocity_error")]
-    assert steps == [0, 100, 200, 300, 400]
-    full_values = [e.value for e in _events(tmp_path / "full").Scalars("eval/velocity_error")]
-    assert [e.value for e in _events(tmp_path / "part").Scalars("eval/velocity_error")] == full_values
+    # two processes wrote the folder (two event files); TensorBoard orders the points by step
+    part_points = sorted((e.step, e.value) for e in _events(tmp_path / "part").Scalars("eval/velocity_error"))
+    full_points = sorted((e.step, e.value) for e in _events(tmp_path / "full").Scalars("eval/velocity_error"))
+    assert [p[0] for p in part_points] == [0, 100, 200, 300, 400]
+    assert part_points == full_points
 
 
 def test_resume_takes_no_other_run_options(tmp_path, capsys):
+    (tmp_path / "x.pt").write_bytes(b"")
     with pytest.raises(SystemExit) as exc:
         train.main(["--resume", str(tmp_path / "x.pt"), "--trials", "5", "--set", "alpha=1"])
     assert exc.value.code == 2
@@ -155,8 +158,8 @@ def test_three_dimensional_lattice_runs(tmp_path):
 
 
 def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
-    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "30000", "--eval-every", "1000",
-           "--set", "figures_at=()", "--logdir", str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
+    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "30000", "--eval-every", "1000", "--checkpoint-every",
+           "25000", "--set", "figures_at=()", "--logdir", str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         events = tmp_path / "int"
@@ -172,7 +175,7 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
     assert proc.returncode == 130, out
     assert "interrupted at trial" in out
     tr = load_checkpoint(events / "checkpoint.pt")
-    assert 0 < tr.trial < 30000
+    assert 0 < tr.trial < 25000  # at the end of the evaluation interval, not the next checkpoint
     assert tr.trial % 1000 == 0
     assert train.main(["--resume", str(events / "checkpoint.pt"), "--no-progress"]) == 0
     assert load_checkpoint(events / "checkpoint.pt").trial == 30000

@@ -20,6 +20,15 @@ from .training import PRESETS, TrainConfig, Trainer, load_checkpoint, save_check
 __all__ = ["main", "build_parser"]
 
 
+class _Help(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows defaults, except where there is none to show."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default is None or "default:" in (action.help or ""):
+            return action.help or ""
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="train.py",
@@ -27,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Learn ballistic movements of the three-link arm with an extended Kohonen map "
             "(Ritter, Martinetz & Schulten, ch. 13) and log the run to TensorBoard."
         ),
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_Help,
     )
     p.add_argument(
         "--preset",
@@ -36,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="ballistic: Figs 13.1-13.8; no-lateral: Fig 13.9 (sigma'=0); "
         "lateral-range: Fig 13.10 (alpha=2, sigma'_i in {0.5, 1, 2})",
     )
-    p.add_argument("--trials", type=int, default=None, help="number of trial movements t_max (preset: 10000)")
+    p.add_argument("--trials", type=int, default=None, help="number of trial movements t_max (default: 10000)")
     p.add_argument("--seeds", type=int, default=1, help="seeds per setting, run together as one ensemble")
     p.add_argument("--seed", type=int, default=0, help="seed of the first member (members use seed, seed+1, ...)")
     p.add_argument("--logdir", default="runs", help="folder that holds the run folders")
@@ -49,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override any configuration field, e.g. --set alpha=0.5 --set shape=(10,16); repeatable",
+        help="override any configuration field, e.g. --set alpha=0.5 --set shape=10,16; repeatable",
     )
     p.add_argument(
         "--checkpoint-every",
@@ -80,6 +89,8 @@ def _overrides(parser: argparse.ArgumentParser, items: Sequence[str]) -> dict[st
             parser.error(f"--set expects KEY=VALUE, got {item!r}")
         if key not in names:
             parser.error(f"--set: unknown configuration key {key!r}; valid keys are: {', '.join(names)}")
+        if key == "preset":
+            parser.error("--set preset=... would only relabel the run; choose the experiment with --preset")
         v = _parse_value(value.strip())
         if key in ("shape", "figures_at") and isinstance(v, int):
             v = (v,)
@@ -120,12 +131,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     t_start = time.perf_counter()
     if args.resume:
-        run_options = ("preset", "trials", "seeds", "seed", "name", "device", "dtype", "eval_every", "set")
+        run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every", "set")
         given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
-        if given:
-            parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
         if not os.path.isfile(args.resume):
             parser.error(f"--resume: no such checkpoint file {args.resume!r}")
+        if given:
+            parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
         try:
             trainer = load_checkpoint(args.resume)
         except ValueError as exc:
@@ -178,7 +189,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         total=config.trials, initial=trainer.trial, unit="trial", disable=args.no_progress or None, dynamic_ncols=True
     )
     try:
-        step = args.checkpoint_every or config.eval_every
+        # run in stretches of at most one evaluation interval, so that Ctrl-C stops soon
+        step = min(config.eval_every, args.checkpoint_every or config.eval_every)
         while trainer.trial < config.trials and not interrupted:
             trainer.run(until=min(config.trials, (trainer.trial // step + 1) * step), callback=logger, progress=bar)
             if args.checkpoint_every and trainer.trial % args.checkpoint_every == 0:

@@ -679,12 +679,17 @@ class Trainer:
         self._stats_from = trial
 
 
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
     """Write the trainer's state atomically: a temporary file, then a rename."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".checkpoint-", suffix=".tmp", dir=folder)
+    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; the final file gets the usual mode
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(trainer.state_dict(), f)
@@ -737,6 +742,7 @@ def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=folder)
+    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; the final file gets the usual mode
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump(data, f, indent=2)
