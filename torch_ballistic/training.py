@@ -308,51 +308,54 @@ def exp_floor(dtype: torch.dtype) -> float:
 
 
 def lean_step(
-    w: torch.Tensor,
-    A: torch.Tensor,
+    wT: torch.Tensor,
+    AT: torch.Tensor,
     dist2: torch.Tensor,
-    offsets: torch.Tensor,
     theta: torch.Tensor,
     u: torch.Tensor,
     P: torch.Tensor,
-    par: torch.Tensor,
+    eps_out: torch.Tensor,
+    base: torch.Tensor,
+    coef: torch.Tensor,
     v_out: torch.Tensor,
     skipped_out: torch.Tensor,
     exp_floor: float,
 ) -> None:
     """One trial for every member, in place: (13.4) with v = P τ, then (13.5)–(13.7).
 
-    The inputs come pre-shaped, so that the step is a short fixed sequence of
-    tensor operations with no host–device synchronisation.
+    The lattice comes in a site-last layout (``wT[e, j, r] = w[e, r, j]``,
+    ``AT[e, 3i + k, r] = A[e, r, i, k]``), so that the updates (13.6)–(13.7) run
+    along contiguous rows of R sites, and the inputs come pre-shaped: the step
+    is a short fixed sequence of tensor operations with no host–device
+    synchronisation.
 
     Args:
-        w: (E, R, n), A: (E, R, n, 3) the lattice buffers (updated in place).
-        dist2: (R, R) squared lattice distances; offsets: (E, 1) member × R.
-        theta: (E, 1, n) configurations θ; u: (E, 1, 3) desired velocities;
+        wT: (E, n, R), AT: (E, 3n, R) the lattice in site-last layout (updated in place).
+        dist2: (R, R) squared lattice distances.
+        theta: (E, n, 1) configurations θ; u: (E, 1, 3) desired velocities;
         P: (E, 3, n) pulse-response matrices J M⁻¹ at θ;
-        par: (E, 5) ε′, ln ε, 0, c, c′ of this trial (see :func:`step_parameters`).
+        eps_out: (E,) ε′; base: (E, 2, 1) ln ε, 0; coef: (E, 2, 1) c, c′ — this trial's
+            parameters (see :func:`step_parameters`)
         v_out: (E, 3) receives the velocities produced;
         skipped_out: (E,) receives the ‖v‖² ≤ 1e-12 flags.
         exp_floor: lower bound of the exponents of h (see :func:`exp_floor`).
     """
-    E, R, n = w.shape
-    # winner s = argmin ‖w_r − θ‖, in one pass over w (no (E, R, n) temporary)
-    s = torch.cdist(w, theta, compute_mode="donot_use_mm_for_euclid_dist").argmin(1)  # (E, 1)
-    A_s = A.view(E * R, n, 3).index_select(0, (s + offsets).view(E))  # (E, n, 3)
+    E, n, R = wT.shape
+    s = (wT - theta).square_().sum(1).argmin(-1, keepdim=True)  # (E, 1) winner: argmin ‖w_r − θ‖²
+    A_s = AT.gather(2, s[:, :, None].expand(E, 3 * n, 1)).view(E, n, 3)  # (E, n, 3)
     tau = (A_s * u).sum(-1)  # (13.4) τ = A_s u, (E, n)
     v = torch.sum(P * tau[:, None, :], -1, out=v_out)  # the arm: v = J M⁻¹ τ, (E, 3)
     vv = (v * v).sum(-1)  # ‖v‖²
     skipped = torch.le(vv, SKIP_THRESHOLD, out=skipped_out)
-    gain = torch.where(skipped, 0.0, par[:, 0] / vv)  # ε′/‖v‖², 0 for skipped trials
-    err = tau - (A_s * v[:, None, :]).sum(-1)  # τ − A_s v
-    A_star = torch.addcmul(A_s, (err * gain[:, None])[:, :, None], v[:, None, :])  # (13.5)
+    gain = torch.div(eps_out, vv).masked_fill_(skipped, 0.0)  # ε′/‖v‖², 0 for skipped trials
+    v_row = v[:, None, :]  # (E, 1, 3)
+    err = tau - (A_s * v_row).sum(-1)  # τ − A_s v
+    A_star = torch.addcmul(A_s, (err * gain[:, None])[:, :, None], v_row)  # (13.5)
     d2 = dist2.index_select(0, s.view(E))  # (E, R) ‖r − s‖²
     # both neighbourhoods in one exp: [ε h_rs, h′_rs] = exp([ln ε, 0] + [c, c′] ‖r − s‖²), (E, 2, R)
-    eh, h_out = torch.exp(
-        torch.addcmul(par[:, 1:3, None], d2[:, None, :], par[:, 3:5, None]).clamp_min_(exp_floor)
-    ).unbind(1)
-    w.lerp_(theta, eh[:, :, None])  # (13.6) w += ε h (θ − w)
-    A.lerp_(A_star[:, None], h_out[:, :, None, None])  # (13.7) A += h′ (A* − A)
+    hh = torch.exp(torch.addcmul(base, d2[:, None, :], coef).clamp_min_(exp_floor))
+    wT.lerp_(theta, hh[:, 0:1])  # (13.6) w += ε h (θ − w)
+    AT.lerp_(A_star.view(E, 3 * n, 1), hh[:, 1:2])  # (13.7) A += h′ (A* − A)
 
 
 # ---------------------------------------------------------------- the trainer
@@ -542,7 +545,7 @@ class Trainer:
         until = min(until, cfg.trials)
         lat = self.lattice
         w, A, dist2 = lat.w, lat.A, lat.grid_dist2
-        offsets = (lat._members * lat.n_sites)[:, None]  # (E, 1) flat index of each member's site 0
+        E, R, n = w.shape
         floor = exp_floor(self.dtype)
         if self.trial == 0 and not self.history:
             self._emit(self.evaluate(), None, callback)
@@ -563,17 +566,26 @@ class Trainer:
                         if cfg.physics == "impulse":
                             k0, k1 = start - self._block_start, stop - self._block_start
                             views = zip(
-                                b["theta"][k0:k1, :, None, :].unbind(0),
+                                b["theta"][k0:k1, :, :, None].unbind(0),
                                 b["u"][k0:k1, :, None, :].unbind(0),
                                 b["P"][k0:k1].unbind(0),
-                                self.params[start:stop].unbind(0),
+                                self.params[start:stop, :, 0].unbind(0),  # (E,) ε′
+                                self.params[start:stop, :, 1:3, None].unbind(0),  # (E, 2, 1) ln ε, 0
+                                self.params[start:stop, :, 3:5, None].unbind(0),  # (E, 2, 1) c, c′
                                 b["v"][k0:k1].unbind(0),
                                 b["skipped"][k0:k1].unbind(0),
                                 strict=True,
                             )
-                            for th, uu, P, par, v_out, s_out in views:
-                                lean_step(w, A, dist2, offsets, th, uu, P, par, v_out, s_out, floor)
-                                done += 1
+                            # the lattice in site-last layout for the stretch, written back after it
+                            wT = w.transpose(1, 2).contiguous()  # (E, n, R)
+                            AT = A.permute(0, 2, 3, 1).contiguous().view(E, 3 * n, R)  # (E, 3n, R)
+                            try:
+                                for th, uu, P, eo, base, coef, v_out, s_out in views:
+                                    lean_step(wT, AT, dist2, th, uu, P, eo, base, coef, v_out, s_out, floor)
+                                    done += 1
+                            finally:
+                                w.copy_(wT.transpose(1, 2))
+                                A.copy_(AT.view(E, n, 3, R).permute(0, 3, 1, 2))
                         else:
                             for t in range(start, stop):
                                 k = t - self._block_start
