@@ -131,3 +131,33 @@ def configurations(name: str, n: int, seed: int = 0, dtype: torch.dtype = torch.
     J = make_arm(name).jacobian(q.double())
     good = torch.linalg.cond(J) < 10
     return q[good][:n]
+
+
+# A stand-in arm with a closed-form A(θ), for the lattice and the metrics.
+F64 = torch.float64
+
+
+class FakeArm:
+    """A well-conditioned, configuration-dependent A(θ) with a closed form."""
+
+    n_joints = 3
+    dtype = F64
+    device = torch.device("cpu")
+    base = torch.tensor([[2.0, 0.3, -0.2], [0.1, 1.5, 0.4], [-0.3, 0.2, 1.8]], dtype=F64)
+
+    def impulse_matrix(self, theta):  # (..., 3) -> (..., 3, 3)
+        return self.base + torch.diag_embed(theta * theta) + 0.1 * theta[..., None, :]
+
+    def pulse_response(self, theta, tau):  # v = A(θ)⁻¹ τ, batch shapes broadcast
+        return torch.linalg.solve(self.impulse_matrix(theta), tau[..., None])[..., 0]
+
+    def inverse_kinematics(self, points):  # a smooth bijection of the table onto θ
+        x, y, z = points.unbind(-1)
+        return torch.stack([2.0 * x, y - 0.5, 0.3 * x + y * y + z], dim=-1)
+
+
+class FakeTable:
+    def sample(self, n, generator=None, dtype=F64, device="cpu"):
+        uv = torch.rand(n, 2, generator=generator, dtype=dtype, device=device)
+        x, y = -0.25 + 0.5 * uv[:, 0], 0.1 + 0.8 * uv[:, 1]
+        return torch.stack([x, y, torch.zeros_like(x)], dim=-1)

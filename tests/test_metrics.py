@@ -4,27 +4,13 @@ import math
 
 import pytest
 import torch
+from arms import FakeArm
 
 from torch_ballistic.arm import Arm, Table
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.metrics import fibonacci_sphere, site_errors, velocity_error
 
 F64 = torch.float64
-
-
-class FakeArm:
-    """A(θ) = B + diag(θ²) + 0.1 · 1 θᵀ: well conditioned and configuration dependent."""
-
-    n_joints = 3
-    dtype = F64
-    device = torch.device("cpu")
-    base = torch.tensor([[2.0, 0.3, -0.2], [0.1, 1.5, 0.4], [-0.3, 0.2, 1.8]], dtype=F64)
-
-    def impulse_matrix(self, theta):  # (..., 3) -> (..., 3, 3)
-        return self.base + torch.diag_embed(theta * theta) + 0.1 * theta[..., None, :]
-
-    def pulse_response(self, theta, tau):  # v = A(θ)⁻¹ τ, batch shapes broadcast
-        return torch.linalg.solve(self.impulse_matrix(theta), tau[..., None])[..., 0]
 
 
 def lattice_with(factors, shape=(3, 4), seed=0):

@@ -695,16 +695,17 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
-def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
-    """Write the trainer's state atomically: a temporary file, then a rename."""
+def _write_atomic(path: str | os.PathLike, write: Callable[[Any], None], mode: str) -> None:
+    """Write a file atomically: ``write(f)`` into a temporary file in the same folder,
+    then rename it into place; on any failure the old file stays and no temporary remains."""
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".checkpoint-", suffix=".tmp", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
     os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; the final file gets the usual mode
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(trainer.state_dict(), f)
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -712,6 +713,12 @@ def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
+    """Write the trainer's state atomically: a temporary file, then a rename."""
+    state = trainer.state_dict()
+    _write_atomic(path, lambda f: torch.save(state, f), "wb")
 
 
 def load_checkpoint(path: str | os.PathLike, arm: Arm | None = None, table: Table | None = None) -> Trainer:
@@ -750,19 +757,7 @@ def load_checkpoint(path: str | os.PathLike, arm: Arm | None = None, table: Tabl
 
 def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
     """JSON to a temporary file in the same folder, then renamed into place."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".json", dir=folder)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; the final file gets the usual mode
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    _write_atomic(path, lambda f: json.dump(data, f, indent=2), "w")
 
 
 # ------------------------------------------------------------ the plain loop
