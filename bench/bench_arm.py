@@ -41,6 +41,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--repeat", type=int, default=5, help="timings per row (the median is reported)")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--sizes", default="1,1024,100000", help="batch sizes B, comma-separated")
     args = p.parse_args(argv)
 
     arm = tb.Arm.default(dtype=torch.float64, device=args.device)
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     table = tb.Table()
     g = torch.Generator().manual_seed(0)
     rows = []
-    for B in (1, 1024, 100_000):
+    for B in (int(x) for x in args.sizes.split(",")):
         theta = arm.inverse_kinematics(table.sample(B, generator=g).to(args.device))
         sync = torch.cuda.synchronize if theta.is_cuda else (lambda: None)
 

@@ -1,0 +1,33 @@
+"""The benchmark scripts run (small) and report what they promise; no timing is asserted."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_bench_arm_reports_the_ratio():
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "bench_arm.py"), "--json", "--repeat", "1", "--sizes", "1,64"],
+        capture_output=True, text=True, check=True, cwd=ROOT,
+    ).stdout  # fmt: skip
+    rows = json.loads(out)["rows"]
+    assert [r["B"] for r in rows] == [1, 64]
+    for r in rows:
+        assert r["impulse_matrix_s"] > 0 and r["pk_jacobian_s"] > 0
+        assert r["ratio"] == r["impulse_matrix_s"] / r["pk_jacobian_s"]
+
+
+def test_bench_training_rows():
+    for kind, e in (("ensemble", 4), ("plain", 1)):
+        out = subprocess.run(
+            [sys.executable, str(ROOT / "bench" / "bench_training.py"), "--_row", kind, "float64", "cpu", str(e), "40"],
+            capture_output=True, text=True, check=True, cwd=ROOT,
+        ).stdout  # fmt: skip
+        row = json.loads(out.strip().splitlines()[-1])
+        assert row["row"] == kind and row["ensemble"] == e and row["trials"] == 40
+        assert row["rate"] > 0 and row["peak_rss_mib"] > 0
