@@ -103,10 +103,10 @@ def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) ->
             P = arm.pulse_matrix(w_c)  # (c, R, 3, 3) J M⁻¹
         else:
             P = arm.pulse_response(w_c[:, :, None, :], pulses).mT  # column j = P e_j
-        G = P @ A_c  # (c, R, 3, 3) P A_r: velocity per desired velocity
-        v = torch.einsum("erij,nj->erni", G, u)  # (c, R, n, 3)
-        error = torch.linalg.vector_norm(v - u, dim=-1)  # (c, R, n)
-        means.append(error.mean(dim=(1, 2)))
+        D = P @ A_c - torch.eye(3, dtype=dtype, device=device)  # (c, R, 3, 3) P A_r − I
+        c = D.shape[0]
+        err = (D.reshape(-1, 3) @ u.T).reshape(c, R, 3, n_directions)  # (c, R, 3, n) v − u, one GEMM
+        means.append(err.square().sum(2).sqrt().mean(dim=(1, 2)))  # ⟨‖v − u‖⟩ per member
     return torch.cat(means).to(device=lattice.device, dtype=lattice.dtype)
 
 
