@@ -229,3 +229,15 @@ def test_train_py_help_documents_each_option():
                 "--eval-every", "--set", "--checkpoint-every", "--resume", "--save-png"]:  # fmt: skip
         assert opt in out
     assert os.path.basename("train.py") in out
+
+
+def test_checkpoint_every_is_honoured(tmp_path, monkeypatch):
+    import torch_ballistic.cli as cli
+
+    written = []
+    real = cli.save_checkpoint
+    monkeypatch.setattr(cli, "save_checkpoint", lambda path, tr: (written.append(tr.trial), real(path, tr)))
+    argv = ["--trials", "700", "--eval-every", "100", "--checkpoint-every", "150", "--set", "shape=(6,8)",
+            "--set", "figures_at=()", "--logdir", str(tmp_path), "--name", "ck", "--no-progress"]  # fmt: skip
+    assert train.main(argv) == 0
+    assert written == [150, 300, 450, 600, 700]

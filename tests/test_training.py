@@ -203,3 +203,81 @@ def test_unknown_keys_and_presets():
         config_for("ballistic", sigmaa=1.0)
     with pytest.raises(ValueError, match=r"unknown preset 'fast'; valid presets are \['ballistic'"):
         config_for("fast")
+
+
+def test_resume_twice_across_a_block_boundary(tmp_path):
+    cfg = small(trials=900, eval_every=80, block=400)
+    full = Trainer(cfg).run()
+    save_checkpoint(tmp_path / "a.pt", Trainer(cfg).run(until=400))
+    save_checkpoint(tmp_path / "b.pt", load_checkpoint(tmp_path / "a.pt"))  # load, save again, load
+    resumed = load_checkpoint(tmp_path / "b.pt").run()
+    _same_run(resumed, full)
+
+
+def test_checkpoint_at_trial_zero_after_the_first_block_was_drawn(tmp_path, monkeypatch):
+    cfg = small(trials=300, eval_every=100, block=160)
+    full = Trainer(cfg).run()
+    tr = Trainer(cfg)
+
+    def interrupted(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training, "lean_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        tr.run()
+    monkeypatch.undo()
+    assert tr.trial == 0
+    save_checkpoint(tmp_path / "ck.pt", tr)
+    _same_run(load_checkpoint(tmp_path / "ck.pt").run(), full)
+
+
+def test_ctrl_c_waits_for_the_end_of_a_stretch():
+    """SIGINT arriving at any moment leaves lattice, trial count and statistics in step."""
+    import os
+    import signal
+    import threading
+
+    cfg = small(trials=3000, eval_every=100, block=320)
+    full = Trainer(cfg).run()
+    tr = Trainer(cfg)
+    interrupts = 0
+    for delay in (0.01, 0.03, 0.05, 0.08, 0.13):
+        timer = threading.Timer(delay, lambda: os.kill(os.getpid(), signal.SIGINT))
+        try:
+            timer.start()
+            tr.run()
+            timer.join()  # a signal that comes after run() returned lands here
+        except KeyboardInterrupt:
+            interrupts += 1
+            timer.join()
+        if tr.trial == cfg.trials:
+            break
+    assert interrupts >= 1
+    tr.run()
+    _same_run(tr, full)
+
+
+def test_a_failed_evaluation_stays_due(monkeypatch):
+    cfg = small(trials=600, eval_every=100)
+    full = Trainer(cfg).run()
+    tr = Trainer(cfg)
+    real = tr.evaluate
+    state = {"failed": False}
+
+    def flaky():
+        if tr.trial == 300 and not state["failed"]:
+            state["failed"] = True
+            raise RuntimeError("disk full")
+        return real()
+
+    monkeypatch.setattr(tr, "evaluate", flaky)
+    with pytest.raises(RuntimeError, match="disk full"):
+        tr.run()
+    assert tr.trial == 300 and tr.history[-1]["trial"] == 200
+    tr.run()
+    _same_run(tr, full)
+
+
+def test_figures_at_trials_are_evaluated():
+    tr = Trainer(small(trials=400, eval_every=100, figures_at=(0, 250))).run()
+    assert [h["trial"] for h in tr.history] == [0, 100, 200, 250, 300, 400]

@@ -295,9 +295,11 @@ class Arm:
             end_link: the link whose frame origin is the end effector.
             root_link: first link of the chain (default: the URDF's root).
             gravity: (3,) [m/s²] in the root frame; ``(0, 0, 0)`` switches it off.
-            dtype, device: of all tensors.  Note that pytorch-kinematics reads
-                URDF numbers in float32, so lengths not exact in float32 are
-                rounded even for a float64 arm.
+            dtype, device: of all tensors.  pytorch-kinematics reads URDF
+                numbers in float32; the arm rebuilds the joint origins and axes
+                from the URDF text in its own dtype, so a float64 arm is exact
+                (for the pytorch-kinematics layouts it knows; otherwise the
+                float32-rounded numbers stay).
         """
         return cls(_read_urdf(urdf), end_link, root_link=root_link, gravity=gravity, dtype=dtype, device=device)
 

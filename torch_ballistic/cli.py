@@ -189,10 +189,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         total=config.trials, initial=trainer.trial, unit="trial", disable=args.no_progress or None, dynamic_ncols=True
     )
     try:
-        # run in stretches of at most one evaluation interval, so that Ctrl-C stops soon
-        step = min(config.eval_every, args.checkpoint_every or config.eval_every)
+        # run in stretches that end at every evaluation and checkpoint, so that Ctrl-C stops soon
+        def next_multiple(n: int) -> int:
+            return (trainer.trial // n + 1) * n
+
         while trainer.trial < config.trials and not interrupted:
-            trainer.run(until=min(config.trials, (trainer.trial // step + 1) * step), callback=logger, progress=bar)
+            stops = [config.trials, next_multiple(config.eval_every)]
+            if args.checkpoint_every:
+                stops.append(next_multiple(args.checkpoint_every))
+            trainer.run(until=min(stops), callback=logger, progress=bar)
             if args.checkpoint_every and trainer.trial % args.checkpoint_every == 0:
                 save_checkpoint(ckpt, trainer)
     finally:

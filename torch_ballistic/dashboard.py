@@ -153,7 +153,7 @@ class TensorBoardLogger:
     def close(self, trainer: Trainer) -> None:
         """hparams with the final metrics, the Fig. 13.10 curves, then flush and close."""
         cfg = trainer.config
-        if trainer.history:
+        if trainer.history and trainer.trial == cfg.trials:  # once, for the finished run
             last = trainer.history[-1]
             flat = hparams_dict(cfg)
             for k, wr in enumerate(self.writers):

@@ -26,11 +26,14 @@ random trials.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
+import signal
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -382,6 +385,30 @@ class Timing:
     logging: float = 0.0
 
 
+@contextlib.contextmanager
+def _sigint_deferred():
+    """Hold SIGINT back (in the main thread) until the block exits, then deliver it
+    to the handler that was installed before (Python's raises KeyboardInterrupt)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[tuple[int, Any]] = []
+    try:
+        old = signal.signal(signal.SIGINT, lambda signum, frame: received.append((signum, frame)))
+    except ValueError:  # signals unavailable here (e.g. an embedded interpreter)
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+        if received:
+            if callable(old):
+                old(*received[0])
+            elif old == signal.SIG_DFL:
+                raise KeyboardInterrupt
+
+
 def _flush_denormal_enabled() -> bool:
     """Whether this thread flushes subnormal floats to zero (torch has no getter)."""
     return float(torch.tensor([1e-310], dtype=torch.float64).mul(1.0)) == 0.0
@@ -452,6 +479,7 @@ class Trainer:
         self.skipped = torch.zeros(E, dtype=torch.long, device=self.device)  # ‖v‖² ≤ 1e-12 trials so far
         self._since_eval = torch.zeros(E, dtype=self.dtype, device=self.device)  # Σ ‖v − u‖ since the last evaluation
         self._since_count = 0  # … over this many trials
+        self._pending_eval = False  # an evaluation is due at this trial
         self.timing.startup = time.perf_counter() - t0
 
     # -- blocks of physics
@@ -524,6 +552,18 @@ class Trainer:
         self.timing.evaluation += time.perf_counter() - t0
         return ev
 
+    def _next_evaluation(self, trial: int) -> int:
+        """The first evaluation trial after ``trial``: every ``eval_every``, the
+        ``figures_at`` trials and the last."""
+        cfg = self.config
+        nxt = (trial // cfg.eval_every + 1) * cfg.eval_every
+        extra = [t for t in (*cfg.figures_at, cfg.trials) if t > trial]
+        return min([nxt, *extra])
+
+    def _is_evaluation(self, trial: int) -> bool:
+        cfg = self.config
+        return trial % cfg.eval_every == 0 or trial == cfg.trials or trial in cfg.figures_at
+
     def run(
         self,
         until: int | None = None,
@@ -531,11 +571,13 @@ class Trainer:
         progress: Any = None,
     ) -> Trainer:
         """Learn until trial ``until`` (default: the end), evaluating at trial 0,
-        every ``eval_every`` trials and at the end, and calling ``callback`` then.
+        every ``eval_every`` trials, at the ``figures_at`` trials and at the end, and
+        calling ``callback`` with each evaluation.
 
         ``progress``: an object with ``update(n)`` (e.g. a tqdm bar) or None.
-        An exception (e.g. KeyboardInterrupt) leaves the trainer consistent: the
-        trials done are counted and ``run`` can be called again.
+        Ctrl-C (SIGINT) is held back until the current stretch of trials is done,
+        so the lattice, the trial counter and the statistics always agree; any
+        exception leaves the trainer consistent and ``run`` can be called again.
         """
         cfg = self.config
         if until is None:
@@ -543,69 +585,86 @@ class Trainer:
         if not isinstance(until, int) or isinstance(until, bool) or until < 0:
             raise ValueError(f"until must be an int >= 0 (a trial count), got {until!r}")
         until = min(until, cfg.trials)
-        lat = self.lattice
-        w, A, dist2 = lat.w, lat.A, lat.grid_dist2
-        E, R, n = w.shape
-        floor = exp_floor(self.dtype)
         if self.trial == 0 and not self.history:
-            self._emit(self.evaluate(), None, callback)
-        try:
-            while self.trial < until:
+            self._pending_eval = True
+        if self._pending_eval:
+            self._evaluate_pending(callback)
+        while self.trial < until:
+            with _sigint_deferred():
                 if self._block is None or self.trial >= self._block_start + cfg.block:
                     self._tally()
                     self._physics_block(self.trial)
-                b, start = self._block, self.trial
-                stop = min(until, self._block_start + cfg.block, (start // cfg.eval_every + 1) * cfg.eval_every)
-                t0 = time.perf_counter()
-                done = 0
-                # Late in training the tails of h fall towards subnormals, which are very
-                # slow on x86; flushing them to zero changes results only below 1e-308.
-                flush = not _flush_denormal_enabled() and torch.set_flush_denormal(True)
-                try:
-                    with torch.no_grad():
-                        if cfg.physics == "impulse":
-                            k0, k1 = start - self._block_start, stop - self._block_start
-                            views = zip(
-                                b["theta"][k0:k1, :, :, None].unbind(0),
-                                b["u"][k0:k1, :, None, :].unbind(0),
-                                b["P"][k0:k1].unbind(0),
-                                self.params[start:stop, :, 0].unbind(0),  # (E,) ε′
-                                self.params[start:stop, :, 1:3, None].unbind(0),  # (E, 2, 1) ln ε, 0
-                                self.params[start:stop, :, 3:5, None].unbind(0),  # (E, 2, 1) c, c′
-                                b["v"][k0:k1].unbind(0),
-                                b["skipped"][k0:k1].unbind(0),
-                                strict=True,
-                            )
-                            # the lattice in site-last layout for the stretch, written back after it
-                            wT = w.transpose(1, 2).contiguous()  # (E, n, R)
-                            AT = A.permute(0, 2, 3, 1).contiguous().view(E, 3 * n, R)  # (E, 3n, R)
-                            try:
-                                for th, uu, P, eo, base, coef, v_out, s_out in views:
-                                    lean_step(wT, AT, dist2, th, uu, P, eo, base, coef, v_out, s_out, floor)
-                                    done += 1
-                            finally:
-                                w.copy_(wT.transpose(1, 2))
-                                A.copy_(AT.view(E, n, 3, R).permute(0, 3, 1, 2))
-                        else:
-                            for t in range(start, stop):
-                                k = t - self._block_start
-                                b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
-                                done += 1
-                finally:
-                    if flush:
-                        torch.set_flush_denormal(False)
-                    self.trial = start + done
-                    self.timing.loop += time.perf_counter() - t0
-                    if progress is not None:
-                        progress.update(done)
-                if self.trial % cfg.eval_every == 0 or self.trial == cfg.trials:
+                stop = min(until, self._block_start + cfg.block, self._next_evaluation(self.trial))
+                self._stretch(stop, progress)
+                if self._is_evaluation(self.trial):
                     self._tally()
-                    mean = self._since_eval / max(self._since_count, 1)
-                    self._since_eval, self._since_count = torch.zeros_like(self._since_eval), 0
-                    self._emit(self.evaluate(), mean, callback)
-        finally:
-            self._tally()
+                    self._pending_eval = True
+            if self._pending_eval:
+                self._evaluate_pending(callback)
         return self
+
+    def _stretch(self, stop: int, progress: Any) -> None:
+        """Trials [trial, stop) of the current block, then the bookkeeping."""
+        cfg, lat, b, start = self.config, self.lattice, self._block, self.trial
+        w, A, dist2 = lat.w, lat.A, lat.grid_dist2
+        E, R, n = w.shape
+        t0 = time.perf_counter()
+        done = 0
+        # Late in training the tails of h fall towards subnormals, which are very
+        # slow on x86; flushing them to zero changes results only below 1e-308.
+        flush = not _flush_denormal_enabled() and torch.set_flush_denormal(True)
+        try:
+            with torch.no_grad():
+                if cfg.physics == "impulse":
+                    k0, k1 = start - self._block_start, stop - self._block_start
+                    views = zip(
+                        b["theta"][k0:k1, :, :, None].unbind(0),
+                        b["u"][k0:k1, :, None, :].unbind(0),
+                        b["P"][k0:k1].unbind(0),
+                        self.params[start:stop, :, 0].unbind(0),  # (E,) ε′
+                        self.params[start:stop, :, 1:3, None].unbind(0),  # (E, 2, 1) ln ε, 0
+                        self.params[start:stop, :, 3:5, None].unbind(0),  # (E, 2, 1) c, c′
+                        b["v"][k0:k1].unbind(0),
+                        b["skipped"][k0:k1].unbind(0),
+                        strict=True,
+                    )
+                    floor = exp_floor(self.dtype)
+                    # the lattice in site-last layout for the stretch, written back after it
+                    wT = w.transpose(1, 2).contiguous()  # (E, n, R)
+                    AT = A.permute(0, 2, 3, 1).contiguous().view(E, 3 * n, R)  # (E, 3n, R)
+                    try:
+                        for th, uu, P, eo, base, coef, v_out, s_out in views:
+                            lean_step(wT, AT, dist2, th, uu, P, eo, base, coef, v_out, s_out, floor)
+                            done += 1
+                    finally:
+                        w.copy_(wT.transpose(1, 2))
+                        A.copy_(AT.view(E, n, 3, R).permute(0, 3, 1, 2))
+                else:
+                    for t in range(start, stop):
+                        k = t - self._block_start
+                        b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
+                        done += 1
+        finally:
+            if flush:
+                torch.set_flush_denormal(False)
+            self.trial = start + done
+            self.timing.loop += time.perf_counter() - t0
+            if progress is not None:
+                progress.update(done)
+
+    def _evaluate_pending(self, callback) -> None:
+        """The evaluation due at this trial; if it fails it stays due (for the next ``run``)."""
+        ev = self.evaluate()
+        with _sigint_deferred():  # record it and reset the statistics together
+            first = self.trial == 0 and not self.history
+            ev.train_velocity_error = None if first else self._since_eval / max(self._since_count, 1)
+            self._since_eval, self._since_count = torch.zeros_like(self._since_eval), 0
+            self._record(ev)
+            self._pending_eval = False
+        if callback is not None:
+            t0 = time.perf_counter()
+            callback(self, ev)
+            self.timing.logging += time.perf_counter() - t0
 
     def _pulse_step(self, theta: torch.Tensor, u: torch.Tensor, t: int):
         """Trial t with the finite-pulse simulation as the arm (physics="pulse")."""
@@ -620,22 +679,18 @@ class Trainer:
         skipped = lat.update_(theta, u, tau, v, **par, validate=False)
         return v, skipped
 
-    def _emit(self, ev: Evaluation, train_err: torch.Tensor | None, callback) -> None:
-        ev.train_velocity_error = train_err
-        t0 = time.perf_counter()
+    def _record(self, ev: Evaluation) -> None:
+        tve = ev.train_velocity_error
         self.history.append(
             {
                 "trial": ev.trial,
                 "velocity_error": ev.velocity_error.tolist(),
                 "site_error_mean": ev.site_errors.mean(-1).tolist(),
                 "site_error_max": ev.site_errors.amax(-1).tolist(),
-                "train_velocity_error": None if train_err is None else train_err.tolist(),
+                "train_velocity_error": None if tve is None else tve.tolist(),
                 "skipped": ev.skipped.tolist(),
             }
         )
-        if callback is not None:
-            callback(self, ev)
-        self.timing.logging += time.perf_counter() - t0
 
     # -- checkpoints
     def state_dict(self) -> dict[str, Any]:
@@ -655,13 +710,14 @@ class Trainer:
             "skipped": self.skipped.clone(),
             "since_eval": self._since_eval.clone(),
             "since_count": self._since_count,
+            "pending_eval": self._pending_eval,
             "history": [dict(h) for h in self.history],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Continue from :meth:`state_dict`; refuses a state of another configuration, arm or table."""
         keys = {"config", "arm", "table", "trial", "lattice", "block_start", "stream_at_block_start", "stream_now",
-                "skipped", "since_eval", "since_count", "history"}  # fmt: skip
+                "skipped", "since_eval", "since_count", "pending_eval", "history"}  # fmt: skip
         missing = sorted(keys - set(state))
         if missing:
             raise ValueError(f"not a torch_ballistic trainer state: missing {missing}")
@@ -679,15 +735,17 @@ class Trainer:
         self.skipped = state["skipped"].to(self.device).clone()
         self._since_eval = state["since_eval"].to(self.device, self.dtype).clone()
         self._since_count = int(state["since_count"])
+        self._pending_eval = bool(state["pending_eval"])
         start = int(state["block_start"])
         self._block = None
-        if start <= trial < start + self.config.block and trial > 0:
-            # in the middle of a block: draw it again from the stream state at its start
+        if start <= trial < start + self.config.block:
+            # in a block: draw it again from the stream state at its start
             self.stream.set_state(state["stream_at_block_start"])
             self._physics_block(start)
         else:
+            # at the end of a block: the next one comes from the stream as it is now
             self.stream.set_state(state["stream_now"])
-            self._block_start = trial
+            self._block_start, self._block_state = trial, self.stream.state()
         self._stats_from = trial
 
 
@@ -702,14 +760,16 @@ def _write_atomic(path: str | os.PathLike, write: Callable[[Any], None], mode: s
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; the final file gets the usual mode
     try:
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; the final file gets the usual mode
         with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
+        with contextlib.suppress(OSError):
+            os.close(fd)  # if fdopen never took it over
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
