@@ -157,16 +157,41 @@ def test_three_dimensional_lattice_runs(tmp_path):
     assert "figures/test_movements" in tags["images"] and "figures/lattice_map" not in tags["images"]
 
 
-def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
-    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "30000", "--eval-every", "1000", "--checkpoint-every",
-           "25000", "--set", "figures_at=()", "--logdir", str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
+def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path, monkeypatch):
+    """SIGINT (sent by a hook when the evaluation of trial 5000 is logged) stops the run at
+    the end of the evaluation interval, with a checkpoint that resumes to the full run."""
+    from torch_ballistic import dashboard
+
+    logged = dashboard.TensorBoardLogger.__call__
+
+    def log_then_interrupt(self, trainer, ev):
+        logged(self, trainer, ev)
+        if ev.trial == 5000:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(dashboard.TensorBoardLogger, "__call__", log_then_interrupt)
+    argv = ["--trials", "30000", "--eval-every", "1000", "--checkpoint-every", "25000", "--set", "figures_at=()",
+            "--logdir", str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
+    assert train.main(argv) == 130
+    events = tmp_path / "int"
+    tr = load_checkpoint(events / "checkpoint.pt")
+    assert 5000 <= tr.trial < 25000  # at the end of the evaluation interval, not the next checkpoint
+    assert tr.trial % 1000 == 0
+    monkeypatch.undo()
+    assert train.main(["--resume", str(events / "checkpoint.pt"), "--no-progress"]) == 0
+    assert load_checkpoint(events / "checkpoint.pt").trial == 30000
+
+
+def test_ctrl_c_in_a_subprocess_exits_130(tmp_path):
+    """A real Ctrl-C from outside: the process checkpoints and exits with status 130."""
+    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "2000000", "--eval-every", "1000",
+           "--checkpoint-every", "5000", "--set", "figures_at=()", "--set", "shape=(4,4)", "--logdir",
+           str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        events = tmp_path / "int"
         deadline = time.time() + 120
-        while time.time() < deadline and not list(events.glob("events.out.tfevents.*")):
-            time.sleep(0.2)
-        time.sleep(1.0)
+        while time.time() < deadline and not (tmp_path / "int" / "checkpoint.pt").exists():  # in the loop
+            time.sleep(0.05)
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=120)
     finally:
@@ -174,11 +199,8 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path):
             proc.kill()
     assert proc.returncode == 130, out
     assert "interrupted at trial" in out
-    tr = load_checkpoint(events / "checkpoint.pt")
-    assert 0 < tr.trial < 25000  # at the end of the evaluation interval, not the next checkpoint
-    assert tr.trial % 1000 == 0
-    assert train.main(["--resume", str(events / "checkpoint.pt"), "--no-progress"]) == 0
-    assert load_checkpoint(events / "checkpoint.pt").trial == 30000
+    tr = load_checkpoint(tmp_path / "int" / "checkpoint.pt")
+    assert 0 <= tr.trial < 2_000_000 and tr.trial % 1000 == 0
 
 
 def _free_port() -> int:

@@ -9,6 +9,7 @@ import torch
 
 from torch_ballistic import training
 from torch_ballistic.arm import Arm, Table
+from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
 
 
@@ -219,10 +220,10 @@ def test_checkpoint_at_trial_zero_after_the_first_block_was_drawn(tmp_path, monk
     full = Trainer(cfg).run()
     tr = Trainer(cfg)
 
-    def interrupted(*args):
+    def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(training, "lean_step", interrupted)
+    monkeypatch.setattr(ExtendedKohonenMap, "learn_", interrupted)
     with pytest.raises(KeyboardInterrupt):
         tr.run()
     monkeypatch.undo()
@@ -231,29 +232,35 @@ def test_checkpoint_at_trial_zero_after_the_first_block_was_drawn(tmp_path, monk
     _same_run(load_checkpoint(tmp_path / "ck.pt").run(), full)
 
 
-def test_ctrl_c_waits_for_the_end_of_a_stretch():
-    """SIGINT arriving at any moment leaves lattice, trial count and statistics in step."""
+@pytest.mark.parametrize("at_calls", [(1,), (3, 7, 12, 20, 33)])
+def test_ctrl_c_waits_for_the_end_of_a_stretch(monkeypatch, at_calls):
+    """SIGINT arriving inside a stretch of trials leaves lattice, trial count and statistics
+    in step (the signal is sent by a hook after the k-th call of the learning rule)."""
     import os
     import signal
-    import threading
 
     cfg = small(trials=3000, eval_every=100, block=320)
     full = Trainer(cfg).run()
     tr = Trainer(cfg)
+    learn = ExtendedKohonenMap.learn_
+    calls = {"n": 0}
+
+    def learn_then_interrupt(self, *args, **kwargs):
+        out = learn(self, *args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] in at_calls:
+            os.kill(os.getpid(), signal.SIGINT)  # arrives before the stretch's bookkeeping
+        return out
+
+    monkeypatch.setattr(ExtendedKohonenMap, "learn_", learn_then_interrupt)
     interrupts = 0
-    for delay in (0.01, 0.03, 0.05, 0.08, 0.13):
-        timer = threading.Timer(delay, lambda: os.kill(os.getpid(), signal.SIGINT))
+    while tr.trial < cfg.trials:
         try:
-            timer.start()
             tr.run()
-            timer.join()  # a signal that comes after run() returned lands here
         except KeyboardInterrupt:
             interrupts += 1
-            timer.join()
-        if tr.trial == cfg.trials:
-            break
-    assert interrupts >= 1
-    tr.run()
+            assert 0 < tr.trial < cfg.trials
+    assert interrupts == len(at_calls)
     _same_run(tr, full)
 
 

@@ -89,6 +89,22 @@ def _urdf_origin(joint) -> np.ndarray:
     return T
 
 
+def _broadcast_shapes(shapes: list[tuple[int, ...]]) -> tuple[int, ...] | None:
+    """The broadcast of several shapes (numpy rules), or None if they do not broadcast.
+
+    Plain python: ``torch.broadcast_shapes`` imports sympy on first use (~0.4 s).
+    """
+    ndim = max(len(s) for s in shapes)
+    out = [1] * ndim
+    for s in shapes:
+        for i, n in enumerate(s, start=ndim - len(s)):
+            if n != 1:
+                if out[i] not in (1, n):
+                    return None
+                out[i] = n
+    return tuple(out)
+
+
 def _refine_chain(chain: pk.SerialChain, frames: list, robot: URDF) -> None:
     """Recompute the chain's constant transforms and joint axes in the chain's dtype.
 
@@ -353,11 +369,10 @@ class Arm:
     def _broadcast(self, *named: tuple[torch.Tensor, str, int]) -> tuple[tuple[int, ...], list[torch.Tensor]]:
         """Check several inputs and broadcast their batch shapes; returns flat (B, k) views."""
         tensors = [self._check(x, name, last) for x, name, last in named]
-        try:
-            batch = torch.broadcast_shapes(*(t.shape[:-1] for t in tensors))
-        except RuntimeError:
+        batch = _broadcast_shapes([tuple(t.shape[:-1]) for t in tensors])
+        if batch is None:
             shapes = ", ".join(f"{name} {tuple(x.shape)}" for x, name, _ in named)
-            raise ValueError(f"batch shapes do not broadcast: {shapes}") from None
+            raise ValueError(f"batch shapes do not broadcast: {shapes}")
         flat = [t.expand(*batch, t.shape[-1]).reshape(-1, t.shape[-1]) for t in tensors]
         return tuple(batch), flat
 

@@ -110,8 +110,27 @@ def _table(rows: list[tuple[str, ...]]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command; returns the exit status (0 ok, 2 bad options, 130 interrupted)."""
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux /proc), or None where unknown."""
+    try:
+        with open("/proc/self/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # fields 3 … of proc(5), after the command name
+        with open("/proc/uptime", encoding="ascii") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))  # field 22: start time
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> int:
+    """Run the command; returns the exit status (0 ok, 2 bad options, 130 interrupted).
+
+    ``started``: ``time.perf_counter()`` at the first line of the calling script, so
+    that the printed time breakdown covers the imports before ``main`` too.
+    """
+    t_main = time.perf_counter()
+    age = _process_age()
+    startup = None if age is None or started is None else max(0.0, age - (t_main - started))
     parser = build_parser()
     args = parser.parse_args(argv)
     for name in ("trials", "seeds", "eval_every"):
@@ -129,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .dashboard import TensorBoardLogger
 
-    t_start = time.perf_counter()
+    t_imported = time.perf_counter()
     if args.resume:
         run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every", "set")
         given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
@@ -162,6 +181,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
             parser.error(f"run folder {run_dir!r} already holds a run; pick another --name or --resume it")
         trainer = Trainer(config)
+    t_ready = time.perf_counter()
     config = trainer.config
     os.makedirs(run_dir, exist_ok=True)
     write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
@@ -214,7 +234,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     t_fig = time.perf_counter()
     logger.close(trainer)
     trainer.timing.logging += time.perf_counter() - t_fig
-    wall = time.perf_counter() - t_start
 
     first, last = trainer.history[0], trainer.history[-1]
     rows = [("member", "velocity error: initial", "final", "site error mean", "max", "skipped")]
@@ -231,10 +250,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     print(_table(rows))
     tm = trainer.timing
-    print(
-        f"wall time {wall:.1f} s: learning loop {tm.loop:.2f} s, physics {tm.physics:.2f} s, "
-        f"evaluation {tm.evaluation:.2f} s, logging and figures {tm.logging:.2f} s, start-up {tm.startup:.2f} s"
-    )
+    now = time.perf_counter()
+    parts = [
+        ("Python start-up", startup),
+        ("imports", (t_main - started if started is not None else 0.0) + (t_imported - t_main)),
+        ("set-up", t_ready - t_imported),
+        ("learning loop", tm.loop),
+        ("physics", tm.physics),
+        ("evaluation", tm.evaluation),
+        ("logging and figures", tm.logging),
+    ]
+    parts = [(name, x) for name, x in parts if x is not None]
+    total = (now - started if started is not None else now - t_main) + (startup or 0.0)
+    parts.append(("other", max(0.0, total - sum(x for _, x in parts))))
+    scope = "whole process" if started is not None and startup is not None else "since main() started"
+    print(f"wall time {total:.1f} s ({scope}): " + ", ".join(f"{name} {x:.2f} s" for name, x in parts))
     print(f"TensorBoard: tensorboard --logdir {args.logdir if not args.resume else os.path.dirname(run_dir)}")
     return 0
 

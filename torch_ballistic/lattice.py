@@ -29,6 +29,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from . import compiled as _compiled
+
 __all__ = ["ExtendedKohonenMap", "SKIP_THRESHOLD"]
 
 #: A trial with ‖v‖² at or below this teaches A nothing (DESIGN.md §3, step 4).
@@ -42,6 +44,15 @@ _MAX_TABLE_SITES = 2048
 
 def _is_real(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
+
+
+def _param_table(np, params: tuple) -> object:
+    """The kernels' (E|1, 4) float64 array of ε, ε′, σ, σ′ from floats or (E|1, 1) tensors."""
+    if all(isinstance(p, float) for p in params):
+        return np.array([params], dtype=np.float64)
+    cols = [p if isinstance(p, Tensor) else torch.tensor([[p]], dtype=torch.float64) for p in params]
+    cols = torch.broadcast_tensors(*(c.to("cpu", torch.float64) for c in cols))
+    return torch.cat(cols, dim=-1).contiguous().numpy()
 
 
 def _grid(shape: tuple[int, ...]) -> Tensor:
@@ -280,6 +291,30 @@ class ExtendedKohonenMap(nn.Module):
             return self.grid_dist2[s]
         return (self.grid - self.grid[s][..., None, :]).square().sum(-1).to(self.w.dtype)
 
+    # ------------------------------------------------------------ execution
+
+    def _compiled_ok(self, *tensors: Tensor) -> bool:
+        """Whether the compiled CPU kernels run this call: CPU buffers, contiguous, numba present."""
+        if self.w.device.type != "cpu" or not (self.w.is_contiguous() and self.A.is_contiguous()):
+            return False
+        if any(t.device.type != "cpu" for t in tensors):
+            return False
+        return _compiled.available()
+
+    def _A_flat(self):
+        """A as the kernels take it: an (E, R, out·vel) numpy view of the buffer."""
+        A = self._buffers["A"]
+        return A.numpy().reshape(A.shape[0], A.shape[1], -1)
+
+    def _shape3(self):
+        """The lattice shape padded to 3 axes, as the kernels take it."""
+        shape3 = self.__dict__.get("_shape3_cache")
+        if shape3 is None:
+            np = _compiled.kernels().np
+            shape3 = np.array([*self.shape, *([1] * (3 - len(self.shape)))], dtype=np.int64)
+            self.__dict__["_shape3_cache"] = shape3
+        return shape3
+
     # ------------------------------------------------------------ the learner
 
     @torch.no_grad()
@@ -288,32 +323,42 @@ class ExtendedKohonenMap(nn.Module):
 
         Args:
             theta: (E, ..., in_features), (1, ..., in_features) or (in_features,)
-                joint configurations θ [rad].
+                joint configurations θ [rad], finite.
 
         Returns:
             (E, ...) int64 site indices into the R sites (row-major over ``shape``);
             ties go to the lowest index.
 
-        Memory: an (E, B, R, in_features) intermediate for B batch points; split very
-        large batches.
+        Memory (torch path, e.g. CUDA): an (E, B, R, in_features) intermediate for B
+        batch points; split very large batches.
         """
         theta = self._batched(theta, "theta", self.in_features, "joint")
+        if self._compiled_ok(theta):
+            batch = theta.shape[1:-1]
+            th = theta.reshape(theta.shape[0], -1, self.in_features).contiguous()
+            out = torch.empty(self.ensemble, th.shape[1], dtype=torch.int64)
+            if not _compiled.kernels().winners(self.w.numpy(), th.numpy(), out.numpy()):
+                self._check_values({"theta": theta}, {})
+            return out.reshape(self.ensemble, *batch)
+        self._check_values({"theta": theta}, {})
         return self._winner(theta)
 
     def _winner(self, theta: Tensor) -> Tensor:
+        """(E, *batch) winners of theta (E|1, *batch, in): argmin_r ‖w_r − θ‖² (the torch path)."""
         lead, batch = theta.shape[0], theta.shape[1:-1]
         points = theta.reshape(lead, -1, 1, self.in_features)  # (E', B, 1, in)
-        dist = torch.linalg.vector_norm(self.w[:, None] - points, dim=-1)  # (E, B, R) ‖w_r − θ‖
-        return dist.argmin(-1).reshape(self.ensemble, *batch)
+        dist2 = (self.w[:, None] - points).square().sum(-1)  # (E, B, R) ‖w_r − θ‖²
+        return dist2.argmin(-1).reshape(self.ensemble, *batch)
 
     def forward(self, theta: Tensor, u: Tensor) -> Tensor:
         """The torque pulse of the winning site, τ = A_s u (13.4).
 
-        Plain torch, differentiable in u (the winner search is not).
+        Differentiable in u (the winner search is not). On the CPU, without a
+        gradient to track, the compiled kernel runs (same result).
 
         Args:
             theta: (E, *batch, in_features), leading 1 or 1-D as in the class
-                docstring; joint configurations θ [rad].
+                docstring; joint configurations θ [rad], finite.
             u: (E, *batch_u, velocity_features), leading 1 or 1-D; desired
                 end-effector velocities [m/s]. ``batch`` and ``batch_u`` broadcast.
 
@@ -322,6 +367,19 @@ class ExtendedKohonenMap(nn.Module):
         """
         theta = self._batched(theta, "theta", self.in_features, "joint")
         u = self._batched(u, "u", self.velocity_features, "velocity")
+        batch, batch_u = theta.shape[1:-1], u.shape[1:-1]
+        if (
+            not (u.requires_grad and torch.is_grad_enabled())
+            and (batch_u == batch or not batch_u)
+            and self._compiled_ok(theta, u)
+        ):
+            th = theta.reshape(theta.shape[0], -1, self.in_features).contiguous()
+            uu = u.reshape(u.shape[0], -1, self.velocity_features).contiguous()
+            tau = torch.empty(self.ensemble, th.shape[1], self.out_features, dtype=self.dtype)
+            if not _compiled.kernels().forward(self.w.numpy(), self._A_flat(), th.numpy(), uu.numpy(), tau.numpy()):
+                self._check_values({"theta": theta}, {})
+            return tau.reshape(self.ensemble, *batch, self.out_features)
+        self._check_values({"theta": theta}, {})
         with torch.no_grad():
             s = self._winner(theta)  # (E, *batch)
         members = self._members.reshape(-1, *([1] * (s.ndim - 1)))
@@ -333,6 +391,37 @@ class ExtendedKohonenMap(nn.Module):
         elif n_t > n_u:
             u = u.reshape(u.shape[0], *([1] * (n_t - n_u)), *u.shape[1:])
         return (A_s * u[..., None, :]).sum(-1)
+
+    def _rule(self, s: Tensor, theta: Tensor, tau: Tensor, v: Tensor, eps, eps_out, sigma, sigma_out) -> Tensor:
+        """(13.5)–(13.7) for winners s (E,), in place: the torch execution of the rule.
+
+        theta (E|1, in), tau (E|1, out), v (E|1, vel); parameters python floats or
+        (E|1, 1) tensors, already checked. Returns (E,) skip flags.
+        """
+        w, A, dist2 = self.w, self.A, self.grid_dist2
+        E, R = self.ensemble, self.n_sites
+        c = self._neighbourhood_coefficient(sigma)
+        c_out = self._neighbourhood_coefficient(sigma_out)
+        theta_row = theta[:, None, :]  # (E|1, 1, in)
+        v_row = v[:, None, :]  # (E|1, 1, vel)
+        A_s = A[self._members, s]  # (E, out, vel)
+        # (13.5): A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ, or A_s where ‖v‖² ≤ 1e-12.
+        vv = (v * v).sum(-1, keepdim=True)  # (E|1, 1) ‖v‖²
+        skipped = vv <= SKIP_THRESHOLD
+        # torch.div rounds once for a python ε′ too (``ε′ / vv`` would compute ε′ · (1/vv)),
+        # so python-number and tensor parameters give bit-identical results.
+        gain = torch.div(eps_out, vv).masked_fill_(skipped, 0.0)  # (E|1, 1) ε′/‖v‖²
+        error = tau - torch.linalg.vecdot(A_s, v_row)  # (E, out) τ − A_s v
+        A_star = torch.addcmul(A_s, (error * gain)[:, :, None], v_row)  # (E, out, vel)
+        # Neighbourhoods over the lattice, h_rs = exp(c ‖r − s‖²) with c = −1/(2σ²).
+        d2 = dist2[s] if dist2 is not None else self._dist2_row(s)  # (E, R) ‖r − s‖²
+        h = torch.mul(d2, c).exp_()  # (E, R)
+        h_out = torch.mul(d2, c_out).exp_()  # (E, R)
+        # (13.6) and (13.7) as lerps, x ← x + weight (target − x).
+        w.lerp_(theta_row, (h * eps).view(E, R, 1))
+        A.lerp_(A_star[:, None], h_out.view(E, R, 1, 1))
+        skipped = skipped.view(-1)
+        return skipped if skipped.shape[0] == E else skipped.expand(E)
 
     @torch.no_grad()
     def update_(
@@ -359,7 +448,12 @@ class ExtendedKohonenMap(nn.Module):
 
         ‖r − s‖ the distance of lattice coordinates, and σ = 0 meaning h_rs = δ_rs.
         A member whose ‖v‖² ≤ 1e-12 takes A* = A_s (the trial teaches A nothing);
-        its w is still updated.
+        its w is still updated. This is the reference of the rule; :meth:`learn_`
+        runs many trials of it at once.
+
+        On the CPU the compiled kernel runs (see :mod:`torch_ballistic._compiled`:
+        separable neighbourhoods, weights below 1e−290 taken as 0); elsewhere torch
+        operations. Both agree to rounding.
 
         Args:
             theta: (E, in_features), (1, in_features) or (in_features,) the trial's
@@ -376,17 +470,16 @@ class ExtendedKohonenMap(nn.Module):
             sigma: σ ≥ 0 [lattice spacings], likewise.
             sigma_out: σ′ ≥ 0 [lattice spacings], likewise.
             validate: check θ, u, τ, v for non-finite values and tensor parameters
-                for their ranges (one fused check, one host sync). A loop that has
-                checked its inputs in bulk may pass ``False``. Shapes, dtypes and
-                python-number parameters are always checked (no sync).
+                for their ranges. A loop that has checked its inputs in bulk may
+                pass ``False``. Shapes, dtypes and python-number parameters are
+                always checked.
 
         Returns:
             (E,) bool: which members' trial was skipped by the ‖v‖² ≤ 1e-12 rule.
 
         Nothing is written unless every check passes.
         """
-        buffers = self._buffers
-        w, A, dist2 = buffers["w"], buffers["A"], buffers["grid_dist2"]
+        w = self.w
         theta = self._trial(theta, "theta", self.in_features, "joint", w)
         u = self._trial(u, "u", self.velocity_features, "velocity", w)
         tau = self._trial(tau, "tau", self.out_features, "torque", w)
@@ -395,41 +488,206 @@ class ExtendedKohonenMap(nn.Module):
         eps_out = self._param(eps_out, "eps_out", None)
         sigma = self._param(sigma, "sigma", None)
         sigma_out = self._param(sigma_out, "sigma_out", None)
-        if validate:
-            self._check_values(
-                {"theta": theta, "u": u, "tau": tau, "v": v},
-                {
-                    "eps": (eps, 1.0),
-                    "eps_out": (eps_out, None),
-                    "sigma": (sigma, None),
-                    "sigma_out": (sigma_out, None),
-                },
+        arrays = {"theta": theta, "u": u, "tau": tau, "v": v}
+        params = {"eps": (eps, 1.0), "eps_out": (eps_out, None), "sigma": (sigma, None), "sigma_out": (sigma_out, None)}
+        if self._compiled_ok(theta, u, tau, v):
+            K = _compiled.kernels()
+            table = _param_table(K.np, (eps, eps_out, sigma, sigma_out))  # (E|1, 4)
+            skipped = torch.empty(self.ensemble, dtype=torch.bool)
+            status = K.update(
+                w.numpy(),
+                self._A_flat(),
+                theta.contiguous().numpy(),
+                u.contiguous().numpy(),
+                tau.contiguous().numpy(),
+                v.contiguous().numpy(),
+                table,
+                self._shape3(),
+                skipped.numpy(),
+                validate,
             )
-        c = self._neighbourhood_coefficient(sigma)
-        c_out = self._neighbourhood_coefficient(sigma_out)
+            if status != _compiled.OK:
+                self._check_values(arrays, params)
+                raise ValueError("update_: inputs or parameters out of range")  # pragma: no cover
+            return skipped
+        if validate:
+            self._check_values(arrays, params)
+        s = self._winner(theta[:, None, :]).view(self.ensemble)  # (E,)
+        return self._rule(s, theta, tau, v, eps, eps_out, sigma, sigma_out)
 
-        E, R = self.ensemble, self.n_sites  # w: (E, R, in), A: (E, R, out, vel)
-        theta_row = theta[:, None, :]  # (E|1, 1, in)
-        v_row = v[:, None, :]  # (E|1, 1, vel)
-        s = torch.linalg.vector_norm(w - theta_row, dim=-1).argmin(-1)  # (E,) winners
-        A_s = A[buffers["_members"], s]  # (E, out, vel)
-        # (13.5): A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ, or A_s where ‖v‖² ≤ 1e-12.
-        vv = (v * v).sum(-1, keepdim=True)  # (E|1, 1) ‖v‖²
-        skipped = vv <= SKIP_THRESHOLD
-        # torch.div rounds once for a python ε′ too (``ε′ / vv`` would compute ε′ · (1/vv)),
-        # so python-number and tensor parameters give bit-identical results.
-        gain = torch.div(eps_out, vv).masked_fill_(skipped, 0.0)  # (E|1, 1) ε′/‖v‖²
-        error = tau - torch.linalg.vecdot(A_s, v_row)  # (E, out) τ − A_s v
-        A_star = torch.addcmul(A_s, (error * gain)[:, :, None], v_row)  # (E, out, vel)
-        # Neighbourhoods over the lattice, h_rs = exp(c ‖r − s‖²) with c = −1/(2σ²).
-        d2 = dist2[s] if dist2 is not None else self._dist2_row(s)  # (E, R) ‖r − s‖²
-        h = torch.mul(d2, c).exp_()  # (E, R)
-        h_out = torch.mul(d2, c_out).exp_()  # (E, R)
-        # (13.6) and (13.7) as lerps, x ← x + weight (target − x).
-        w.lerp_(theta_row, (h * eps).view(E, R, 1))
-        A.lerp_(A_star[:, None], h_out.view(E, R, 1, 1))
-        skipped = skipped.view(-1)
-        return skipped if skipped.shape[0] == E else skipped.expand(E)
+    def _schedule_values(self, x, name: str, upper: float | None, N: int) -> Tensor:
+        """A learn_ parameter as a float64 (N, E|1) tensor; python numbers checked here."""
+        E = self.ensemble
+        if _is_real(x):
+            self._param(x, name, upper)
+            return torch.full((N, 1), float(x), dtype=torch.float64)
+        if not isinstance(x, Tensor):
+            raise TypeError(
+                f"{name} must be a python number or a tensor of shape ({N},) (per trial), ({N}, {E}) "
+                f"(per trial and member) or (1, {E}) (per member); got {type(x).__name__}"
+            )
+        if not x.is_floating_point():
+            raise TypeError(f"{name} must be a floating tensor; got dtype {x.dtype}")
+        shape = tuple(x.shape)
+        if shape in ((), (1,)):
+            x = x.reshape(1, 1).expand(N, 1)
+        elif shape == (N,):
+            x = x.reshape(N, 1)
+        elif len(shape) == 2 and shape[0] in (1, N) and shape[1] in (1, E):
+            x = x.expand(N, shape[1])
+        else:
+            raise ValueError(
+                f"{name} must be a python number or a tensor of shape ({N},) (per trial), ({N}, {E}) "
+                f"(per trial and member) or (1, {E}) (per member) for N = {N} trials and E = {E} members; "
+                f"got shape {shape}"
+            )
+        return x.to(device="cpu", dtype=torch.float64)
+
+    @torch.no_grad()
+    def learn_(
+        self,
+        theta: Tensor,
+        u: Tensor,
+        P: Tensor,
+        *,
+        eps,
+        eps_out,
+        sigma,
+        sigma_out,
+        validate: bool = True,
+        out: tuple[Tensor, Tensor] | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """N trials per member with a linear plant, in place: the rule of :meth:`update_`
+        applied trial after trial.
+
+        Trial t of member e: s = argmin_r ‖w_r − θ_t‖, τ = A_s u_t (13.4), the plant's
+        response v = P_t τ (the arm at rest: P = J M⁻¹), then (13.5)–(13.7) with the
+        parameters of trial t. The result equals calling :meth:`forward` and
+        :meth:`update_` for t = 0 … N−1 (to rounding). On the CPU one compiled call
+        runs all N trials (members in parallel threads); elsewhere a loop of torch
+        operations without host synchronisation.
+
+        Args:
+            theta: (N, E, in_features) joint configurations θ [rad].
+            u: (N, E, velocity_features) desired velocities [m/s].
+            P: (N, E, velocity_features, out_features) the plant at each trial: v = P τ
+                [m/s per N·m·s].
+            eps, eps_out, sigma, sigma_out: ε ∈ [0, 1], ε′, σ, σ′ ≥ 0 per trial: python
+                numbers, or float tensors of shape (N,) (per trial), (N, E) (per trial
+                and member) or (1, E) (per member) — e.g. a schedule's ``values``.
+            validate: check θ, u, P for non-finite values and tensor parameters for
+                their ranges before the first trial.
+            out: optional (v, skipped) tensors of shapes (N, E, velocity_features) and
+                (N, E) bool to write the results into.
+
+        Returns:
+            (v, skipped): (N, E, velocity_features) the velocities produced, and (N, E)
+            bool the trials skipped by the ‖v‖² ≤ 1e-12 rule.
+
+        Nothing is written unless every check passes.
+        """
+        E, n, m, k = self.ensemble, self.in_features, self.out_features, self.velocity_features
+        w = self.w
+        theta = self._floating(theta, "theta", w)
+        N = theta.shape[0] if theta.ndim == 3 else None
+        for name, x, shape, meaning in (
+            ("theta", theta, (N, E, n), f"{n} joint components"),
+            ("u", u, (N, E, k), f"{k} velocity components"),
+            ("P", P, (N, E, k, m), f"{k} x {m}: velocity per torque"),
+        ):
+            if not isinstance(x, Tensor) or tuple(x.shape) != shape or N is None:
+                got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+                want = "(N, E, ...)".replace("...", ", ".join(map(str, shape[2:]))) if N is None else str(shape)
+                raise ValueError(f"{name} must have shape {want} (N trials, E = {E} members, {meaning}); got {got}")
+        u = self._floating(u, "u", w)
+        P = self._floating(P, "P", w)
+        table = torch.stack(
+            torch.broadcast_tensors(
+                *(
+                    self._schedule_values(x, name, upper, N)
+                    for x, name, upper in (
+                        (eps, "eps", 1.0),
+                        (eps_out, "eps_out", None),
+                        (sigma, "sigma", None),
+                        (sigma_out, "sigma_out", None),
+                    )
+                )
+            ),
+            dim=-1,
+        ).contiguous()  # (N, E|1, 4) ε, ε′, σ, σ′
+        if out is None:
+            v_out = torch.empty(N, E, k, dtype=self.dtype, device=self.device)
+            skipped_out = torch.empty(N, E, dtype=torch.bool, device=self.device)
+        else:
+            v_out, skipped_out = out
+            if (
+                not isinstance(v_out, Tensor)
+                or not isinstance(skipped_out, Tensor)
+                or tuple(v_out.shape) != (N, E, k)
+                or tuple(skipped_out.shape) != (N, E)
+                or v_out.dtype != self.dtype
+                or skipped_out.dtype != torch.bool
+                or v_out.device != self.device
+                or skipped_out.device != self.device
+            ):
+                raise ValueError(
+                    f"out must be (v, skipped) tensors of shapes ({N}, {E}, {k}) {self.dtype} and ({N}, {E}) "
+                    f"bool on {self.device}"
+                )
+        arrays = {"theta": theta, "u": u, "P": P}
+        if (
+            self._compiled_ok(theta, u, P)
+            and v_out.is_contiguous()
+            and skipped_out.is_contiguous()
+            and v_out.device.type == "cpu"
+        ):
+            K = _compiled.kernels()
+            kernel = K.learn_parallel if E > 1 and _compiled.threads() > 1 else K.learn_serial
+            status = kernel(
+                w.numpy(),
+                self._A_flat(),
+                theta.contiguous().numpy(),
+                u.contiguous().numpy(),
+                P.contiguous().numpy(),
+                table.numpy(),
+                self._shape3(),
+                v_out.numpy(),
+                skipped_out.numpy(),
+                validate,
+            )
+            if status != _compiled.OK:
+                self._learn_checks(arrays, table)
+                raise ValueError("learn_: inputs or parameters out of range")  # pragma: no cover
+            return v_out, skipped_out
+        if validate:
+            self._learn_checks(arrays, table)
+        table = table.to(device=self.device, dtype=self.dtype)
+        columns = table.unbind(-1)  # 4 × (N, E|1)
+        for t in range(N):
+            th, u_t = theta[t], u[t]  # (E, n), (E, k)
+            s = self._winner(th[:, None, :]).view(E)
+            A_s = self.A[self._members, s]  # (E, m, k)
+            tau = (A_s * u_t[:, None, :]).sum(-1)  # (13.4) τ = A_s u
+            v = torch.sum(P[t] * tau[:, None, :], -1, out=v_out[t])  # the plant: v = P τ
+            eps_t, eo_t, sg_t, so_t = (col[t].reshape(-1, 1) for col in columns)
+            skipped_out[t] = self._rule(s, th, tau, v, eps_t, eo_t, sg_t, so_t)
+        return v_out, skipped_out
+
+    def _learn_checks(self, arrays: dict[str, Tensor], table: Tensor) -> None:
+        """learn_'s value checks (one sync); raises naming the argument."""
+        self._check_values(arrays, {})
+        names = ("eps", "eps_out", "sigma", "sigma_out")
+        for j, (name, upper) in enumerate(zip(names, (1.0, None, None, None), strict=True)):
+            col = table[..., j]
+            top = math.inf if upper is None else upper
+            bad = ~(torch.isfinite(col) & (col >= 0) & (col <= top))
+            if bool(bad.any()):
+                valid = f"[0, {upper}]" if upper is not None else "[0, inf)"
+                first = tuple(int(i) for i in bad.nonzero()[0])
+                raise ValueError(
+                    f"{name} must be finite and in {valid}; got {float(col[first])!r} at trial {first[0]}"
+                    + (f", member {first[1]}" if col.shape[1] > 1 else "")
+                )
 
     # --------------------------------------------------------- initialization
 

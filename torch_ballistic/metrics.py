@@ -17,7 +17,7 @@ from torch import Tensor
 
 from .lattice import ExtendedKohonenMap
 
-__all__ = ["fibonacci_sphere", "site_errors", "velocity_error"]
+__all__ = ["fibonacci_sphere", "impulse_matrices", "site_errors", "velocity_error"]
 
 _EVAL_ELEMENTS = 1 << 21  # velocity components evaluated at once
 _EVAL_CONFIGS = 1 << 14  # arm configurations per batched arm call
@@ -62,8 +62,31 @@ def _check(lattice, arm, what: str) -> tuple[torch.dtype, torch.device]:
     return dtype, device
 
 
+def _impulse(impulse, w: Tensor, name: str) -> Tensor:
+    """A given A(w_r) of shape (E, R, 3, 3), cast like w."""
+    if not isinstance(impulse, Tensor) or tuple(impulse.shape) != (*w.shape[:2], 3, 3):
+        got = tuple(impulse.shape) if isinstance(impulse, Tensor) else type(impulse).__name__
+        raise ValueError(
+            f"{name}: impulse must be A(w_r) of shape {(*w.shape[:2], 3, 3)} (members, sites, 3, 3); got {got}"
+        )
+    return impulse.to(device=w.device, dtype=w.dtype)
+
+
 @torch.no_grad()
-def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) -> Tensor:
+def impulse_matrices(lattice: ExtendedKohonenMap, arm) -> Tensor:
+    """A(w_r) = ``arm.impulse_matrix(w_r)`` for every member and site, in batches of
+    members: (E, R, 3, 3) in the arm's dtype and on its device. Pass it as ``impulse=``
+    to :func:`velocity_error` and :func:`site_errors` to evaluate the arm once for both."""
+    dtype, device = _check(lattice, arm, "impulse_matrices")
+    w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
+    chunk = max(1, _EVAL_CONFIGS // w.shape[1])
+    return torch.cat([arm.impulse_matrix(w[e0 : e0 + chunk]) for e0 in range(0, w.shape[0], chunk)])
+
+
+@torch.no_grad()
+def velocity_error(
+    lattice: ExtendedKohonenMap, arm, n_directions: int = 128, *, impulse: Tensor | None = None
+) -> Tensor:
     """The mean velocity error ⟨‖v − u‖⟩ of every member (the quantity of Fig. 13.10).
 
     For each site r and each of ``n_directions`` unit vectors u of
@@ -80,7 +103,10 @@ def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) ->
         lattice: the map; its buffers are cast to the arm's dtype and device.
         arm: provides ``n_joints`` (= 3), ``pulse_response(theta (..., 3), tau
             (..., 3)) -> (..., 3)`` and optionally ``dtype``, ``device``.
-        n_directions: the number of unit directions u (DESIGN.md asks for >= 64).
+        n_directions: the number of unit directions u (at least 64 are recommended).
+        impulse: optionally A(w_r) = ``arm.impulse_matrix(lattice.w)``, (E, R, 3, 3),
+            computed already (e.g. for :func:`site_errors` too): then v = A(w_r)⁻¹ A_r u
+            by a solve, and the arm is not evaluated again.
 
     Returns:
         (E,) the velocity error of each member [m/s per m/s, dimensionless], in the
@@ -89,6 +115,8 @@ def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) ->
     if not isinstance(n_directions, numbers.Integral) or isinstance(n_directions, bool) or n_directions < 1:
         raise ValueError(f"n_directions must be a positive int (DESIGN.md asks for >= 64); got {n_directions!r}")
     dtype, device = _check(lattice, arm, "velocity_error")
+    if impulse is not None:
+        impulse = _impulse(impulse, lattice.w.to(device=device, dtype=dtype), "velocity_error")
     u = fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (n, 3)
     w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
     A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
@@ -99,11 +127,13 @@ def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) ->
     means = []
     for e0 in range(0, w.shape[0], chunk):
         w_c, A_c = w[e0 : e0 + chunk], A[e0 : e0 + chunk]
-        if hasattr(arm, "pulse_matrix"):
-            P = arm.pulse_matrix(w_c)  # (c, R, 3, 3) J M⁻¹
+        if impulse is not None:
+            PA = torch.linalg.solve(impulse[e0 : e0 + chunk], A_c)  # (c, R, 3, 3) A(w_r)⁻¹ A_r
+        elif hasattr(arm, "pulse_matrix"):
+            PA = arm.pulse_matrix(w_c) @ A_c  # (c, R, 3, 3) J M⁻¹ A_r
         else:
-            P = arm.pulse_response(w_c[:, :, None, :], pulses).mT  # column j = P e_j
-        D = P @ A_c - torch.eye(3, dtype=dtype, device=device)  # (c, R, 3, 3) P A_r − I
+            PA = arm.pulse_response(w_c[:, :, None, :], pulses).mT @ A_c  # column j of P = P e_j
+        D = PA - torch.eye(3, dtype=dtype, device=device)  # (c, R, 3, 3) P A_r − I
         c = D.shape[0]
         err = (D.reshape(-1, 3) @ u.T).reshape(c, R, 3, n_directions)  # (c, R, 3, n) v − u, one GEMM
         means.append(err.square().sum(2).sqrt().mean(dim=(1, 2)))  # ⟨‖v − u‖⟩ per member
@@ -111,13 +141,14 @@ def velocity_error(lattice: ExtendedKohonenMap, arm, n_directions: int = 128) ->
 
 
 @torch.no_grad()
-def site_errors(lattice: ExtendedKohonenMap, arm) -> Tensor:
+def site_errors(lattice: ExtendedKohonenMap, arm, *, impulse: Tensor | None = None) -> Tensor:
     """The site errors e_r = ‖A_r − A(w_r)‖_F (Figs 13.7–13.8).
 
     Args:
         lattice: the map; its buffers are cast to the arm's dtype and device.
         arm: provides ``n_joints`` (= 3), ``impulse_matrix(theta (..., 3)) ->
             (..., 3, 3)`` A(θ) = M J⁻¹ and optionally ``dtype``, ``device``.
+        impulse: optionally A(w_r), (E, R, 3, 3), computed already.
 
     Returns:
         (E, R) e_r of every member and site [units of A], in the lattice's dtype and
@@ -126,6 +157,9 @@ def site_errors(lattice: ExtendedKohonenMap, arm) -> Tensor:
     dtype, device = _check(lattice, arm, "site_errors")
     w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
     A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
+    if impulse is not None:
+        error = torch.linalg.matrix_norm(A - _impulse(impulse, w, "site_errors"))
+        return error.to(device=lattice.device, dtype=lattice.dtype)
     chunk = max(1, _EVAL_CONFIGS // w.shape[1])
     error = torch.cat(
         [

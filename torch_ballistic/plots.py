@@ -159,8 +159,13 @@ def _check_table(table: Any) -> _Area:
 # --------------------------------------------------------------------------- helpers
 
 
-def _new_figure(figsize: tuple[float, float]) -> Figure:
-    fig = Figure(figsize=figsize, dpi=DPI, layout="constrained")
+def _new_figure(figsize: tuple[float, float], **margins: float) -> Figure:
+    """A figure with its own Agg canvas and fixed margins (fractions of the figure).
+
+    Fixed margins instead of a layout engine: constrained layout measures every
+    text on every draw and doubled the cost of drawing these figures."""
+    fig = Figure(figsize=figsize, dpi=DPI)
+    fig.subplots_adjust(**margins)
     FigureCanvasAgg(fig)
     return fig
 
@@ -254,7 +259,7 @@ def lattice_map(
     xy = _check_tips(tips, dims)
     area = _check_table(table)
 
-    fig = _new_figure(FIGSIZE_TABLE)
+    fig = _new_figure(FIGSIZE_TABLE, left=0.17, right=0.96, bottom=0.1, top=0.94)
     ax = fig.add_subplot()
     _draw_table_and_base(ax, area)
     links = lattice_links(dims)
@@ -302,7 +307,7 @@ def test_movements(
         raise ValueError(f"scale must be a positive number of metres per m/s; got {scale!r}")
     area = _check_table(table)
 
-    fig = _new_figure(FIGSIZE_TABLE)
+    fig = _new_figure(FIGSIZE_TABLE, left=0.17, right=0.96, bottom=0.17, top=0.94)
     ax = fig.add_subplot()
     _draw_table_and_base(ax, area)
     ax.scatter(xy[:, 0], xy[:, 1], s=2, color="0.6", zorder=2)
@@ -324,7 +329,8 @@ def test_movements(
             Line2D([], [], color=COLOR_X, linewidth=2, label="desired +x"),
             Line2D([], [], color=COLOR_Y, linewidth=2, label="desired +y"),
         ],
-        loc="outside lower center",
+        loc="lower center",
+        bbox_to_anchor=(0.5, 0.01),
         ncols=3,
         fontsize=9,
         frameon=False,
@@ -377,7 +383,7 @@ def error_surface(
     area = _check_table(table)
 
     fig = _new_figure(FIGSIZE_SURFACE)
-    ax = fig.add_subplot(projection="3d")
+    ax = fig.add_axes((0.14, 0.07, 0.84, 0.86), projection="3d")
     lo, hi = float(err.min()), float(err.max())
     norm_kw = dict(cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1.0)
 
@@ -420,7 +426,7 @@ def error_surface(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_zlabel(ERROR_LABEL, labelpad=6)
-    fig.colorbar(mappable, ax=ax, shrink=0.55, pad=0.0, location="left")
+    fig.colorbar(mappable, cax=fig.add_axes((0.07, 0.22, 0.025, 0.5)), location="left")
     if title is not None:
         ax.set_title(title)
     return fig
@@ -498,7 +504,7 @@ def velocity_error_curves(
     color_of = dict(zip(groups, colors, strict=True))
     members = {g: sum(_group_of(label) == g for label, _, _ in runs) for g in groups}
 
-    fig = _new_figure(FIGSIZE_CURVES)
+    fig = _new_figure(FIGSIZE_CURVES, left=0.13, right=0.97, bottom=0.12, top=0.92)
     ax = fig.add_subplot()
     handles = {}
     for label, t, e in runs:

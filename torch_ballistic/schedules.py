@@ -173,10 +173,24 @@ class ExponentialSchedule:
             steps = self.t_max
         if not isinstance(steps, numbers.Integral) or isinstance(steps, bool) or steps < 0:
             raise ValueError(f"steps must be an int >= 0; got {steps!r}")
-        values = [x for step in range(int(steps)) for x in self._values(step)]
+        return self.values(0, int(steps), dtype=dtype, device=device)
+
+    def values(self, start: int, stop: int, *, dtype=torch.float64, device=None) -> Tensor:
+        """The values x(start) … x(stop − 1), for a loop that runs trials [start, stop)
+        at once; ``values(start, stop)[i]`` equals ``self(start + i)`` exactly.
+
+        Returns:
+            (stop − start,) for a scalar schedule, (stop − start, E) for a per-member one.
+        """
+        for name, x in (("start", start), ("stop", stop)):
+            if not isinstance(x, numbers.Integral) or isinstance(x, bool) or x < 0:
+                raise ValueError(f"{name} must be an int >= 0; got {x!r}")
+        if stop < start:
+            raise ValueError(f"stop must be >= start; got start={start}, stop={stop}")
+        values = [x for step in range(int(start), int(stop)) for x in self._values(step)]
         if device is None:
             device = self.initial.device if isinstance(self.initial, Tensor) else "cpu"
-        return self._shaped(values, (int(steps),), device).to(dtype)
+        return self._shaped(values, (int(stop) - int(start),), device).to(dtype)
 
     def __repr__(self) -> str:
         def show(x):

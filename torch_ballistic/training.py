@@ -42,7 +42,7 @@ from typing import Any
 import torch
 
 from .arm import Arm, Table
-from .lattice import SKIP_THRESHOLD, ExtendedKohonenMap
+from .lattice import ExtendedKohonenMap
 from .schedules import ExponentialSchedule
 
 __all__ = [
@@ -265,100 +265,7 @@ def schedules(config: TrainConfig) -> dict[str, ExponentialSchedule]:
     }
 
 
-def step_parameters(config: TrainConfig, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """(t_max, E, 5) what :func:`lean_step` needs at each trial, per member:
-    ε′, ln ε, 0, c, c′ with c = −1/(2σ²), c′ = −1/(2σ′²) (−max where σ = 0), so that
-    ε h_rs = exp(ln ε + c ‖r − s‖²) and h′_rs = exp(0 + c′ ‖r − s‖²)."""
-    t_max, E = config.trials, config.ensemble
-    cols = {
-        name: sched.table(t_max, dtype=torch.float64).reshape(t_max, -1).expand(t_max, E)
-        for name, sched in schedules(config).items()
-    }
-    cmax = torch.finfo(dtype).max
-
-    def coef(sigma: torch.Tensor) -> torch.Tensor:
-        s2 = sigma.square()
-        return torch.where(s2 > 0, -0.5 / s2.clamp_min(1e-300), torch.full_like(s2, -cmax)).clamp_min(-cmax)
-
-    table = torch.stack(
-        [
-            cols["eps_out"],
-            cols["eps"].log(),
-            torch.zeros_like(cols["eps"]),
-            coef(cols["sigma"]),
-            coef(cols["sigma_out"]),
-        ],
-        dim=-1,
-    )
-    return table.to(dtype=dtype, device=device).contiguous()
-
-
-# ------------------------------------------------------------------ the step
-
 _PHYSICS_BATCH = 16_384  # configurations per batched physics call
-
-
-def exp_floor(dtype: torch.dtype) -> float:
-    """The smallest exponent x whose exp(x) is a normal float (≈ −707 in float64, −86 in float32).
-
-    Far from the winner, ‖r − s‖²/(2σ²) grows into the thousands late in training;
-    exp of such arguments takes a slow path (and would be subnormal or zero). The
-    lean step clamps the exponents of h and h′ here, so those sites get weights of
-    about 1e−307 (1e−38 in float32) instead of 0 — a change of A and w far below
-    their rounding (it matters only for values below ~1e−290).
-    """
-    return math.log(torch.finfo(dtype).tiny) + 1.0
-
-
-def lean_step(
-    wT: torch.Tensor,
-    AT: torch.Tensor,
-    dist2: torch.Tensor,
-    theta: torch.Tensor,
-    u: torch.Tensor,
-    P: torch.Tensor,
-    eps_out: torch.Tensor,
-    base: torch.Tensor,
-    coef: torch.Tensor,
-    v_out: torch.Tensor,
-    skipped_out: torch.Tensor,
-    exp_floor: float,
-) -> None:
-    """One trial for every member, in place: (13.4) with v = P τ, then (13.5)–(13.7).
-
-    The lattice comes in a site-last layout (``wT[e, j, r] = w[e, r, j]``,
-    ``AT[e, 3i + k, r] = A[e, r, i, k]``), so that the updates (13.6)–(13.7) run
-    along contiguous rows of R sites, and the inputs come pre-shaped: the step
-    is a short fixed sequence of tensor operations with no host–device
-    synchronisation.
-
-    Args:
-        wT: (E, n, R), AT: (E, 3n, R) the lattice in site-last layout (updated in place).
-        dist2: (R, R) squared lattice distances.
-        theta: (E, n, 1) configurations θ; u: (E, 1, 3) desired velocities;
-        P: (E, 3, n) pulse-response matrices J M⁻¹ at θ;
-        eps_out: (E,) ε′; base: (E, 2, 1) ln ε, 0; coef: (E, 2, 1) c, c′ — this trial's
-            parameters (see :func:`step_parameters`)
-        v_out: (E, 3) receives the velocities produced;
-        skipped_out: (E,) receives the ‖v‖² ≤ 1e-12 flags.
-        exp_floor: lower bound of the exponents of h (see :func:`exp_floor`).
-    """
-    E, n, R = wT.shape
-    s = (wT - theta).square_().sum(1).argmin(-1, keepdim=True)  # (E, 1) winner: argmin ‖w_r − θ‖²
-    A_s = AT.gather(2, s[:, :, None].expand(E, 3 * n, 1)).view(E, n, 3)  # (E, n, 3)
-    tau = (A_s * u).sum(-1)  # (13.4) τ = A_s u, (E, n)
-    v = torch.sum(P * tau[:, None, :], -1, out=v_out)  # the arm: v = J M⁻¹ τ, (E, 3)
-    vv = (v * v).sum(-1)  # ‖v‖²
-    skipped = torch.le(vv, SKIP_THRESHOLD, out=skipped_out)
-    gain = torch.div(eps_out, vv).masked_fill_(skipped, 0.0)  # ε′/‖v‖², 0 for skipped trials
-    v_row = v[:, None, :]  # (E, 1, 3)
-    err = tau - (A_s * v_row).sum(-1)  # τ − A_s v
-    A_star = torch.addcmul(A_s, (err * gain[:, None])[:, :, None], v_row)  # (13.5)
-    d2 = dist2.index_select(0, s.view(E))  # (E, R) ‖r − s‖²
-    # both neighbourhoods in one exp: [ε h_rs, h′_rs] = exp([ln ε, 0] + [c, c′] ‖r − s‖²), (E, 2, R)
-    hh = torch.exp(torch.addcmul(base, d2[:, None, :], coef).clamp_min_(exp_floor))
-    wT.lerp_(theta, hh[:, 0:1])  # (13.6) w += ε h (θ − w)
-    AT.lerp_(A_star.view(E, 3 * n, 1), hh[:, 1:2])  # (13.7) A += h′ (A* − A)
 
 
 # ---------------------------------------------------------------- the trainer
@@ -407,11 +314,6 @@ def _sigint_deferred():
                 old(*received[0])
             elif old == signal.SIG_DFL:
                 raise KeyboardInterrupt
-
-
-def _flush_denormal_enabled() -> bool:
-    """Whether this thread flushes subnormal floats to zero (torch has no getter)."""
-    return float(torch.tensor([1e-310], dtype=torch.float64).mul(1.0)) == 0.0
 
 
 def _arm_spec(arm: Arm) -> dict[str, Any]:
@@ -466,7 +368,6 @@ class Trainer:
         )
         self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype)
         self.schedules = schedules(config)
-        self.params = step_parameters(config, self.dtype, self.device)  # (t_max, E, 5)
         self.trial = 0
         self.history: list[dict[str, Any]] = []
         self.timing = Timing()
@@ -533,16 +434,17 @@ class Trainer:
 
     def evaluate(self) -> Evaluation:
         """Measure the lattice now (DESIGN.md §4)."""
-        from .metrics import site_errors, velocity_error
+        from .metrics import impulse_matrices, site_errors, velocity_error
 
         t0 = time.perf_counter()
         lat = self.lattice
         t = min(self.trial, self.config.trials - 1)
         E = self.config.ensemble
+        impulse = impulse_matrices(lat, self.arm)  # (E, R, 3, 3) A(w_r): one physics pass for both measures
         ev = Evaluation(
             trial=self.trial,
-            velocity_error=velocity_error(lat, self.arm, n_directions=self.config.n_directions),
-            site_errors=site_errors(lat, self.arm),
+            velocity_error=velocity_error(lat, self.arm, n_directions=self.config.n_directions, impulse=impulse),
+            site_errors=site_errors(lat, self.arm, impulse=impulse),
             train_velocity_error=None,
             skipped=self.skipped.clone(),
             schedule={
@@ -606,47 +508,30 @@ class Trainer:
     def _stretch(self, stop: int, progress: Any) -> None:
         """Trials [trial, stop) of the current block, then the bookkeeping."""
         cfg, lat, b, start = self.config, self.lattice, self._block, self.trial
-        w, A, dist2 = lat.w, lat.A, lat.grid_dist2
-        E, R, n = w.shape
         t0 = time.perf_counter()
         done = 0
-        # Late in training the tails of h fall towards subnormals, which are very
-        # slow on x86; flushing them to zero changes results only below 1e-308.
-        flush = not _flush_denormal_enabled() and torch.set_flush_denormal(True)
         try:
-            with torch.no_grad():
-                if cfg.physics == "impulse":
-                    k0, k1 = start - self._block_start, stop - self._block_start
-                    views = zip(
-                        b["theta"][k0:k1, :, :, None].unbind(0),
-                        b["u"][k0:k1, :, None, :].unbind(0),
-                        b["P"][k0:k1].unbind(0),
-                        self.params[start:stop, :, 0].unbind(0),  # (E,) ε′
-                        self.params[start:stop, :, 1:3, None].unbind(0),  # (E, 2, 1) ln ε, 0
-                        self.params[start:stop, :, 3:5, None].unbind(0),  # (E, 2, 1) c, c′
-                        b["v"][k0:k1].unbind(0),
-                        b["skipped"][k0:k1].unbind(0),
-                        strict=True,
-                    )
-                    floor = exp_floor(self.dtype)
-                    # the lattice in site-last layout for the stretch, written back after it
-                    wT = w.transpose(1, 2).contiguous()  # (E, n, R)
-                    AT = A.permute(0, 2, 3, 1).contiguous().view(E, 3 * n, R)  # (E, 3n, R)
-                    try:
-                        for th, uu, P, eo, base, coef, v_out, s_out in views:
-                            lean_step(wT, AT, dist2, th, uu, P, eo, base, coef, v_out, s_out, floor)
-                            done += 1
-                    finally:
-                        w.copy_(wT.transpose(1, 2))
-                        A.copy_(AT.view(E, n, 3, R).permute(0, 3, 1, 2))
-                else:
-                    for t in range(start, stop):
-                        k = t - self._block_start
-                        b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
-                        done += 1
+            if cfg.physics == "impulse":
+                k0, k1 = start - self._block_start, stop - self._block_start
+                par = {
+                    name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
+                    for name, sched in self.schedules.items()
+                }  # (trials, 1 or E) per schedule
+                lat.learn_(
+                    b["theta"][k0:k1],
+                    b["u"][k0:k1],
+                    b["P"][k0:k1],
+                    **par,
+                    validate=False,  # the block's physics and the schedules were checked
+                    out=(b["v"][k0:k1], b["skipped"][k0:k1]),
+                )
+                done = stop - start
+            else:
+                for t in range(start, stop):
+                    k = t - self._block_start
+                    b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
+                    done += 1
         finally:
-            if flush:
-                torch.set_flush_denormal(False)
             self.trial = start + done
             self.timing.loop += time.perf_counter() - t0
             if progress is not None:
@@ -871,9 +756,7 @@ def plain_loop(
 __all__ += [
     "Evaluation",
     "Timing",
-    "lean_step",
     "schedules",
-    "step_parameters",
     "initial_generators",
     "write_json_atomic",
 ]

@@ -1,0 +1,109 @@
+"""Compiled CPU execution of the learning rule (numba).
+
+The same rule as :meth:`ExtendedKohonenMap.update_`, one trial after another,
+as plain loops compiled by numba: winner search, (13.4) τ = A_s u, a linear
+plant v = P τ (for :meth:`~ExtendedKohonenMap.learn_`), (13.5) and the
+neighbourhood updates (13.6)–(13.7). Three differences of execution, none of
+the rule:
+
+- **Separable neighbourhoods.** ‖r − s‖² is a sum over the lattice axes, so
+  h_rs = exp(c ‖r − s‖²) = Π_a exp(c (r_a − s_a)²): one exp per lattice row and
+  column (15 + 24 for the chapter's lattice) instead of one per site. Equal to
+  the direct exp up to rounding (a few ulp).
+- **Negligible weights skipped.** A site whose weight ε h_rs (or h′_rs) is below
+  ``_WEIGHT_FLOOR`` = 1e−24 is not visited: its update would change w_r or A_r by
+  less than 1e−24 · |target − value|, about 1e−8 of the rounding of a value of
+  that size. Only the box of sites with non-zero axis factors is visited (with
+  σ = 0.2 late in training: 5 × 5 of the 15 × 24 sites), and no weight is ever a
+  subnormal number (which x86 processes about 100× slower).
+- **Members in parallel.** Ensemble members are independent; with E > 1 they
+  run in numba's threads, each member's trials in order, so results do not
+  depend on the number of threads.
+
+Arithmetic is float64 whatever the lattice's dtype (results are rounded to it
+when stored). Each kernel first checks its inputs for non-finite values and
+its parameters for their ranges and writes nothing unless all pass (it returns
+a status; the caller raises the message).
+
+numba is imported on first use: :func:`available` says whether the kernels run;
+:func:`disabled` switches them off for a block of code.
+Kernels are cached on disk (numba's ``cache=True``), so only the first run on a
+machine compiles them (a few seconds).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import threading
+
+__all__ = ["available", "disabled", "kernels", "threads"]
+
+# status codes of the kernels
+OK = 0
+BAD_INPUT = 1  # a non-finite value in θ, u, τ, v or P
+BAD_PARAMETER = 2  # a parameter out of range (ε ∉ [0, 1], or ε′, σ, σ′ < 0, or non-finite)
+
+_WEIGHT_FLOOR = 1e-24  # weights below this are taken as 0 (see the module docstring)
+_AXIS_FLOOR = math.log(_WEIGHT_FLOOR)  # an axis factor below the floor makes every product below it
+
+_state = {"off": 0, "env_off": None}
+_lock = threading.Lock()
+_kernels = None
+_error: BaseException | None = None
+
+
+def available() -> bool:
+    """Whether the compiled kernels run on CPU tensors now: numba imports, and neither
+    :func:`disabled` nor ``TORCH_BALLISTIC_NO_COMPILE=1`` in the environment switches
+    them off."""
+    if _state["env_off"] is None:
+        _state["env_off"] = os.environ.get("TORCH_BALLISTIC_NO_COMPILE", "") not in ("", "0")
+    if _state["env_off"] or _state["off"]:
+        return False
+    return _kernels is not None or kernels() is not None
+
+
+@contextlib.contextmanager
+def disabled():
+    """Run the torch operations instead of the compiled kernels inside the block
+    (for comparisons and benchmarks)::
+
+        with torch_ballistic.compiled.disabled():
+            lattice.update_(...)  # the torch execution of the rule
+    """
+    _state["off"] += 1
+    try:
+        yield
+    finally:
+        _state["off"] -= 1
+
+
+def kernels():
+    """The namespace of compiled kernels, or None if numba is unavailable."""
+    global _kernels, _error
+    if _kernels is not None or _error is not None:
+        return _kernels
+    with _lock:
+        if _kernels is None and _error is None:
+            try:
+                _kernels = _build()
+            except ImportError as exc:  # numba absent: the torch path runs
+                _error = exc
+    return _kernels
+
+
+def _build():
+    from . import _kernels  # imports numba (about 0.1 s) and loads the cached machine code
+
+    return _kernels
+
+
+def threads() -> int:
+    """numba's thread count (1 where numba is absent)."""
+    if kernels() is None:
+        return 1
+    import numba
+
+    return numba.get_num_threads()
