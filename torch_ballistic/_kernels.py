@@ -2,7 +2,10 @@
 
 Top-level functions, so that numba caches their machine code on disk. Arrays
 come from the lattice's buffers and the trial tensors (``Tensor.numpy()``
-views, written in place); A is flattened to (E, R, out·vel).
+views, written in place): w (E, R, n) and A flattened to (E, R, m·k). While a
+kernel learns, each member's lattice is held site-last (wT (n, R), AT (m·k, R)),
+so that the neighbourhood updates (13.6)–(13.7) run along contiguous rows of
+sites, which the compiler vectorizes; it is copied back at the end of the call.
 """
 
 from __future__ import annotations
@@ -19,37 +22,32 @@ jit = njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundsch
 
 
 @jit
-def coefficient(sigma):
-    """c = −1/(2σ²); returns (c, delta) with delta = True where σ² = 0 (h = δ_rs)."""
+def axis_factors(sigma, s_a, n_a, out):
+    """out[i] = exp(c (i − s_a)²), c = −1/(2σ²), for i < n_a, 0 where the exponent lies
+    below the floor (σ = 0: out[i] = δ_{i s_a}); returns the box [lo, hi) of non-zero factors."""
     s2 = sigma * sigma
-    if s2 == 0.0:
-        return 0.0, True
-    return -0.5 / s2, False
-
-
-@jit
-def axis_factors(c, delta, s_a, n_a, out):
-    """out[i] = exp(c (i − s_a)²) for i < n_a (0 below the floor); returns the box [lo, hi)."""
+    if s2 == 0.0:  # h = δ_rs
+        for i in range(n_a):
+            out[i] = 0.0
+        out[s_a] = 1.0
+        return s_a, s_a + 1
+    c = -0.5 / s2
     lo, hi = s_a, s_a + 1
     for i in range(n_a):
         d = i - s_a
-        if delta:
-            f = 1.0 if d == 0 else 0.0
+        x = c * (d * d)
+        if x >= _AXIS_FLOOR:
+            out[i] = math.exp(x)
+            lo = min(lo, i)
+            hi = max(hi, i + 1)
         else:
-            x = c * (d * d)
-            f = math.exp(x) if x >= _AXIS_FLOOR else 0.0
-        out[i] = f
-        if f != 0.0:
-            if i < lo:
-                lo = i
-            if i >= hi:
-                hi = i + 1
+            out[i] = 0.0
     return lo, hi
 
 
 @jit
-def winner(w_e, theta_t):
-    """argmin_r ‖w_r − θ‖² (first index on ties)."""
+def winner_aos(w_e, theta_t):
+    """argmin_r ‖w_r − θ‖² over w_e (R, n), first index on ties."""
     R, n = w_e.shape
     best, s = np.inf, 0
     for r in range(R):
@@ -59,6 +57,26 @@ def winner(w_e, theta_t):
             d += x * x
         if d < best:
             best, s = d, r
+    return s
+
+
+@jit
+def winner_soa(wT, theta_t, d2):
+    """argmin_r ‖w_r − θ‖² over wT (n, R) (the same sums as :func:`winner_aos`), first index on ties."""
+    n, R = wT.shape
+    row, t = wT[0], theta_t[0]
+    for r in range(R):
+        x = row[r] - t
+        d2[r] = x * x
+    for j in range(1, n):
+        row, t = wT[j], theta_t[j]
+        for r in range(R):
+            x = row[r] - t
+            d2[r] += x * x
+    best, s = np.inf, 0
+    for r in range(R):
+        if d2[r] < best:
+            best, s = d2[r], r
     return s
 
 
@@ -77,94 +95,102 @@ def all_finite(x):
     return True
 
 
-@njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, inline="always")
-def blend_fixed(x, r, end, weight, f):
-    if weight < 0.5:
-        for j in range(f):
-            x[r, j] = x[r, j] + weight * (end[j] - x[r, j])
-    else:
-        rest = 1.0 - weight
-        for j in range(f):
-            x[r, j] = end[j] - (end[j] - x[r, j]) * rest
-
-
 @jit
-def blend(x, r, end, weight):
-    """x[r] ← x[r] + weight (end − x[r]), with torch.lerp's two forms (each exact at its end)."""
-    f = x.shape[1]
-    if f == 3:  # constant trip counts for the common sizes: unrolled by the compiler
-        blend_fixed(x, r, end, weight, 3)
-    elif f == 9:
-        blend_fixed(x, r, end, weight, 9)
-    else:
-        blend_fixed(x, r, end, weight, f)
-
-
-@jit
-def neighbourhood(x, target, s, sigma, scale, shape, fac):
-    """x_r ← x_r + scale h_rs (target − x_r) for all sites r (x: (R, f)), h_rs =
-    Π_a exp(c (r_a − s_a)²), c = −1/(2σ²), over the box of sites with h_rs ≥ floor."""
-    n0, n1, n2 = shape[0], shape[1], shape[2]
-    s0, rem = divmod(s, n1 * n2)
-    s1, s2 = divmod(rem, n2)
-    c, delta = coefficient(sigma)
-    lo0, hi0 = axis_factors(c, delta, s0, n0, fac[0])
-    lo1, hi1 = axis_factors(c, delta, s1, n1, fac[1])
-    lo2, hi2 = axis_factors(c, delta, s2, n2, fac[2])
+def blend_rows(XT, target, box, fac, scale, shape, weight):
+    """XT[:, r] ← XT[:, r] + scale h_rs (target − XT[:, r]) over the box of sites, h_rs =
+    Π_a fac[a, r_a]; torch.lerp's two forms (each exact at its end), weights below the floor
+    taken as 0. XT: (f, R) site-last; weight: (n2,) scratch."""
+    f = XT.shape[0]
+    n1, n2 = shape[1], shape[2]
+    lo0, hi0, lo1, hi1, lo2, hi2 = box
     f0, f1, f2 = fac[0], fac[1], fac[2]
     for i0 in range(lo0, hi0):
         for i1 in range(lo1, hi1):
             h01 = scale * f0[i0] * f1[i1]
             for i2 in range(lo2, hi2):
-                weight = h01 * f2[i2]
-                if weight >= _WEIGHT_FLOOR:
-                    blend(x, (i0 * n1 + i1) * n2 + i2, target, weight)
+                wt = h01 * f2[i2]
+                weight[i2] = wt if wt >= _WEIGHT_FLOOR else 0.0
+            start = (i0 * n1 + i1) * n2 + lo2
+            width = hi2 - lo2
+            wv = weight[lo2:hi2]
+            for j in range(f):
+                t = target[j]
+                row = XT[j, start : start + width]  # 0-based views: the loop below vectorizes
+                for i in range(width):
+                    wt = wv[i]
+                    x = row[i]
+                    small = x + wt * (t - x)
+                    large = t - (t - x) * (1.0 - wt)
+                    row[i] = small if wt < 0.5 else large
 
 
 @jit
-def rule(w_e, A_e, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, fac, A_star):
-    """(13.5)–(13.7) for winner s of one member, in place; returns the skip flag.
+def factors(sigma, s, shape, fac):
+    """The axis factors of h_rs for winner s into fac (3, max n_a); returns the box."""
+    n1, n2 = shape[1], shape[2]
+    s0, rem = divmod(s, n1 * n2)
+    s1, s2 = divmod(rem, n2)
+    lo0, hi0 = axis_factors(sigma, s0, shape[0], fac[0])
+    lo1, hi1 = axis_factors(sigma, s1, shape[1], fac[1])
+    lo2, hi2 = axis_factors(sigma, s2, shape[2], fac[2])
+    return lo0, hi0, lo1, hi1, lo2, hi2
 
-    w_e: (R, n); A_e: (R, m·k), row-major m × k per site; A_star: (m·k,) scratch.
-    """
+
+@jit
+def rule(wT, AT, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scratch):
+    """(13.5)–(13.7) for winner s of one member, in place on the site-last lattice
+    wT (n, R), AT (m·k, R); returns the skip flag."""
+    fac, fac_out, A_star, weight = scratch
     m, k = tau.shape[0], v.shape[0]
     vv = 0.0
     for i in range(k):
         vv += v[i] * v[i]
     skipped = vv <= SKIP_THRESHOLD
     gain = 0.0 if skipped else eps_out / vv  # ε′/‖v‖²
-    A_s = A_e[s]
     for i in range(m):  # (13.5) A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ
         err = tau[i]
         for j in range(k):
-            err -= A_s[i * k + j] * v[j]
+            err -= AT[i * k + j, s] * v[j]
         eg = err * gain
         for j in range(k):
-            A_star[i * k + j] = A_s[i * k + j] + eg * v[j]
-    neighbourhood(w_e, theta_t, s, sigma, eps, shape, fac)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
-    neighbourhood(A_e, A_star, s, sigma_out, 1.0, shape, fac)  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
+            A_star[i * k + j] = AT[i * k + j, s] + eg * v[j]
+    box = factors(sigma, s, shape, fac)
+    blend_rows(wT, theta_t, box, fac, eps, shape, weight)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
+    if sigma_out == sigma:
+        blend_rows(AT, A_star, box, fac, 1.0, shape, weight)  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
+    else:
+        box_out = factors(sigma_out, s, shape, fac_out)
+        blend_rows(AT, A_star, box_out, fac_out, 1.0, shape, weight)
     return skipped
 
 
 @jit
+def make_scratch(shape, m, k):
+    width = max(shape[0], shape[1], shape[2])
+    return np.empty((3, width)), np.empty((3, width)), np.empty(m * k), np.empty(shape[2])
+
+
+@jit
 def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
-    """Trials t = 0 … N−1 of member e: winner, τ = A_s u, v = P τ, the rule."""
+    """Trials t = 0 … N−1 of member e: winner, τ = A_s u (13.4), v = P τ, the rule."""
     N = theta.shape[0]
     k, m = P.shape[2], P.shape[3]
-    fac = np.empty((3, max(shape[0], shape[1], shape[2])))
-    A_star = np.empty(m * k)
+    R = w.shape[1]
+    scratch = make_scratch(shape, m, k)
+    d2 = np.empty(R)
     tau = np.empty(m)
     v = np.empty(k)
-    w_e, A_e = w[e], A[e]
+    wT = w[e].T.copy()  # (n, R) site-last
+    AT = A[e].T.copy()  # (m·k, R)
     ep = e if params.shape[1] > 1 else 0
     for t in range(N):
         th = theta[t, e]
-        s = winner(w_e, th)
+        s = winner_soa(wT, th, d2)
         u_t = u[t, e]
         for i in range(m):  # (13.4) τ = A_s u
             x = 0.0
             for j in range(k):
-                x += A_e[s, i * k + j] * u_t[j]
+                x += AT[i * k + j, s] * u_t[j]
             tau[i] = x
         P_t = P[t, e]
         for i in range(k):  # the plant: v = P τ
@@ -174,7 +200,9 @@ def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
             v[i] = x
             v_out[t, e, i] = x
         p = params[t, ep]
-        skipped_out[t, e] = rule(w_e, A_e, s, th, tau, v, p[0], p[1], p[2], p[3], shape, fac, A_star)
+        skipped_out[t, e] = rule(wT, AT, s, th, tau, v, p[0], p[1], p[2], p[3], shape, scratch)
+    w[e] = wT.T
+    A[e] = AT.T
 
 
 @jit
@@ -191,7 +219,8 @@ def learn_checks(theta, u, P, params):
 
 @jit
 def learn_serial(w, A, theta, u, P, params, shape, v_out, skipped_out, validate):
-    """N trials (theta (N, E, n), u (N, E, k), P (N, E, k, m), params (N, E|1, 4))."""
+    """N trials: theta (N, E, n), u (N, E, k), P (N, E, k, m), params (N, E|1, 4) ε, ε′, σ, σ′;
+    v_out (N, E, k), skipped_out (N, E) receive the results."""
     if validate:
         status = learn_checks(theta, u, P, params)
         if status != OK:
@@ -203,7 +232,7 @@ def learn_serial(w, A, theta, u, P, params, shape, v_out, skipped_out, validate)
 
 @njit(cache=True, nogil=True, parallel=True, error_model="numpy", boundscheck=False)
 def learn_parallel(w, A, theta, u, P, params, shape, v_out, skipped_out, validate):
-    """learn_serial with the members in parallel threads."""
+    """:func:`learn_serial` with the members in parallel threads (each member's trials in order)."""
     if validate:
         status = learn_checks(theta, u, P, params)
         if status != OK:
@@ -215,9 +244,9 @@ def learn_parallel(w, A, theta, u, P, params, shape, v_out, skipped_out, validat
 
 @jit
 def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
-    """One trial per member with any v (theta (E|1, n), tau (E|1, m), v (E|1, k),
-    params (E|1, 4)); u is only checked."""
-    E = w.shape[0]
+    """One trial per member with any v: theta (E|1, n), u and v (E|1, k), tau (E|1, m),
+    params (E|1, 4); u is only checked. skipped_out (E,) receives the skip flags."""
+    E, R = w.shape[0], w.shape[1]
     if validate:
         if not (all_finite(theta) and all_finite(u) and all_finite(tau) and all_finite(v)):
             return BAD_INPUT
@@ -226,13 +255,14 @@ def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
             if not params_ok(p[0], p[1], p[2], p[3]):
                 return BAD_PARAMETER
     m, k = tau.shape[1], v.shape[1]
-    fac = np.empty((3, max(shape[0], shape[1], shape[2])))
-    A_star = np.empty(m * k)
+    scratch = make_scratch(shape, m, k)
     tau_e = np.empty(m)
     v_e = np.empty(k)
+    wT = np.empty((w.shape[2], R))
+    AT = np.empty((A.shape[2], R))
     for e in range(E):
         th = theta[e if theta.shape[0] > 1 else 0]
-        s = winner(w[e], th)
+        s = winner_aos(w[e], th)
         te = tau[e if tau.shape[0] > 1 else 0]
         ve = v[e if v.shape[0] > 1 else 0]
         for i in range(m):
@@ -240,23 +270,27 @@ def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
         for i in range(k):
             v_e[i] = ve[i]
         p = params[e if params.shape[0] > 1 else 0]
-        skipped_out[e] = rule(w[e], A[e], s, th, tau_e, v_e, p[0], p[1], p[2], p[3], shape, fac, A_star)
+        wT[:] = w[e].T
+        AT[:] = A[e].T
+        skipped_out[e] = rule(wT, AT, s, th, tau_e, v_e, p[0], p[1], p[2], p[3], shape, scratch)
+        w[e] = wT.T
+        A[e] = AT.T
     return OK
 
 
 @jit
 def forward(w, A, theta, u, tau_out):
-    """τ = A_s u (13.4) for theta (E|1, B, n), u (E|1, B, k) into tau_out (E, B, m);
-    returns False if θ is not finite."""
+    """τ = A_s u (13.4) for theta (E|1, B, n), u (E|1, B|1, k) into tau_out (E, B, m);
+    returns False (and writes nothing) if θ is not finite."""
     if not all_finite(theta):
         return False
-    E, B = tau_out.shape[0], tau_out.shape[1]
-    m, k = tau_out.shape[2], u.shape[2]
+    E, B, m = tau_out.shape
+    k = u.shape[2]
     for e in range(E):
         th_e = theta[e if theta.shape[0] > 1 else 0]
         u_e = u[e if u.shape[0] > 1 else 0]
         for b in range(B):
-            s = winner(w[e], th_e[b])
+            s = winner_aos(w[e], th_e[b])
             ub = u_e[b if u_e.shape[0] > 1 else 0]
             for i in range(m):
                 x = 0.0
@@ -274,5 +308,5 @@ def winners(w, theta, out):
     for e in range(out.shape[0]):
         th_e = theta[e if theta.shape[0] > 1 else 0]
         for b in range(out.shape[1]):
-            out[e, b] = winner(w[e], th_e[b])
+            out[e, b] = winner_aos(w[e], th_e[b])
     return True

@@ -311,7 +311,7 @@ class ExtendedKohonenMap(nn.Module):
         shape3 = self.__dict__.get("_shape3_cache")
         if shape3 is None:
             np = _compiled.kernels().np
-            shape3 = np.array([*self.shape, *([1] * (3 - len(self.shape)))], dtype=np.int64)
+            shape3 = np.array([*([1] * (3 - len(self.shape))), *self.shape], dtype=np.int64)  # last axis contiguous
             self.__dict__["_shape3_cache"] = shape3
         return shape3
 
