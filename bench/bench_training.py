@@ -1,106 +1,200 @@
-"""Benchmark of learning speed: the book's experiment, ensembles, and the plain loop.
+"""Benchmark of learning speed: the compiled rule against the torch step and the plain loop.
 
-All rows are measured in the same run, each in a fresh subprocess (so that its
-peak memory is its own):
+Every row is measured in the same run, each in a fresh subprocess (so that its
+peak memory and start-up are its own). CPU rows; CUDA rows too when present.
 
-(a) ``book``: one 15 × 24 lattice, the 10 000-trial ``ballistic`` experiment,
-    physics included (IK and J M⁻¹ in blocks), evaluation excluded: trials/s;
+(a) ``book``: one 15 × 24 lattice, the 10 000-trial ``ballistic`` experiment
+    (``Trainer`` without evaluations): the learning loop alone (compiled
+    ``learn_``) and with the block physics (IK and J M⁻¹ in batches), trials/s;
 (b) ``ensemble E``: E = 1, 16, 256 lattices learning at once (the first
-    ``--ensemble-trials`` trials of the same schedule): lattice-trials/s and
-    peak memory;
-(c) ``plain``: the reference loop (per-trial IK and pulse response, the
-    lattice's own ``forward`` and ``update_``, no blocks, no fused step) as the
-    baseline, and the ratio of (a) to it.
+    ``--ensemble-trials`` trials of the same schedule): lattice-trials/s, loop
+    and physics apart, peak memory;
+(c) ``torch``: (a)'s trials with the compiled kernels switched off — the same
+    rule as a loop of torch operations (what runs on CUDA): trials/s;
+(d) ``plain``: the reference loop (per-trial IK and pulse response, the
+    lattice's ``forward`` and ``update_``, torch operations only): trials/s;
+(e) ``step``: ``forward`` then ``update_`` for one trial at a time (E = 1,
+    R = 360, the ``ballistic`` schedules, v = P τ precomputed per trial, not
+    timed): µs per trial — what a non-linear plant pays per trial;
+(f) ``compile``: the first call of every kernel with an empty numba cache
+    (compilation), and a fresh process's ``import numba`` plus first calls with
+    the cache filled (what every run pays);
+(g) ``train.py``: ``python train.py --no-progress`` as a new user runs it,
+    whole process (median of ``--train-runs``).
 
-For float32 and float64, on the CPU and, when present, CUDA.
+Ratios: (a) loop / (c), (a) / (d).
 
     python bench/bench_training.py            # a table
     python bench/bench_training.py --json     # the same as JSON
-    python bench/bench_training.py --profile  # where the time of one step goes
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 import torch
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled_on: bool = True) -> dict:
+    from torch_ballistic import compiled
+    from torch_ballistic.training import Trainer, config_for
+
+    cfg = config_for(
+        "ballistic", dtype=dtype, device=device, trials=10_000, seeds=ensemble, eval_every=10_000, figures_at=()
+    )
+    tr = Trainer(cfg)
+    with compiled.disabled() if not compiled_on else contextlib.nullcontext():
+        tr.run(until=1)  # the first trial: loads the kernels, draws the first block
+        loop0, phys0 = tr.timing.loop, tr.timing.physics
+        tr.run(until=trials)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    n = (trials - 1) * ensemble
+    loop, phys = tr.timing.loop - loop0, tr.timing.physics - phys0
+    return {
+        "loop_seconds": loop,
+        "physics_seconds": phys,
+        "loop_rate": n / loop,
+        "rate": n / (loop + phys),
+        "loop_us_per_lattice_trial": loop / n * 1e6,
+        "physics_us_per_lattice_trial": phys / n * 1e6,
+    }
+
+
+def _step_us(dtype: str, trials: int) -> dict:
+    """forward then update_ per trial, E = 1, R = 360, ballistic schedules."""
+    import torch_ballistic as tb
+    from torch_ballistic.training import TrialStream, initial_generators, schedules
+
+    cfg = tb.config_for("ballistic", dtype=dtype, trials=10_000)
+    dt = getattr(torch, dtype)
+    arm, table = tb.Arm.default(dtype=dt), tb.Table()
+    lat = tb.ExtendedKohonenMap(cfg.shape, ensemble=1, dtype=dt)
+    lat.initialize_(arm, table, alpha=cfg.alpha, generator=initial_generators([0]))
+    pts, u = TrialStream([0], table, 1024, dt).next_block()
+    theta = arm.inverse_kinematics(pts[0])[:, None, :]  # (1024, 1, 3)
+    P = arm.pulse_matrix(theta)  # (1024, 1, 3, 3)
+    u = u[0][:, None, :]
+    sched = schedules(cfg)
+    par = [
+        (float(sched["eps"](t)), float(sched["eps_out"](t)), float(sched["sigma"](t)), float(sched["sigma_out"](t)))
+        for t in range(trials)
+    ]
+    # v = P τ for each trial's τ is computed before the timing, from a dry run on a copy
+    dry = tb.ExtendedKohonenMap(cfg.shape, ensemble=1, dtype=dt)
+    dry.load_state_dict(lat.state_dict())
+    vs = []
+    for t in range(trials):
+        k = t % 1024
+        tau = dry(theta[k], u[k])
+        v = (P[k] @ tau[:, :, None])[..., 0]
+        e, eo, s, so = par[t]
+        dry.update_(theta[k], u[k], tau, v, eps=e, eps_out=eo, sigma=s, sigma_out=so)
+        vs.append(v)
+    trial_inputs = [(theta[t % 1024], u[t % 1024], vs[t], *par[t]) for t in range(trials)]
+    t0 = time.perf_counter()
+    for th, uu, v, e, eo, s, so in trial_inputs:
+        tau = lat(th, uu)
+        lat.update_(th, uu, tau, v, eps=e, eps_out=eo, sigma=s, sigma_out=so)
+    seconds = time.perf_counter() - t0
+    same = bool(torch.equal(lat.A, dry.A))
+    return {"us_per_trial": seconds / trials * 1e6, "trials": trials, "equals_dry_run": same}
+
+
+def _compile_seconds() -> dict:
+    """The first call of each kernel in a process with the current numba cache."""
+    t0 = time.perf_counter()
+    import numba  # noqa: F401
+
+    t_import = time.perf_counter() - t0
+    import torch_ballistic as tb
+
+    lat = tb.ExtendedKohonenMap((15, 24), ensemble=2)
+    th = torch.zeros(4, 2, 3, dtype=torch.float64)
+    u = torch.full((4, 2, 3), 0.1, dtype=torch.float64)
+    P = torch.eye(3, dtype=torch.float64).expand(4, 2, 3, 3).contiguous()
+    t1 = time.perf_counter()
+    lat.learn_(
+        th[:, :1].contiguous().expand(4, 2, 3).contiguous(), u, P, eps=0.5, eps_out=0.5, sigma=1.0, sigma_out=1.0
+    )
+    one = tb.ExtendedKohonenMap((15, 24), ensemble=1)
+    one.learn_(th[:, :1].contiguous(), u[:, :1].contiguous(), P[:, :1].contiguous(), eps=0.5, eps_out=0.5, sigma=1.0,
+               sigma_out=1.0)  # fmt: skip
+    tau = one(th[0, :1], u[0, :1])
+    one.update_(th[0, :1], u[0, :1], tau, u[0, :1], eps=0.5, eps_out=0.5, sigma=1.0, sigma_out=1.0)
+    one.winner(th[0, :1])
+    return {"import_numba_s": t_import, "first_calls_s": time.perf_counter() - t1}
+
+
 def run_row(kind: str, dtype: str, device: str, ensemble: int, trials: int) -> dict:
     """Measure one row in this process."""
-    from torch_ballistic.training import Trainer, config_for, plain_loop
+    from torch_ballistic import compiled
+    from torch_ballistic.training import config_for, plain_loop
 
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
     base_rss = _peak_rss_mib()
+    row: dict = {"row": kind, "dtype": dtype, "device": device, "ensemble": ensemble, "trials": trials}
     if kind == "plain":
         cfg = config_for("ballistic", dtype=dtype, device=device, trials=10_000)
-        plain_loop(cfg, until=20)  # warm up
-        t0 = time.perf_counter()
-        plain_loop(cfg, until=trials)
-        seconds = time.perf_counter() - t0
-        n = trials
-    else:
-        cfg = config_for(
-            "ballistic",
-            dtype=dtype,
-            device=device,
-            trials=10_000,
-            seeds=ensemble,
-            eval_every=10_000,
-            figures_at=(),
-        )
-        tr = Trainer(cfg)
-        tr.run(until=trials)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        seconds = tr.timing.loop + tr.timing.physics
-        n = trials * ensemble
-    row = {
-        "row": kind,
-        "dtype": dtype,
-        "device": device,
-        "ensemble": ensemble,
-        "trials": trials,
-        "seconds": seconds,
-        "rate": n / seconds,
-        "peak_rss_mib": _peak_rss_mib(),
-        "rss_increase_mib": _peak_rss_mib() - base_rss,
-    }
-    if kind != "plain":
-        row["loop_seconds"] = tr.timing.loop
-        row["physics_seconds"] = tr.timing.physics
+        with compiled.disabled():
+            plain_loop(cfg, until=20)  # warm up
+            t0 = time.perf_counter()
+            plain_loop(cfg, until=trials)
+            seconds = time.perf_counter() - t0
+        row.update(seconds=seconds, rate=trials / seconds)
+    elif kind == "step":
+        row.update(_step_us(dtype, trials))
+    elif kind == "compile":
+        row.update(_compile_seconds())
+    else:  # book, ensemble, torch
+        row.update(_trainer_rates(dtype, device, ensemble, trials, compiled_on=kind != "torch"))
+    row["peak_rss_mib"] = _peak_rss_mib()
+    row["rss_increase_mib"] = _peak_rss_mib() - base_rss
     if device == "cuda":
         row["peak_cuda_mib"] = torch.cuda.max_memory_allocated() / 2**20
     return row
 
 
-def profile_step(dtype: str = "float64", ensemble: int = 1) -> None:
-    """Where the time of one lean step goes (torch profiler, CPU)."""
-    from torch.profiler import ProfilerActivity, profile
+def _subprocess_row(kind: str, dtype: str, device: str, e: int, trials: int, env: dict | None = None) -> dict:
+    out = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--_row", kind, dtype, device, str(e), str(trials)],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=env,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
-    from torch_ballistic.training import Trainer, config_for
 
-    cfg = config_for("ballistic", dtype=dtype, seeds=ensemble, eval_every=10_000, figures_at=())
-    tr = Trainer(cfg)
-    tr.run(until=1000)
-    before = tr.timing.loop
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        tr.run(until=3000)
-    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
-    per_trial = (tr.timing.loop - before) / 2000 * 1e6
-    print(f"lean step: {per_trial:.1f} µs per trial under the profiler (E={ensemble}, {dtype})")
+def _train_py_seconds(runs: int) -> list[float]:
+    times = []
+    with tempfile.TemporaryDirectory() as logdir:
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            subprocess.run(
+                [sys.executable, os.path.join(ROOT, "train.py"), "--no-progress", "--logdir", logdir],
+                check=True,
+                capture_output=True,
+                cwd=ROOT,
+            )
+            times.append(time.perf_counter() - t0)
+    return times
 
 
 def main(argv=None) -> int:
@@ -108,20 +202,18 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--repeat", type=int, default=3, help="runs of the book row (median reported)")
     p.add_argument("--ensemble-trials", type=int, default=2000, help="trials per ensemble row")
-    p.add_argument("--plain-trials", type=int, default=500, help="trials of the plain loop")
+    p.add_argument("--torch-trials", type=int, default=1000, help="trials of the torch-step row")
+    p.add_argument("--plain-trials", type=int, default=300, help="trials of the plain loop")
+    p.add_argument("--step-trials", type=int, default=5000, help="trials of the single-trial step row")
+    p.add_argument("--train-runs", type=int, default=3, help="runs of train.py (median reported; 0: none)")
     p.add_argument("--dtypes", default="float64,float32")
     p.add_argument("--devices", default=None, help="default: cpu, and cuda when available")
-    p.add_argument("--profile", action="store_true", help="profile one step instead")
     p.add_argument("--_row", nargs=5, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
 
     if args._row:
         kind, dtype, device, ensemble, trials = args._row
         print(json.dumps(run_row(kind, dtype, device, int(ensemble), int(trials))))
-        return 0
-    if args.profile:
-        profile_step()
-        profile_step(ensemble=256)
         return 0
 
     devices = args.devices.split(",") if args.devices else ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -130,38 +222,56 @@ def main(argv=None) -> int:
         for dtype in args.dtypes.split(","):
             plan += [("book", dtype, device, 1, 10_000)] * args.repeat
             plan += [("ensemble", dtype, device, e, args.ensemble_trials) for e in (1, 16, 256)]
-            plan += [("plain", dtype, device, 1, args.plain_trials)]
+            plan += [("torch", dtype, device, 1, args.torch_trials), ("plain", dtype, device, 1, args.plain_trials)]
+            if device == "cpu":
+                plan += [("step", dtype, device, 1, args.step_trials)]
     results = []
     for i, (kind, dtype, device, e, trials) in enumerate(plan):
         if not args.json:
             print(f"[{i + 1}/{len(plan)}] {kind} {dtype} {device} E={e}", file=sys.stderr, flush=True)
-        out = subprocess.run(
-            [sys.executable, os.path.abspath(__file__), "--_row", kind, dtype, device, str(e), str(trials)],
-            capture_output=True,
-            text=True,
-            check=True,
-        )
-        results.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        results.append(_subprocess_row(kind, dtype, device, e, trials))
+    # compilation: an empty numba cache, then the cache it filled
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+        cold = _subprocess_row("compile", "float64", "cpu", 1, 0, env)
+        warm = _subprocess_row("compile", "float64", "cpu", 1, 0, env)
+    compile_info = {
+        "first_call_compile_s": cold["first_calls_s"],
+        "cached_import_numba_s": warm["import_numba_s"],
+        "cached_first_calls_s": warm["first_calls_s"],
+    }
+    train = _train_py_seconds(args.train_runs) if args.train_runs > 0 else []
 
     summary = []
     for device in devices:
         for dtype in args.dtypes.split(","):
             rows = [r for r in results if r["device"] == device and r["dtype"] == dtype]
             book = [r for r in rows if r["row"] == "book"]
+            loop_med = statistics.median(r["loop_rate"] for r in book)
+            rate_med = statistics.median(r["rate"] for r in book)
+            torch_row = next(r for r in rows if r["row"] == "torch")
             plain = next(r for r in rows if r["row"] == "plain")
-            med = statistics.median(r["rate"] for r in book)
+            step = next((r for r in rows if r["row"] == "step"), None)
             summary.append(
                 {
                     "device": device,
                     "dtype": dtype,
-                    "book_trials_per_s": med,
-                    "book_runs": [r["rate"] for r in book],
+                    "book_loop_trials_per_s": loop_med,
+                    "book_trials_per_s": rate_med,
+                    "book_runs": [[r["loop_rate"], r["rate"]] for r in book],
+                    "book_physics_us_per_trial": statistics.median(r["physics_us_per_lattice_trial"] for r in book),
+                    "torch_step_trials_per_s": torch_row["loop_rate"],
                     "plain_trials_per_s": plain["rate"],
-                    "speedup_vs_plain": med / plain["rate"],
+                    "compiled_over_torch": loop_med / torch_row["loop_rate"],
+                    "compiled_over_plain": rate_med / plain["rate"],
+                    "step_us_per_trial": None if step is None else step["us_per_trial"],
                     "ensembles": [
                         {
                             "E": r["ensemble"],
                             "lattice_trials_per_s": r["rate"],
+                            "loop_lattice_trials_per_s": r["loop_rate"],
+                            "loop_us_per_lattice_trial": r["loop_us_per_lattice_trial"],
+                            "physics_us_per_lattice_trial": r["physics_us_per_lattice_trial"],
                             "peak_rss_mib": r["peak_rss_mib"],
                             "peak_cuda_mib": r.get("peak_cuda_mib"),
                         }
@@ -170,25 +280,57 @@ def main(argv=None) -> int:
                     ],
                 }
             )
-    info = {"torch": torch.__version__, "threads": torch.get_num_threads(), "cpus": os.cpu_count()}
+    import numba
+
+    info = {
+        "torch": torch.__version__,
+        "numba": numba.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "numba_threads": numba.get_num_threads(),
+        "cpus": os.cpu_count(),
+    }
+    out = {
+        "machine": info,
+        "summary": summary,
+        "compile": compile_info,
+        "train_py_seconds": train,
+        "train_py_median_s": statistics.median(train) if train else None,
+        "rows": results,
+    }
     if args.json:
-        print(json.dumps({"machine": info, "summary": summary, "rows": results}, indent=2))
+        print(json.dumps(out, indent=2))
         return 0
-    print(f"torch {info['torch']}, {info['threads']} threads")
-    print(f"{'device':6} {'dtype':7} {'row':22} {'rate':>14} {'peak RSS':>10}  note")
+    print(f"torch {info['torch']}, numba {info['numba']}, {info['cpus']} CPUs")
+    print(f"{'device':6} {'dtype':7} {'row':30} {'rate':>16} {'peak RSS':>10}  note")
     for s in summary:
         d, t = s["device"], s["dtype"]
-        runs = ", ".join(f"{x:,.0f}" for x in s["book_runs"])
-        print(f"{d:6} {t:7} {'(a) book, 1 lattice':22} {s['book_trials_per_s']:>10,.0f} t/s {'':>10}  median of {runs}")
+        print(
+            f"{d:6} {t:7} {'(a) book, loop alone':30} {s['book_loop_trials_per_s']:>12,.0f} t/s {'':>10}  "
+            f"{s['compiled_over_torch']:.0f}x the torch step"
+        )
+        print(
+            f"{d:6} {t:7} {'(a) book, physics included':30} {s['book_trials_per_s']:>12,.0f} t/s {'':>10}  "
+            f"physics {s['book_physics_us_per_trial']:.2f} us/trial; {s['compiled_over_plain']:.0f}x the plain loop"
+        )
         for e in s["ensembles"]:
             mem = f"{e['peak_rss_mib']:,.0f} MiB"
             cuda = f", CUDA peak {e['peak_cuda_mib']:,.0f} MiB" if e.get("peak_cuda_mib") is not None else ""
             label = f"(b) ensemble E={e['E']}"
-            print(f"{d:6} {t:7} {label:22} {e['lattice_trials_per_s']:>10,.0f} l-t/s {mem:>9}{cuda}")
-        print(
-            f"{d:6} {t:7} {'(c) plain loop':22} {s['plain_trials_per_s']:>10,.0f} t/s {'':>10}  "
-            f"(a)/(c) = {s['speedup_vs_plain']:.1f}x"
-        )
+            print(
+                f"{d:6} {t:7} {label:30} {e['lattice_trials_per_s']:>10,.0f} l-t/s {mem:>10}  loop "
+                f"{e['loop_us_per_lattice_trial']:.2f} + physics {e['physics_us_per_lattice_trial']:.2f} us{cuda}"
+            )
+        print(f"{d:6} {t:7} {'(c) torch step':30} {s['torch_step_trials_per_s']:>12,.0f} t/s")
+        print(f"{d:6} {t:7} {'(d) plain loop':30} {s['plain_trials_per_s']:>12,.0f} t/s")
+        if s["step_us_per_trial"] is not None:
+            print(f"{d:6} {t:7} {'(e) forward + update_':30} {s['step_us_per_trial']:>11.1f} us/trial")
+    c = compile_info
+    print(
+        f"(f) compile: first calls {c['first_call_compile_s']:.1f} s with an empty cache; cached: import numba "
+        f"{c['cached_import_numba_s']:.2f} s + first calls {c['cached_first_calls_s']:.2f} s"
+    )
+    if train:
+        print(f"(g) python train.py: {statistics.median(train):.2f} s whole process (median of {len(train)})")
     return 0
 
 

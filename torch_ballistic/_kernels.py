@@ -2,10 +2,10 @@
 
 Top-level functions, so that numba caches their machine code on disk. Arrays
 come from the lattice's buffers and the trial tensors (``Tensor.numpy()``
-views, written in place): w (E, R, n) and A flattened to (E, R, m·k). While a
-kernel learns, each member's lattice is held site-last (wT (n, R), AT (m·k, R)),
-so that the neighbourhood updates (13.6)–(13.7) run along contiguous rows of
-sites, which the compiler vectorizes; it is copied back at the end of the call.
+views, written in place): w (E, R, n) and A flattened to (E, R, m·k). Along the
+last lattice axis, neighbouring sites are neighbours in memory, so each row of
+the neighbourhood's box is one contiguous block that the compiler updates with
+vector instructions.
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def axis_factors(sigma, s_a, n_a, out):
 
 
 @jit
-def winner_aos(w_e, theta_t):
+def winner(w_e, theta_t):
     """argmin_r ‖w_r − θ‖² over w_e (R, n), first index on ties."""
     R, n = w_e.shape
     best, s = np.inf, 0
@@ -57,26 +57,6 @@ def winner_aos(w_e, theta_t):
             d += x * x
         if d < best:
             best, s = d, r
-    return s
-
-
-@jit
-def winner_soa(wT, theta_t, d2):
-    """argmin_r ‖w_r − θ‖² over wT (n, R) (the same sums as :func:`winner_aos`), first index on ties."""
-    n, R = wT.shape
-    row, t = wT[0], theta_t[0]
-    for r in range(R):
-        x = row[r] - t
-        d2[r] = x * x
-    for j in range(1, n):
-        row, t = wT[j], theta_t[j]
-        for r in range(R):
-            x = row[r] - t
-            d2[r] += x * x
-    best, s = np.inf, 0
-    for r in range(R):
-        if d2[r] < best:
-            best, s = d2[r], r
     return s
 
 
@@ -96,32 +76,40 @@ def all_finite(x):
 
 
 @jit
-def blend_rows(XT, target, box, fac, scale, shape, weight):
-    """XT[:, r] ← XT[:, r] + scale h_rs (target − XT[:, r]) over the box of sites, h_rs =
-    Π_a fac[a, r_a]; torch.lerp's two forms (each exact at its end), weights below the floor
-    taken as 0. XT: (f, R) site-last; weight: (n2,) scratch."""
-    f = XT.shape[0]
+def blend_rows(X, f, target, box, fac, scale, shape, wexp, texp):
+    """x_r ← x_r + scale h_rs (target − x_r) for the sites r of the box, h_rs = Π_a fac[a, r_a];
+    torch.lerp's two forms (each exact at its end), weights below the floor taken as 0.
+
+    X: (R·f,) the flat (R, f) array of one member, site after site. Along the last lattice
+    axis the box's sites are one contiguous block of X, updated in one loop that the
+    compiler vectorizes, with the weights and targets laid out like it (wexp, texp: scratch
+    of n2·f)."""
     n1, n2 = shape[1], shape[2]
     lo0, hi0, lo1, hi1, lo2, hi2 = box
     f0, f1, f2 = fac[0], fac[1], fac[2]
+    width = (hi2 - lo2) * f
+    for i in range(hi2 - lo2):
+        for j in range(f):
+            texp[i * f + j] = target[j]
+    tv = texp[:width]
+    wv = wexp[:width]
     for i0 in range(lo0, hi0):
         for i1 in range(lo1, hi1):
             h01 = scale * f0[i0] * f1[i1]
-            for i2 in range(lo2, hi2):
-                wt = h01 * f2[i2]
-                weight[i2] = wt if wt >= _WEIGHT_FLOOR else 0.0
-            start = (i0 * n1 + i1) * n2 + lo2
-            width = hi2 - lo2
-            wv = weight[lo2:hi2]
-            for j in range(f):
-                t = target[j]
-                row = XT[j, start : start + width]  # 0-based views: the loop below vectorizes
-                for i in range(width):
-                    wt = wv[i]
-                    x = row[i]
-                    small = x + wt * (t - x)
-                    large = t - (t - x) * (1.0 - wt)
-                    row[i] = small if wt < 0.5 else large
+            for i in range(hi2 - lo2):
+                wt = h01 * f2[lo2 + i]
+                wt = wt if wt >= _WEIGHT_FLOOR else 0.0
+                for j in range(f):
+                    wexp[i * f + j] = wt
+            start = ((i0 * n1 + i1) * n2 + lo2) * f
+            row = X[start : start + width]  # 0-based views: this loop vectorizes
+            for i in range(width):
+                wt = wv[i]
+                t = tv[i]
+                x = row[i]
+                small = x + wt * (t - x)
+                large = t - (t - x) * (1.0 - wt)
+                row[i] = small if wt < 0.5 else large
 
 
 @jit
@@ -137,11 +125,13 @@ def factors(sigma, s, shape, fac):
 
 
 @jit
-def rule(wT, AT, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scratch):
-    """(13.5)–(13.7) for winner s of one member, in place on the site-last lattice
-    wT (n, R), AT (m·k, R); returns the skip flag."""
-    fac, fac_out, A_star, weight = scratch
+def rule(w_e, A_e, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scratch):
+    """(13.5)–(13.7) for winner s of one member, in place; returns the skip flag.
+
+    w_e: (R·n,) and A_e: (R·m·k,) the member's flat w (R, n) and A (R, m, k)."""
+    fac, fac_out, A_star, wexp, texp = scratch
     m, k = tau.shape[0], v.shape[0]
+    n, mk = theta_t.shape[0], m * k
     vv = 0.0
     for i in range(k):
         vv += v[i] * v[i]
@@ -150,24 +140,25 @@ def rule(wT, AT, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scra
     for i in range(m):  # (13.5) A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ
         err = tau[i]
         for j in range(k):
-            err -= AT[i * k + j, s] * v[j]
+            err -= A_e[s * mk + i * k + j] * v[j]
         eg = err * gain
         for j in range(k):
-            A_star[i * k + j] = AT[i * k + j, s] + eg * v[j]
+            A_star[i * k + j] = A_e[s * mk + i * k + j] + eg * v[j]
     box = factors(sigma, s, shape, fac)
-    blend_rows(wT, theta_t, box, fac, eps, shape, weight)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
-    if sigma_out == sigma:
-        blend_rows(AT, A_star, box, fac, 1.0, shape, weight)  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
+    blend_rows(w_e, n, theta_t, box, fac, eps, shape, wexp, texp)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
+    if sigma_out == sigma:  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
+        blend_rows(A_e, mk, A_star, box, fac, 1.0, shape, wexp, texp)
     else:
         box_out = factors(sigma_out, s, shape, fac_out)
-        blend_rows(AT, A_star, box_out, fac_out, 1.0, shape, weight)
+        blend_rows(A_e, mk, A_star, box_out, fac_out, 1.0, shape, wexp, texp)
     return skipped
 
 
 @jit
-def make_scratch(shape, m, k):
+def make_scratch(shape, n, m, k):
     width = max(shape[0], shape[1], shape[2])
-    return np.empty((3, width)), np.empty((3, width)), np.empty(m * k), np.empty(shape[2])
+    f = max(n, m * k)
+    return np.empty((3, width)), np.empty((3, width)), np.empty(m * k), np.empty(shape[2] * f), np.empty(shape[2] * f)
 
 
 @jit
@@ -175,22 +166,23 @@ def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
     """Trials t = 0 … N−1 of member e: winner, τ = A_s u (13.4), v = P τ, the rule."""
     N = theta.shape[0]
     k, m = P.shape[2], P.shape[3]
-    R = w.shape[1]
-    scratch = make_scratch(shape, m, k)
-    d2 = np.empty(R)
+    n = w.shape[2]
+    scratch = make_scratch(shape, n, m, k)
     tau = np.empty(m)
     v = np.empty(k)
-    wT = w[e].T.copy()  # (n, R) site-last
-    AT = A[e].T.copy()  # (m·k, R)
+    w_e = w[e]  # (R, n)
+    w_flat = w_e.reshape(-1)
+    A_flat = A[e].reshape(-1)
+    mk = m * k
     ep = e if params.shape[1] > 1 else 0
     for t in range(N):
         th = theta[t, e]
-        s = winner_soa(wT, th, d2)
+        s = winner(w_e, th)
         u_t = u[t, e]
         for i in range(m):  # (13.4) τ = A_s u
             x = 0.0
             for j in range(k):
-                x += AT[i * k + j, s] * u_t[j]
+                x += A_flat[s * mk + i * k + j] * u_t[j]
             tau[i] = x
         P_t = P[t, e]
         for i in range(k):  # the plant: v = P τ
@@ -200,9 +192,7 @@ def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
             v[i] = x
             v_out[t, e, i] = x
         p = params[t, ep]
-        skipped_out[t, e] = rule(wT, AT, s, th, tau, v, p[0], p[1], p[2], p[3], shape, scratch)
-    w[e] = wT.T
-    A[e] = AT.T
+        skipped_out[t, e] = rule(w_flat, A_flat, s, th, tau, v, p[0], p[1], p[2], p[3], shape, scratch)
 
 
 @jit
@@ -245,24 +235,22 @@ def learn_parallel(w, A, theta, u, P, params, shape, v_out, skipped_out, validat
 @jit
 def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
     """One trial per member with any v: theta (E|1, n), u and v (E|1, k), tau (E|1, m),
-    params (E|1, 4); u is only checked. skipped_out (E,) receives the skip flags."""
-    E, R = w.shape[0], w.shape[1]
-    if validate:
-        if not (all_finite(theta) and all_finite(u) and all_finite(tau) and all_finite(v)):
-            return BAD_INPUT
-        for e in range(params.shape[0]):
-            p = params[e]
-            if not params_ok(p[0], p[1], p[2], p[3]):
-                return BAD_PARAMETER
+    params (E|1, 4); u is only checked. skipped_out (E,) receives the skip flags.
+    The parameters' ranges are always checked, the inputs' finiteness if ``validate``."""
+    E = w.shape[0]
+    for e in range(params.shape[0]):  # always (python numbers are always checked)
+        p = params[e]
+        if not params_ok(p[0], p[1], p[2], p[3]):
+            return BAD_PARAMETER
+    if validate and not (all_finite(theta) and all_finite(u) and all_finite(tau) and all_finite(v)):
+        return BAD_INPUT
     m, k = tau.shape[1], v.shape[1]
-    scratch = make_scratch(shape, m, k)
+    scratch = make_scratch(shape, w.shape[2], m, k)
     tau_e = np.empty(m)
     v_e = np.empty(k)
-    wT = np.empty((w.shape[2], R))
-    AT = np.empty((A.shape[2], R))
     for e in range(E):
         th = theta[e if theta.shape[0] > 1 else 0]
-        s = winner_aos(w[e], th)
+        s = winner(w[e], th)
         te = tau[e if tau.shape[0] > 1 else 0]
         ve = v[e if v.shape[0] > 1 else 0]
         for i in range(m):
@@ -270,12 +258,17 @@ def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
         for i in range(k):
             v_e[i] = ve[i]
         p = params[e if params.shape[0] > 1 else 0]
-        wT[:] = w[e].T
-        AT[:] = A[e].T
-        skipped_out[e] = rule(wT, AT, s, th, tau_e, v_e, p[0], p[1], p[2], p[3], shape, scratch)
-        w[e] = wT.T
-        A[e] = AT.T
+        w_e, A_e = w[e].reshape(-1), A[e].reshape(-1)
+        skipped_out[e] = rule(w_e, A_e, s, th, tau_e, v_e, p[0], p[1], p[2], p[3], shape, scratch)
     return OK
+
+
+@jit
+def update_scalars(w, A, theta, u, tau, v, eps, eps_out, sigma, sigma_out, shape, skipped_out, validate):
+    """:func:`update` with the same python-number parameters for every member."""
+    params = np.empty((1, 4))
+    params[0, 0], params[0, 1], params[0, 2], params[0, 3] = eps, eps_out, sigma, sigma_out
+    return update(w, A, theta, u, tau, v, params, shape, skipped_out, validate)
 
 
 @jit
@@ -290,7 +283,7 @@ def forward(w, A, theta, u, tau_out):
         th_e = theta[e if theta.shape[0] > 1 else 0]
         u_e = u[e if u.shape[0] > 1 else 0]
         for b in range(B):
-            s = winner_aos(w[e], th_e[b])
+            s = winner(w[e], th_e[b])
             ub = u_e[b if u_e.shape[0] > 1 else 0]
             for i in range(m):
                 x = 0.0
@@ -301,6 +294,13 @@ def forward(w, A, theta, u, tau_out):
 
 
 @jit
+def forward_one(w, A, theta, u, tau_out):
+    """:func:`forward` for one trial per member: theta (E|1, n), u (E|1, k), tau_out (E, m)."""
+    return forward(w, A, theta.reshape(theta.shape[0], 1, theta.shape[1]), u.reshape(u.shape[0], 1, u.shape[1]),
+                   tau_out.reshape(tau_out.shape[0], 1, tau_out.shape[1]))  # fmt: skip
+
+
+@jit
 def winners(w, theta, out):
     """out[e, b] = argmin_r ‖w_r − θ_b‖² for theta (E|1, B, n); False if θ is not finite."""
     if not all_finite(theta):
@@ -308,5 +308,5 @@ def winners(w, theta, out):
     for e in range(out.shape[0]):
         th_e = theta[e if theta.shape[0] > 1 else 0]
         for b in range(out.shape[1]):
-            out[e, b] = winner_aos(w[e], th_e[b])
+            out[e, b] = winner(w[e], th_e[b])
     return True

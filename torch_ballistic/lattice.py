@@ -46,6 +46,24 @@ def _is_real(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
+def _one_trial(x, dtype, E: int, f: int):
+    """A numpy (E|1, f) view of a one-trial-per-member input that the compiled kernels take
+    as it is (a C-contiguous CPU tensor of the lattice's dtype, of shape (E, f), (1, f) or
+    (f,), not requiring grad: ``Tensor.numpy`` refuses the others), else None."""
+    try:
+        a = x.numpy()
+    except (AttributeError, TypeError, RuntimeError):
+        return None
+    if a.dtype is not dtype or not a.flags.c_contiguous:
+        return None
+    shape = a.shape
+    if len(shape) == 2:
+        return a if shape[1] == f and (shape[0] == E or shape[0] == 1) else None
+    if len(shape) == 1 and shape[0] == f:
+        return a.reshape(1, f)
+    return None
+
+
 def _param_table(np, params: tuple) -> object:
     """The kernels' (E|1, 4) float64 array of ε, ε′, σ, σ′ from floats or (E|1, 1) tensors."""
     if all(isinstance(p, float) for p in params):
@@ -303,8 +321,22 @@ class ExtendedKohonenMap(nn.Module):
 
     def _A_flat(self):
         """A as the kernels take it: an (E, R, out·vel) numpy view of the buffer."""
-        A = self._buffers["A"]
-        return A.numpy().reshape(A.shape[0], A.shape[1], -1)
+        return self._views()[1]
+
+    def _views(self):
+        """The kernels' view of the buffers, cached while the buffers stay: (w, A flattened
+        to (E, R, out·vel), padded shape, numpy dtype); None unless both buffers are
+        contiguous CPU tensors and the compiled kernels run."""
+        w, A = self._buffers["w"], self._buffers["A"]
+        cache = self.__dict__.get("_views_cache")
+        if cache is None or cache[0] is not w or cache[1] is not A or cache[2] != (w.data_ptr(), A.data_ptr()):
+            views = None
+            if w.is_cpu and A.is_cpu and w.is_contiguous() and A.is_contiguous() and _compiled.available():
+                w_np = w.numpy()
+                views = (w_np, A.numpy().reshape(A.shape[0], A.shape[1], -1), self._shape3(), w_np.dtype)
+            cache = (w, A, (w.data_ptr(), A.data_ptr()), views)
+            self.__dict__["_views_cache"] = cache
+        return cache[3] if _compiled.available() else None
 
     def _shape3(self):
         """The lattice shape padded to 3 axes, as the kernels take it."""
@@ -365,6 +397,17 @@ class ExtendedKohonenMap(nn.Module):
         Returns:
             (E, *broadcast(batch, batch_u), out_features) torques τ = A_s u [N·m·s].
         """
+        views = self._views()
+        if views is not None:  # one trial per member on the CPU: straight to the kernel
+            E, dtype = self.ensemble, views[3]
+            th = _one_trial(theta, dtype, E, self.in_features)
+            uu = _one_trial(u, dtype, E, self.velocity_features)
+            if th is not None and uu is not None:
+                K = _compiled.kernels()
+                tau = K.np.empty((E, self.out_features), dtype=dtype)
+                if not K.forward_one(views[0], views[1], th, uu, tau):
+                    self._check_values({"theta": theta}, {})
+                return torch.from_numpy(tau)
         theta = self._batched(theta, "theta", self.in_features, "joint")
         u = self._batched(u, "u", self.velocity_features, "velocity")
         batch, batch_u = theta.shape[1:-1], u.shape[1:-1]
@@ -423,7 +466,6 @@ class ExtendedKohonenMap(nn.Module):
         skipped = skipped.view(-1)
         return skipped if skipped.shape[0] == E else skipped.expand(E)
 
-    @torch.no_grad()
     def update_(
         self,
         theta: Tensor,
@@ -479,6 +521,30 @@ class ExtendedKohonenMap(nn.Module):
 
         Nothing is written unless every check passes.
         """
+        views = None
+        if type(eps) is float and type(eps_out) is float and type(sigma) is float and type(sigma_out) is float:
+            views = self._views()
+        if views is not None:  # one trial per member, python-number parameters: straight to the kernel
+            E, dtype, k = self.ensemble, views[3], self.velocity_features
+            th = _one_trial(theta, dtype, E, self.in_features)
+            uu = _one_trial(u, dtype, E, k)
+            ta = _one_trial(tau, dtype, E, self.out_features)
+            vv = _one_trial(v, dtype, E, k)
+            if th is not None and uu is not None and ta is not None and vv is not None:
+                K = _compiled.kernels()
+                skipped = K.np.empty(E, dtype=K.np.bool_)
+                w_np, A_np, shape3, _ = views
+                # the kernel checks the parameters' ranges too; on a failed check the general path says why
+                status = K.update_scalars(
+                    w_np, A_np, th, uu, ta, vv, eps, eps_out, sigma, sigma_out, shape3, skipped, validate
+                )
+                if status == _compiled.OK:
+                    return torch.from_numpy(skipped)
+        with torch.no_grad():
+            return self._update_general(theta, u, tau, v, eps, eps_out, sigma, sigma_out, validate)
+
+    def _update_general(self, theta, u, tau, v, eps, eps_out, sigma, sigma_out, validate: bool) -> Tensor:
+        """update_ for any accepted input: casts, broadcasts, checks, then the kernel or torch."""
         w = self.w
         theta = self._trial(theta, "theta", self.in_features, "joint", w)
         u = self._trial(u, "u", self.velocity_features, "velocity", w)
