@@ -8,10 +8,22 @@ import pytest
 import torch
 from arms import FakeArm, FakeTable
 
+from torch_ballistic import compiled
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.schedules import ExponentialSchedule
 
 F64 = torch.float64
+
+
+@pytest.fixture(params=["compiled", "torch"], autouse=True)
+def execution(request):
+    """Every test runs on both executions of the rule: the compiled kernels and torch operations."""
+    if request.param == "torch":
+        with compiled.disabled():
+            yield request.param
+    else:
+        assert compiled.available()
+        yield request.param
 
 
 # ---------------------------------------------------------------- test problems
@@ -396,14 +408,14 @@ BAD_UPDATES = [
     ("v", _inf_at, ValueError, r"v must be finite"),
     ("theta", lambda x: x.long(), TypeError, r"theta must be a floating tensor .*got dtype torch.int64"),
     ("v", lambda x: x.tolist(), TypeError, r"v must be a torch.Tensor; got list"),
-    ("eps", -0.1, ValueError, r"eps must be a finite number in \[0, 1.0\]; got -0.1"),
-    ("eps", 1.5, ValueError, r"eps must be a finite number in \[0, 1.0\]; got 1.5"),
+    ("eps", -0.1, ValueError, r"eps must be a finite number in \[0, 1\]; got -0.1"),
+    ("eps", 1.5, ValueError, r"eps must be a finite number in \[0, 1\]; got 1.5"),
     ("eps_out", -1.0, ValueError, r"eps_out must be a finite number in \[0, inf\)"),
     ("sigma", -2.0, ValueError, r"sigma must be a finite number in \[0, inf\); got -2.0"),
     ("sigma_out", float("nan"), ValueError, r"sigma_out must be a finite number in \[0, inf\)"),
     ("sigma", float("inf"), ValueError, r"sigma must be a finite number"),
-    ("eps", torch.tensor([0.5, -0.5], dtype=F64), ValueError, r"eps must be finite and in \[0, 1.0\]; got \[0.5, -0.5"),
-    ("eps", torch.tensor([0.5, 2.0], dtype=F64), ValueError, r"eps must be finite and in \[0, 1.0\]"),
+    ("eps", torch.tensor([0.5, -0.5], dtype=F64), ValueError, r"eps must be finite and in \[0, 1\]; got \[0.5, -0.5"),
+    ("eps", torch.tensor([0.5, 2.0], dtype=F64), ValueError, r"eps must be finite and in \[0, 1\]"),
     ("sigma_out", torch.tensor([1.0, float("nan")], dtype=F64), ValueError, r"sigma_out must be finite"),
     ("sigma", torch.tensor([1.0, 2.0, 3.0], dtype=F64), ValueError, r"sigma must be .*shape \(2,\).*got shape \(3,\)"),
     ("eps_out", torch.tensor([1, 2]), TypeError, r"eps_out must be a floating tensor"),

@@ -7,7 +7,7 @@ import os
 import pytest
 import torch
 
-from torch_ballistic import training
+from torch_ballistic import compiled, training
 from torch_ballistic.arm import Arm, Table
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
@@ -21,10 +21,12 @@ def small(preset: str = "ballistic", **kw):
 
 @pytest.mark.parametrize("preset", ["ballistic", "no-lateral", "lateral-range"])
 def test_fast_path_equals_plain_loop(preset):
-    """Blocked physics and the lean step give the plain loop's lattice to 1e-12."""
+    """Blocked physics and the compiled rule give the lattice of the plain loop on torch
+    operations (per-trial physics, forward and update_) to 1e-12."""
     cfg = small(preset, trials=2000, shape=(15, 24) if preset == "ballistic" else (6, 8))
     fast = Trainer(cfg).run()
-    ref = plain_loop(cfg)
+    with compiled.disabled():
+        ref = plain_loop(cfg)
     assert fast.trial == 2000
     assert float((fast.lattice.w - ref.w).abs().max()) < 1e-12
     assert float((fast.lattice.A - ref.A).abs().max()) < 1e-12

@@ -240,7 +240,7 @@ class ExtendedKohonenMap(nn.Module):
 
     def _param(self, x, name: str, upper: float | None):
         """A python float, or a column tensor of shape (E, 1) or (1, 1) in the lattice's dtype."""
-        valid = f"[0, {upper}]" if upper is not None else "[0, inf)"
+        valid = f"[0, {upper:g}]" if upper is not None else "[0, inf)"
         if _is_real(x):
             x = float(x)
             if not (math.isfinite(x) and x >= 0 and (upper is None or x <= upper)):
@@ -285,7 +285,7 @@ class ExtendedKohonenMap(nn.Module):
                     f"inf) in {name} of shape {tuple(x.shape)}: {x.tolist()}"
                 )
         for name, (p, upper) in tensor_params.items():
-            valid = f"[0, {upper}]" if upper is not None else "[0, inf)"
+            valid = f"[0, {upper:g}]" if upper is not None else "[0, inf)"
             top = math.inf if upper is None else upper
             if not bool((torch.isfinite(p) & (p >= 0) & (p <= top)).all()):
                 raise ValueError(f"{name} must be finite and in {valid}; got {p.tolist()}")
@@ -748,7 +748,7 @@ class ExtendedKohonenMap(nn.Module):
             top = math.inf if upper is None else upper
             bad = ~(torch.isfinite(col) & (col >= 0) & (col <= top))
             if bool(bad.any()):
-                valid = f"[0, {upper}]" if upper is not None else "[0, inf)"
+                valid = f"[0, {upper:g}]" if upper is not None else "[0, inf)"
                 first = tuple(int(i) for i in bad.nonzero()[0])
                 raise ValueError(
                     f"{name} must be finite and in {valid}; got {float(col[first])!r} at trial {first[0]}"

@@ -1,0 +1,219 @@
+"""The compiled rule: ``learn_`` against ``update_`` trial by trial, thread counts, the torch path."""
+
+from __future__ import annotations
+
+import numba
+import pytest
+import torch
+
+import torch_ballistic as tb
+from torch_ballistic import compiled
+from torch_ballistic.lattice import ExtendedKohonenMap
+from torch_ballistic.schedules import ExponentialSchedule
+
+F64 = torch.float64
+ARM = tb.Arm.default(dtype=F64)
+TABLE = tb.Table()
+
+PRESET_SCHEDULES = {  # (σ′_i per member cycle, σ′_f, α) as in the presets; ε, ε′, σ as in `ballistic`
+    "ballistic": ((3.0,), 0.2, 0.25),
+    "no-lateral": ((0.0,), 0.0, 0.25),
+    "lateral-range": ((0.5, 1.0, 2.0), 0.2, 2.0),
+}
+
+
+def problem(preset: str, shape, E: int, N: int, seed: int = 0, skip_every: int = 0):
+    """Initial lattice, trials (θ, u, P) and per-trial parameters for ``preset``'s schedules."""
+    sig_i, sig_f, alpha = PRESET_SCHEDULES[preset]
+    lat = ExtendedKohonenMap(shape, ensemble=E)
+    lat.initialize_(ARM, TABLE, alpha=alpha, generator=[torch.Generator().manual_seed(seed + k) for k in range(E)])
+    g = torch.Generator().manual_seed(seed + 100)
+    theta = ARM.inverse_kinematics(TABLE.sample(N * E, generator=g).reshape(N, E, 3))  # (N, E, 3)
+    P = ARM.pulse_matrix(theta)  # (N, E, 3, 3)
+    if skip_every:
+        P[::skip_every] = 0.0  # v = 0: the skip rule
+    d = torch.randn(N, E, 3, generator=g, dtype=F64)
+    u = d / d.norm(dim=-1, keepdim=True) * torch.rand(N, E, 1, generator=g, dtype=F64)
+    sig_out_i = torch.tensor([sig_i[k % len(sig_i)] for k in range(E)], dtype=F64)
+    sched = {
+        "eps": ExponentialSchedule(0.8, 0.02, N),
+        "eps_out": ExponentialSchedule(1.0, 0.5, N),
+        "sigma": ExponentialSchedule(3.0, 0.2, N),
+        "sigma_out": ExponentialSchedule(sig_out_i, torch.full_like(sig_out_i, sig_f), N),
+    }
+    params = {k: s.values(0, N) for k, s in sched.items()}  # (N,) or (N, E)
+    return lat, theta, u, P, params
+
+
+def clone(lat: ExtendedKohonenMap) -> ExtendedKohonenMap:
+    other = ExtendedKohonenMap(lat.shape, ensemble=lat.ensemble, dtype=lat.dtype)
+    other.load_state_dict(lat.state_dict())
+    return other
+
+
+def trial_by_trial(lat, theta, u, P, params):
+    """The reference: ``forward`` and ``update_`` once per trial (whatever path they take)."""
+    vs, skips = [], []
+    for t in range(theta.shape[0]):
+        tau = lat(theta[t], u[t])
+        v = (P[t] @ tau[:, :, None])[..., 0]
+        p = {k: (x[t] if x.ndim == 2 else float(x[t])) for k, x in params.items()}
+        skips.append(lat.update_(theta[t], u[t], tau, v, **p))
+        vs.append(v)
+    return torch.stack(vs), torch.stack(skips)
+
+
+@pytest.mark.parametrize("preset", sorted(PRESET_SCHEDULES))
+@pytest.mark.parametrize("shape", [(24,), (15, 24), (4, 5, 6)])
+@pytest.mark.parametrize("E", [1, 4])
+def test_learn_equals_torch_update_trial_by_trial(preset, shape, E):
+    """2000 compiled trials give the lattice of 2000 torch update_ calls to 1e-12."""
+    lat, theta, u, P, params = problem(preset, shape, E, N=2000)
+    ref = clone(lat)
+    with compiled.disabled():
+        v_ref, skipped_ref = trial_by_trial(ref, theta, u, P, params)
+    assert compiled.available()
+    v, skipped = lat.learn_(theta, u, P, **params)
+    assert float((lat.w - ref.w).abs().max()) < 1e-12
+    assert float((lat.A - ref.A).abs().max()) < 1e-12
+    assert float((v - v_ref).abs().max()) < 1e-12
+    assert torch.equal(skipped, skipped_ref)
+    start = problem(preset, shape, E, N=1)[0]
+    assert float((lat.A - start.A).abs().max()) > 1e-2  # and it learned
+
+
+def test_skip_rule_and_sigma_out_zero():
+    """Trials with v = 0 teach A nothing (A* = A_s), with and without lateral interaction."""
+    for preset in ("ballistic", "no-lateral"):
+        lat, theta, u, P, params = problem(preset, (6, 8), 2, N=2000, skip_every=7)
+        ref = clone(lat)
+        with compiled.disabled():
+            _, skipped_ref = trial_by_trial(ref, theta, u, P, params)
+        _, skipped = lat.learn_(theta, u, P, **params)
+        assert bool(skipped[::7].all())  # every v = 0 trial (and any with a tiny u)
+        assert torch.equal(skipped, skipped_ref)
+        assert float((lat.A - ref.A).abs().max()) < 1e-12
+        assert float((lat.w - ref.w).abs().max()) < 1e-12
+
+
+def test_compiled_update_is_learn_bit_for_bit():
+    """The compiled single-trial path and the multi-trial kernel run the same arithmetic."""
+    lat, theta, u, P, params = problem("lateral-range", (15, 24), 3, N=500)
+    one = clone(lat)
+    trial_by_trial(one, theta, u, P, params)
+    lat.learn_(theta, u, P, **params)
+    assert torch.equal(lat.w, one.w) and torch.equal(lat.A, one.A)
+
+
+def test_results_do_not_depend_on_the_thread_count():
+    lat, theta, u, P, params = problem("lateral-range", (15, 24), 6, N=1000)
+    other = clone(lat)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        v1, s1 = lat.learn_(theta, u, P, **params)
+        numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+        assert compiled.threads() == numba.config.NUMBA_NUM_THREADS
+        v2, s2 = other.learn_(theta, u, P, **params)
+    finally:
+        numba.set_num_threads(before)
+    assert torch.equal(lat.w, other.w) and torch.equal(lat.A, other.A)
+    assert torch.equal(v1, v2) and torch.equal(s1, s2)
+
+
+def test_torch_learn_equals_compiled_learn():
+    """learn_'s torch path (the one CUDA runs) equals its compiled path."""
+    lat, theta, u, P, params = problem("lateral-range", (6, 8), 3, N=2000)
+    ref = clone(lat)
+    with compiled.disabled():
+        v_ref, s_ref = ref.learn_(theta, u, P, **params)
+    v, s = lat.learn_(theta, u, P, **params)
+    assert float((lat.w - ref.w).abs().max()) < 1e-12
+    assert float((lat.A - ref.A).abs().max()) < 1e-12
+    assert float((v - v_ref).abs().max()) < 1e-12 and torch.equal(s, s_ref)
+
+
+def test_learn_takes_numbers_and_per_member_parameters():
+    lat, theta, u, P, _ = problem("ballistic", (4, 5), 2, N=50)
+    a, b = clone(lat), clone(lat)
+    a.learn_(theta, u, P, eps=0.3, eps_out=0.7, sigma=1.0, sigma_out=0.5)
+    per_member = torch.tensor([[0.3, 0.3]], dtype=F64)
+    b.learn_(theta, u, P, eps=per_member, eps_out=torch.full((50,), 0.7, dtype=F64), sigma=1.0, sigma_out=0.5)
+    assert torch.equal(a.A, b.A) and torch.equal(a.w, b.w)
+
+
+def test_learn_writes_into_out():
+    lat, theta, u, P, params = problem("ballistic", (4, 5), 2, N=30)
+    v = torch.full((30, 2, 3), float("nan"), dtype=F64)
+    skipped = torch.ones(30, 2, dtype=torch.bool)
+    got = lat.learn_(theta, u, P, **params, out=(v, skipped))
+    assert got[0] is v and got[1] is skipped
+    assert bool(torch.isfinite(v).all()) and not bool(skipped.any())
+
+
+@pytest.mark.parametrize(
+    "change, error, match",
+    [
+        (lambda a: a.update(theta=a["theta"][:, :, :2]), ValueError, r"theta must have shape \(30, 2, 3\)"),
+        (lambda a: a.update(theta=a["theta"][0]), ValueError, r"theta must have shape \(N, E, 3\)"),
+        (lambda a: a.update(u=a["u"][:, :1]), ValueError, r"u must have shape \(30, 2, 3\)"),
+        (lambda a: a.update(P=a["P"][..., :2]), ValueError, r"P must have shape \(30, 2, 3, 3\)"),
+        (lambda a: a["theta"].__setitem__((4, 1, 0), float("nan")), ValueError, "theta must be finite"),
+        (lambda a: a["P"].__setitem__((7, 0, 1, 1), float("inf")), ValueError, "P must be finite"),
+        (lambda a: a.update(eps=1.5), ValueError, r"eps must be a finite number in \[0, 1\]"),
+        (
+            lambda a: a.update(eps=torch.full((30,), 0.5, dtype=F64).index_fill_(0, torch.tensor([9]), 2.0)),
+            ValueError,
+            r"eps must be finite and in \[0, 1\]; got 2.0 at trial 9",
+        ),  # fmt: skip
+        (lambda a: a.update(sigma=torch.full((30, 2), -1.0, dtype=F64)), ValueError, "sigma must be finite and in"),
+        (lambda a: a.update(sigma_out=torch.ones(7, dtype=F64)), ValueError, r"sigma_out must be .* got shape \(7,\)"),
+        (lambda a: a.update(eps_out="big"), TypeError, "eps_out must be a python number or a tensor"),
+        (lambda a: a.update(theta=a["theta"].long()), TypeError, "theta must be a floating tensor"),
+    ],
+)
+def test_bad_learn_inputs_leave_the_lattice_unchanged(change, error, match):
+    lat, theta, u, P, params = problem("ballistic", (4, 5), 2, N=30)
+    args = {"theta": theta.clone(), "u": u.clone(), "P": P.clone(), **params}
+    change(args)
+    w0, A0 = lat.w.clone(), lat.A.clone()
+    for backend in ("compiled", "torch"):
+        with compiled.disabled() if backend == "torch" else torch.no_grad():
+            with pytest.raises(error, match=match):
+                lat.learn_(**args)
+        assert torch.equal(lat.w, w0) and torch.equal(lat.A, A0)
+
+
+def test_disabled_nests_and_restores():
+    assert compiled.available()
+    with compiled.disabled():
+        assert not compiled.available()
+        with compiled.disabled():
+            assert not compiled.available()
+        assert not compiled.available()
+    assert compiled.available()
+
+
+def test_float32_lattice_learns_like_float64():
+    lat, theta, u, P, params = problem("ballistic", (6, 8), 1, N=500)
+    lat32 = ExtendedKohonenMap((6, 8), dtype=torch.float32)
+    lat32.load_state_dict({k: v.float() for k, v in lat.state_dict().items() if v.is_floating_point()}, strict=False)
+    lat32.grid.copy_(lat.grid)
+    lat.learn_(theta, u, P, **params)
+    lat32.learn_(theta.float(), u.float(), P.float(), **params)
+    assert lat32.A.dtype == torch.float32
+    assert float((lat32.A.double() - lat.A).abs().max()) < 1e-4
+
+
+def test_full_ballistic_run_equals_its_torch_execution():
+    """The whole `ballistic` experiment: the compiled Trainer and the Trainer on torch
+    operations give the same lattice and the same learning curve, to rounding."""
+    cfg = tb.config_for("ballistic", figures_at=())
+    fast = tb.Trainer(cfg).run()
+    with compiled.disabled():
+        ref = tb.Trainer(cfg).run()
+    assert float((fast.lattice.A - ref.lattice.A).abs().max()) < 1e-10
+    curve = torch.tensor([h["velocity_error"][0] for h in fast.history])
+    curve_ref = torch.tensor([h["velocity_error"][0] for h in ref.history])
+    assert float((curve - curve_ref).abs().max()) < 1e-10
+    assert curve[-1] < curve[0] / 20  # it learned (0.55 → 0.014 here)
