@@ -60,19 +60,22 @@ def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled
     tr = Trainer(cfg)
     with compiled.disabled() if not compiled_on else contextlib.nullcontext():
         tr.run(until=1)  # the first trial: loads the kernels, draws the first block
-        loop0, phys0 = tr.timing.loop, tr.timing.physics
+        loop0 = tr.timing.loop
         tr.run(until=trials)
     if device == "cuda":
         torch.cuda.synchronize()
+    # the loop without its first trial (kernel loading); the physics of every block drawn
     n = (trials - 1) * ensemble
-    loop, phys = tr.timing.loop - loop0, tr.timing.physics - phys0
+    loop, phys = tr.timing.loop - loop0, tr.timing.physics
+    physics_trials = -(-trials // cfg.block) * cfg.block * ensemble
+    loop_us, phys_us = loop / n * 1e6, phys / physics_trials * 1e6
     return {
         "loop_seconds": loop,
         "physics_seconds": phys,
-        "loop_rate": n / loop,
-        "rate": n / (loop + phys),
-        "loop_us_per_lattice_trial": loop / n * 1e6,
-        "physics_us_per_lattice_trial": phys / n * 1e6,
+        "loop_rate": 1e6 / loop_us,
+        "rate": 1e6 / (loop_us + phys_us),
+        "loop_us_per_lattice_trial": loop_us,
+        "physics_us_per_lattice_trial": phys_us,
     }
 
 

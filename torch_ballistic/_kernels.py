@@ -113,6 +113,35 @@ def blend_rows(X, f, target, box, fac, scale, shape, wexp, texp):
 
 
 @jit
+def blend_rows_soa(XT, target, box, fac, scale, shape, weight):
+    """:func:`blend_rows` on a site-last copy XT (f, R) of the member's array: the same
+    weights and the same arithmetic (bit for bit), one contiguous row of sites per
+    component; weight: scratch of n2."""
+    f = XT.shape[0]
+    n1, n2 = shape[1], shape[2]
+    lo0, hi0, lo1, hi1, lo2, hi2 = box
+    f0, f1, f2 = fac[0], fac[1], fac[2]
+    width = hi2 - lo2
+    wv = weight[:width]
+    for i0 in range(lo0, hi0):
+        for i1 in range(lo1, hi1):
+            h01 = scale * f0[i0] * f1[i1]
+            for i in range(width):
+                wt = h01 * f2[lo2 + i]
+                wv[i] = wt if wt >= _WEIGHT_FLOOR else 0.0
+            start = (i0 * n1 + i1) * n2 + lo2
+            for j in range(f):
+                t = target[j]
+                row = XT[j, start : start + width]  # 0-based views: this loop vectorizes
+                for i in range(width):
+                    wt = wv[i]
+                    x = row[i]
+                    small = x + wt * (t - x)
+                    large = t - (t - x) * (1.0 - wt)
+                    row[i] = small if wt < 0.5 else large
+
+
+@jit
 def factors(sigma, s, shape, fac):
     """The axis factors of h_rs for winner s into fac (3, max n_a); returns the box."""
     n1, n2 = shape[1], shape[2]
@@ -125,32 +154,58 @@ def factors(sigma, s, shape, fac):
 
 
 @jit
-def rule(w_e, A_e, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scratch):
-    """(13.5)–(13.7) for winner s of one member, in place; returns the skip flag.
-
-    w_e: (R·n,) and A_e: (R·m·k,) the member's flat w (R, n) and A (R, m, k)."""
-    fac, fac_out, A_star, wexp, texp = scratch
+def a_star(A_s, tau, v, eps_out, out):
+    """(13.5) A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ into out (m·k,), A* = A_s where ‖v‖² ≤ 1e-12;
+    returns the skip flag. A_s: (m·k,) row-major m × k."""
     m, k = tau.shape[0], v.shape[0]
-    n, mk = theta_t.shape[0], m * k
     vv = 0.0
     for i in range(k):
         vv += v[i] * v[i]
     skipped = vv <= SKIP_THRESHOLD
     gain = 0.0 if skipped else eps_out / vv  # ε′/‖v‖²
-    for i in range(m):  # (13.5) A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ
+    for i in range(m):
         err = tau[i]
         for j in range(k):
-            err -= A_e[s * mk + i * k + j] * v[j]
+            err -= A_s[i * k + j] * v[j]
         eg = err * gain
         for j in range(k):
-            A_star[i * k + j] = A_e[s * mk + i * k + j] + eg * v[j]
+            out[i * k + j] = A_s[i * k + j] + eg * v[j]
+    return skipped
+
+
+@jit
+def boxes(s, sigma, sigma_out, shape, fac, fac_out):
+    """The axis factors and boxes of h (σ) and h′ (σ′), computed once when σ′ = σ."""
     box = factors(sigma, s, shape, fac)
-    blend_rows(w_e, n, theta_t, box, fac, eps, shape, wexp, texp)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
-    if sigma_out == sigma:  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
-        blend_rows(A_e, mk, A_star, box, fac, 1.0, shape, wexp, texp)
-    else:
-        box_out = factors(sigma_out, s, shape, fac_out)
-        blend_rows(A_e, mk, A_star, box_out, fac_out, 1.0, shape, wexp, texp)
+    if sigma_out == sigma:
+        return box, fac, box, fac
+    return box, fac, factors(sigma_out, s, shape, fac_out), fac_out
+
+
+@jit
+def rule(w_e, A_e, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scratch):
+    """(13.5)–(13.7) for winner s of one member, in place; returns the skip flag.
+
+    w_e: (R·n,) and A_e: (R·m·k,) the member's w (R, n) and A (R, m, k), flat."""
+    fac, fac_out, A_star, wexp, texp, _ = scratch
+    n, mk = theta_t.shape[0], A_star.shape[0]
+    skipped = a_star(A_e[s * mk : (s + 1) * mk], tau, v, eps_out, A_star)
+    box, f, box_out, f_out = boxes(s, sigma, sigma_out, shape, fac, fac_out)
+    blend_rows(w_e, n, theta_t, box, f, eps, shape, wexp, texp)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
+    blend_rows(A_e, mk, A_star, box_out, f_out, 1.0, shape, wexp, texp)  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
+    return skipped
+
+
+@jit
+def rule_site_last(wT, AT, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scratch):
+    """:func:`rule` on site-last copies wT (n, R), AT (m·k, R): the same bits."""
+    fac, fac_out, A_star, wexp, _, A_s = scratch
+    for c in range(A_s.shape[0]):
+        A_s[c] = AT[c, s]
+    skipped = a_star(A_s, tau, v, eps_out, A_star)
+    box, f, box_out, f_out = boxes(s, sigma, sigma_out, shape, fac, fac_out)
+    blend_rows_soa(wT, theta_t, box, f, eps, shape, wexp)  # (13.6)
+    blend_rows_soa(AT, A_star, box_out, f_out, 1.0, shape, wexp)  # (13.7)
     return skipped
 
 
@@ -158,31 +213,38 @@ def rule(w_e, A_e, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, sc
 def make_scratch(shape, n, m, k):
     width = max(shape[0], shape[1], shape[2])
     f = max(n, m * k)
-    return np.empty((3, width)), np.empty((3, width)), np.empty(m * k), np.empty(shape[2] * f), np.empty(shape[2] * f)
+    return (
+        np.empty((3, width)),
+        np.empty((3, width)),
+        np.empty(m * k),
+        np.empty(shape[2] * f),
+        np.empty(shape[2] * f),
+        np.empty(m * k),
+    )
 
 
 @jit
 def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
-    """Trials t = 0 … N−1 of member e: winner, τ = A_s u (13.4), v = P τ, the rule."""
+    """Trials t = 0 … N−1 of member e: winner, τ = A_s u (13.4), v = P τ, the rule; on
+    site-last copies of the member's w and A, written back at the end."""
     N = theta.shape[0]
     k, m = P.shape[2], P.shape[3]
     n = w.shape[2]
     scratch = make_scratch(shape, n, m, k)
     tau = np.empty(m)
     v = np.empty(k)
-    w_e = w[e]  # (R, n)
-    w_flat = w_e.reshape(-1)
-    A_flat = A[e].reshape(-1)
-    mk = m * k
+    d2 = np.empty(w.shape[1])
+    wT = w[e].T.copy()  # (n, R)
+    AT = A[e].T.copy()  # (m·k, R)
     ep = e if params.shape[1] > 1 else 0
     for t in range(N):
         th = theta[t, e]
-        s = winner(w_e, th)
+        s = winner_t(wT, th, d2)
         u_t = u[t, e]
         for i in range(m):  # (13.4) τ = A_s u
             x = 0.0
             for j in range(k):
-                x += A_flat[s * mk + i * k + j] * u_t[j]
+                x += AT[i * k + j, s] * u_t[j]
             tau[i] = x
         P_t = P[t, e]
         for i in range(k):  # the plant: v = P τ
@@ -192,7 +254,30 @@ def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
             v[i] = x
             v_out[t, e, i] = x
         p = params[t, ep]
-        skipped_out[t, e] = rule(w_flat, A_flat, s, th, tau, v, p[0], p[1], p[2], p[3], shape, scratch)
+        skipped_out[t, e] = rule_site_last(wT, AT, s, th, tau, v, p[0], p[1], p[2], p[3], shape, scratch)
+    w[e] = wT.T
+    A[e] = AT.T
+
+
+@jit
+def winner_t(wT, theta_t, d2):
+    """:func:`winner` on a site-last wT (n, R), vectorized over sites (the same sums, so the
+    same winner); d2: scratch of R."""
+    n, R = wT.shape
+    row, t = wT[0], theta_t[0]
+    for r in range(R):
+        x = row[r] - t
+        d2[r] = x * x
+    for j in range(1, n):
+        row, t = wT[j], theta_t[j]
+        for r in range(R):
+            x = row[r] - t
+            d2[r] += x * x
+    best, s = np.inf, 0
+    for r in range(R):
+        if d2[r] < best:
+            best, s = d2[r], r
+    return s
 
 
 @jit

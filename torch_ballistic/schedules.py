@@ -187,7 +187,13 @@ class ExponentialSchedule:
                 raise ValueError(f"{name} must be an int >= 0; got {x!r}")
         if stop < start:
             raise ValueError(f"stop must be >= start; got start={start}, stop={stop}")
-        values = [x for step in range(int(start), int(stop)) for x in self._values(step)]
+        steps, tm = range(int(start), int(stop)), self.t_max
+        if isinstance(self._ratio, list):  # per member: (steps, E), the same python floats as _values
+            pairs = list(zip(self._initial, self._ratio, strict=True))
+            values = [x * r ** (t / tm) for t in steps for x, r in pairs]
+        else:
+            x, r = self.initial, self._ratio
+            values = [x * r ** (t / tm) for t in steps]
         if device is None:
             device = self.initial.device if isinstance(self.initial, Tensor) else "cpu"
         return self._shaped(values, (int(stop) - int(start),), device).to(dtype)

@@ -9,11 +9,12 @@ The loop reads like DESIGN.md §3:
 
 The arm's physics at a trial's configuration does not depend on the lattice,
 so it is evaluated for a whole block of future trials in one batched call
-(θ and the pulse-response matrix P(θ) = J M⁻¹, so that v = P τ); what remains
-per trial is a short, fixed sequence of small tensor operations with no
-host–device synchronisation.  :func:`plain_loop` is the same algorithm done
-the obvious way (per-trial physics, the lattice's own methods) and serves as
-reference and baseline.
+(θ and the pulse-response matrix P(θ) = J M⁻¹, so that v = P τ); the lattice
+then runs the trials of a stretch in one call,
+:meth:`~torch_ballistic.lattice.ExtendedKohonenMap.learn_` (compiled on the
+CPU). The Trainer never touches the lattice's buffers itself.
+:func:`plain_loop` is the same algorithm done the obvious way (per-trial
+physics, ``forward`` and ``update_``) and serves as reference and baseline.
 
 Logging hooks in from the side: :meth:`Trainer.run` takes a ``callback`` that
 sees each evaluation; :class:`torch_ballistic.dashboard.TensorBoardLogger` turns
