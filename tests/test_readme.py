@@ -18,6 +18,7 @@ def test_quickstart_runs(capsys):
     torch.testing.assert_close(namespace["arm"].pulse_response(namespace["theta"], namespace["A"] @ namespace["u"]),
                                namespace["u"].expand(8, 3))  # fmt: skip
     assert namespace["skipped"].shape == (4,)
+    assert namespace["v_n"].shape == (100, 4, 3) and namespace["skipped_n"].shape == (100, 4)
     out = capsys.readouterr().out
     assert "torch.Size([4, 360])" in out
 

@@ -15,6 +15,7 @@ from typing import Any
 
 import torch
 
+from . import compiled
 from .training import PRESETS, TrainConfig, Trainer, load_checkpoint, save_checkpoint, write_json_atomic
 
 __all__ = ["main", "build_parser"]
@@ -183,6 +184,7 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         trainer = Trainer(config)
     t_ready = time.perf_counter()
     config = trainer.config
+    kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1) if config.device == "cpu" else 0.0
     os.makedirs(run_dir, exist_ok=True)
     write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
     ckpt = os.path.join(run_dir, "checkpoint.pt")
@@ -255,6 +257,7 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         ("Python start-up", startup),
         ("imports", (t_main - started if started is not None else 0.0) + (t_imported - t_main)),
         ("set-up", t_ready - t_imported),
+        ("compiled kernels", kernels_s),
         ("learning loop", tm.loop),
         ("physics", tm.physics),
         ("evaluation", tm.evaluation),

@@ -107,3 +107,37 @@ def threads() -> int:
     import numba
 
     return numba.get_num_threads()
+
+
+def warm_up(dtype: str = "float64", ensemble: bool = False) -> float:
+    """Load the multi-trial kernel for lattices of ``dtype`` (from numba's disk cache, or
+    compile it on a machine's first run) before it is needed; returns the seconds taken.
+
+    The first :meth:`~torch_ballistic.lattice.ExtendedKohonenMap.learn_` call would do
+    the same; calling this first only moves the cost where it can be reported apart
+    (``train.py`` does). ``ensemble``: the parallel kernel for E > 1 too.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    K = kernels()
+    if K is None or not available():
+        return time.perf_counter() - t0
+    np = K.np
+    dt = np.dtype(dtype)
+    args = (
+        np.zeros((1, 1, 3), dt),  # w
+        np.zeros((1, 1, 9), dt),  # A, flat
+        np.zeros((1, 1, 3), dt),  # theta
+        np.zeros((1, 1, 3), dt),  # u
+        np.zeros((1, 1, 3, 3), dt),  # P
+        np.zeros((1, 1, 4)),  # ε, ε′, σ, σ′
+        np.ones(3, np.int64),  # lattice shape
+        np.zeros((1, 1, 3), dt),  # v_out
+        np.zeros((1, 1), np.bool_),  # skipped_out
+        True,
+    )
+    K.learn_serial(*args)
+    if ensemble:
+        K.learn_parallel(*args)
+    return time.perf_counter() - t0

@@ -545,7 +545,10 @@ def figure_to_array(fig: Figure) -> np.ndarray:
     """
     canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
     canvas.draw()
-    rgba = np.asarray(canvas.buffer_rgba(), dtype=np.float32)  # (H, W, 4), straight alpha
+    buffer = np.asarray(canvas.buffer_rgba())  # (H, W, 4) uint8, straight alpha
+    if bool((buffer[..., 3] == 255).all()):  # opaque (the usual white figure): no compositing
+        return np.ascontiguousarray(buffer[..., :3])
+    rgba = buffer.astype(np.float32)
     alpha = rgba[..., 3:] / 255.0
     rgb = rgba[..., :3] * alpha + 255.0 * (1.0 - alpha)
     return np.ascontiguousarray(np.rint(rgb).astype(np.uint8))
