@@ -182,25 +182,35 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path, monkeypatch):
     assert load_checkpoint(events / "checkpoint.pt").trial == 30000
 
 
-def test_ctrl_c_in_a_subprocess_exits_130(tmp_path):
-    """A real Ctrl-C from outside: the process checkpoints and exits with status 130."""
-    cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "2000000", "--eval-every", "1000",
-           "--checkpoint-every", "5000", "--set", "figures_at=()", "--set", "shape=(4,4)", "--logdir",
-           str(tmp_path), "--name", "int", "--no-progress"]  # fmt: skip
+@pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_a_signal_from_outside_checkpoints_and_resumes_bit_exactly(tmp_path, sig, status):
+    """Ctrl-C (SIGINT) or SIGTERM sent to the process: it writes a checkpoint and exits with
+    130 or 143; resuming it gives the lattice of the uninterrupted run, bit for bit."""
+    opts = ["--trials", "150000", "--eval-every", "1000", "--checkpoint-every", "5000", "--set", "figures_at=()",
+            "--set", "shape=(4,4)", "--no-progress"]  # fmt: skip
+    cmd = [sys.executable, str(ROOT / "train.py"), *opts, "--logdir", str(tmp_path), "--name", "int"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.time() + 120
         while time.time() < deadline and not (tmp_path / "int" / "checkpoint.pt").exists():  # in the loop
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
+            time.sleep(0.02)
+        proc.send_signal(sig)
         out, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, out
-    assert "interrupted at trial" in out
-    tr = load_checkpoint(tmp_path / "int" / "checkpoint.pt")
-    assert 0 <= tr.trial < 2_000_000 and tr.trial % 1000 == 0
+    assert proc.returncode == status, out
+    assert f"interrupted ({signal.Signals(sig).name}) at trial" in out
+    ckpt = tmp_path / "int" / "checkpoint.pt"
+    stopped_at = load_checkpoint(ckpt).trial
+    assert 5000 <= stopped_at < 150000
+    assert not (tmp_path / "int" / ".lock").exists()  # released on the way out
+    assert train.main(["--resume", str(ckpt), "--no-progress"]) == 0
+    resumed = load_checkpoint(ckpt)
+    assert train.main([*opts, "--logdir", str(tmp_path), "--name", "full"]) == 0
+    full = load_checkpoint(tmp_path / "full" / "checkpoint.pt")
+    assert resumed.trial == full.trial == 150000
+    assert torch.equal(resumed.lattice.A, full.lattice.A) and torch.equal(resumed.lattice.w, full.lattice.w)
 
 
 def _free_port() -> int:

@@ -188,10 +188,13 @@ def test_pulse_physics_runs_and_learns():
         ("sigma_out_i", (0.5, -1.0), "sigma_out_i must be a number >= 0 or a tuple of them"),
         ("shape", (0, 3), "shape must be 1 to 3 positive ints"),
         ("shape", 10, "shape must be 1 to 3 positive ints"),
-        ("shape", (50, 50), "shape must be a lattice of at most 2048 sites"),
         ("sigma_out_i", "abc", "sigma_out_i must be a number >= 0 or a tuple of them"),
         ("seed", True, "seed must be an int >= 0"),
         ("device", "tpu:x", "device must be a torch device"),
+        ("device", "meta", "device must be one of the device types cpu, cuda"),
+        ("device", "mps", "device must be one of the device types cpu, cuda"),
+        ("device", "cpu:3", "device must be 'cpu'"),
+        ("device", 3, "device must be a torch device"),
         ("sigma_out_f", 0.0, "sigma_out_i → sigma_out_f = 3.0 → 0.0"),
         ("figures_at", 5, "figures_at must be a tuple of trial counts"),
     ],
@@ -258,7 +261,7 @@ def test_ctrl_c_waits_for_the_end_of_a_stretch(monkeypatch, at_calls):
     interrupts = 0
     while tr.trial < cfg.trials:
         try:
-            tr.run()
+            tr.run(defer_sigint=True)
         except KeyboardInterrupt:
             interrupts += 1
             assert 0 < tr.trial < cfg.trials
@@ -290,3 +293,46 @@ def test_a_failed_evaluation_stays_due(monkeypatch):
 def test_figures_at_trials_are_evaluated():
     tr = Trainer(small(trials=400, eval_every=100, figures_at=(0, 250))).run()
     assert [h["trial"] for h in tr.history] == [0, 100, 200, 250, 300, 400]
+
+
+def test_a_large_lattice_trains():
+    """No site limit: a 50 × 50 lattice (2 500 sites, beyond the old distance table) learns."""
+    tr = Trainer(small(trials=200, shape=(50, 50), eval_every=100)).run()
+    assert tr.trial == 200 and tr.lattice.n_sites == 2500
+    assert tr.history[-1]["velocity_error"][0] < tr.history[0]["velocity_error"][0]
+
+
+def test_a_billion_trials_allocates_nothing_per_trial():
+    """Nothing is sized by t_max: a run of 10⁹ trials starts and runs its first trials at once
+    (a table of 10⁹ schedule values would need 8 GB per schedule)."""
+    tr = Trainer(small(trials=10**9, eval_every=10**6))
+    tr.run(until=300)
+    assert tr.trial == 300
+
+
+def test_should_stop_ends_a_run_between_stretches():
+    cfg = small(trials=3000, eval_every=1000, block=320)
+    full = Trainer(cfg).run()
+    tr = Trainer(cfg)
+    calls = {"n": 0}
+
+    def stop():
+        calls["n"] += 1
+        return calls["n"] == 3  # before the third stretch
+
+    tr.run(should_stop=stop)
+    assert 0 < tr.trial < 1000  # within the first evaluation interval
+    tr.run()
+    _same_run(tr, full)
+
+
+def test_trainer_installs_no_signal_handler_unless_asked(monkeypatch):
+    import signal
+
+    installed = []
+    real = signal.signal
+    monkeypatch.setattr(signal, "signal", lambda *a: installed.append(a) or real(*a))
+    Trainer(small(trials=200)).run()
+    assert installed == []
+    Trainer(small(trials=200)).run(defer_sigint=True)
+    assert installed and installed[0][0] == signal.SIGINT

@@ -13,10 +13,11 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-import torch
-
 from . import compiled
-from .training import PRESETS, TrainConfig, Trainer, load_checkpoint, save_checkpoint, write_json_atomic
+from .checkpoints import load_checkpoint, read_checkpoint, save_checkpoint, write_json_atomic
+from .config import PRESETS, TrainConfig
+from .runs import RunFolderError, check_resume, new_run_folder, safe_name
+from .training import Trainer
 
 __all__ = ["main", "build_parser"]
 
@@ -123,11 +124,19 @@ def _process_age() -> float | None:
         return None
 
 
+_SIGNAL_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+
+
 def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> int:
-    """Run the command; returns the exit status (0 ok, 2 bad options, 130 interrupted).
+    """Run the command; returns the exit status: 0 done, 1 a failed write, 2 bad options or
+    a run folder that cannot be used, 130 stopped by Ctrl-C (SIGINT), 143 by SIGTERM.
 
     ``started``: ``time.perf_counter()`` at the first line of the calling script, so
     that the printed time breakdown covers the imports before ``main`` too.
+
+    User errors are one line on stderr, never a traceback. While it runs, the command
+    holds its run folder's lock and handles SIGINT and SIGTERM: it finishes the current
+    stretch of trials, writes a checkpoint and exits (the handlers are restored after).
     """
     t_main = time.perf_counter()
     age = _process_age()
@@ -142,9 +151,23 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.checkpoint_every < 0:
         parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
-        parser.error(f"--device {args.device}: CUDA is not available on this machine")
+    if args.name is not None:
+        try:
+            safe_name(args.name)
+        except RunFolderError as exc:
+            parser.error(str(exc))
+    try:
+        return _run(parser, args, t_main, startup, started)
+    except RunFolderError as exc:
+        parser.error(str(exc))
+    except OSError as exc:
+        where = f" {exc.filename!r}" if getattr(exc, "filename", None) else ""
+        print(f"train.py: error: could not write{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    return 2  # not reached: parser.error exits
 
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: float, startup, started) -> int:
     from tqdm.auto import tqdm
 
     from .dashboard import TensorBoardLogger
@@ -158,10 +181,15 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         if given:
             parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
         try:
-            trainer = load_checkpoint(args.resume)
+            state = read_checkpoint(args.resume)
         except ValueError as exc:
             parser.error(f"--resume: {exc}")
-        run_dir = os.path.dirname(os.path.abspath(args.resume))
+        run_dir, lock = check_resume(args.resume, state.get("run_id"))
+        try:
+            trainer = load_checkpoint(args.resume)
+        except ValueError as exc:
+            lock.release()
+            parser.error(f"--resume: {exc}")
     else:
         fields = dict(
             trials=args.trials,
@@ -178,14 +206,18 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         except (ValueError, TypeError) as exc:
             parser.error(str(exc))
         name = args.name or f"{args.preset}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
-        run_dir = os.path.join(args.logdir, name)
-        if os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
-            parser.error(f"run folder {run_dir!r} already holds a run; pick another --name or --resume it")
         trainer = Trainer(config)
+        run_dir, lock = new_run_folder(args.logdir, name, trainer.run_id)
+    try:
+        return _train(args, trainer, run_dir, t_main, t_imported, startup, started, tqdm, TensorBoardLogger)
+    finally:
+        lock.release()
+
+
+def _train(args, trainer, run_dir, t_main, t_imported, startup, started, tqdm, TensorBoardLogger) -> int:
     t_ready = time.perf_counter()
     config = trainer.config
     kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1) if config.device == "cpu" else 0.0
-    os.makedirs(run_dir, exist_ok=True)
     write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
     ckpt = os.path.join(run_dir, "checkpoint.pt")
     logger = TensorBoardLogger(
@@ -200,42 +232,44 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         flush=True,
     )
 
-    interrupted = False
+    received: list[int] = []
 
-    def on_sigint(signum, frame):  # finish the current stretch, then checkpoint
-        nonlocal interrupted
-        interrupted = True
+    def on_signal(signum, frame):  # finish the current stretch, then checkpoint
+        received.append(signum)
 
-    old = signal.signal(signal.SIGINT, on_sigint)
+    old = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_STATUS}
     bar = tqdm(
         total=config.trials, initial=trainer.trial, unit="trial", disable=args.no_progress or None, dynamic_ncols=True
     )
+    closed = False
     try:
-        # run in stretches that end at every evaluation and checkpoint, so that Ctrl-C stops soon
-        def next_multiple(n: int) -> int:
-            return (trainer.trial // n + 1) * n
-
-        while trainer.trial < config.trials and not interrupted:
-            stops = [config.trials, next_multiple(config.eval_every)]
-            if args.checkpoint_every:
-                stops.append(next_multiple(args.checkpoint_every))
-            trainer.run(until=min(stops), callback=logger, progress=bar)
-            if args.checkpoint_every and trainer.trial % args.checkpoint_every == 0:
+        every = args.checkpoint_every
+        while trainer.trial < config.trials and not received:
+            until = config.trials if not every else min(config.trials, (trainer.trial // every + 1) * every)
+            trainer.run(until=until, callback=logger, progress=bar, should_stop=lambda: bool(received))
+            if every and trainer.trial % every == 0 and trainer.trial < config.trials:
                 save_checkpoint(ckpt, trainer)
+        bar.close()
+        save_checkpoint(ckpt, trainer)
+        if received and trainer.trial < config.trials:
+            logger.close(trainer)
+            closed = True
+            name = signal.Signals(received[0]).name
+            print(
+                f"interrupted ({name}) at trial {trainer.trial}; checkpoint written to {ckpt}\n"
+                f"continue with: python train.py --resume {ckpt}"
+            )
+            return _SIGNAL_STATUS[received[0]]
+        t_fig = time.perf_counter()
+        logger.close(trainer)
+        closed = True
+        trainer.timing.logging += time.perf_counter() - t_fig
     finally:
         bar.close()
-        signal.signal(signal.SIGINT, old)
-    save_checkpoint(ckpt, trainer)
-    if interrupted:
-        logger.close(trainer)
-        print(
-            f"interrupted at trial {trainer.trial}; checkpoint written to {ckpt}\n"
-            f"continue with: python train.py --resume {ckpt}"
-        )
-        return 130
-    t_fig = time.perf_counter()
-    logger.close(trainer)
-    trainer.timing.logging += time.perf_counter() - t_fig
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        if not closed:
+            logger.close(trainer)
 
     first, last = trainer.history[0], trainer.history[-1]
     rows = [("member", "velocity error: initial", "final", "site error mean", "max", "skipped")]

@@ -26,7 +26,6 @@ Importing ``pytorch_kinematics`` (as the rest of the package does) imports
 from __future__ import annotations
 
 import os
-import secrets
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, NamedTuple
 
@@ -558,25 +557,11 @@ def save_figure(fig: Figure, path: str | os.PathLike[str]) -> None:
     """Write the figure as a PNG to ``path`` atomically.
 
     The image goes to a hidden temporary file in the same folder, which then
-    replaces ``path`` in one step (:func:`os.replace`), so readers never see a
-    partial file. Missing parent folders are created. On any failure the
-    temporary file is removed and the error is raised; an existing ``path`` is
-    left untouched. The file is PNG whatever the suffix of ``path``.
+    replaces ``path`` in one step (:func:`torch_ballistic.checkpoints.write_atomic`),
+    so readers never see a partial file. Missing parent folders are created. On any
+    failure the temporary file is removed and the error is raised; an existing
+    ``path`` is left untouched. The file is PNG whatever the suffix of ``path``.
     """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{secrets.token_hex(6)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # umask applies
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            fig.savefig(handle, format="png", dpi="figure")
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    from .checkpoints import write_atomic
+
+    write_atomic(path, lambda handle: fig.savefig(handle, format="png", dpi="figure"))

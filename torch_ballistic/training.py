@@ -1,6 +1,6 @@
 """Training: trial movements on the table, learning (13.4)–(13.7), evaluation.
 
-The loop reads like DESIGN.md §3:
+The loop reads like the chapter's algorithm (docs/science.md):
 
 1. sample trials on the table (a point → θ by IK, a desired velocity u);
 2. find the winner s, send τ = A_s u (13.4) to the arm and observe v;
@@ -29,13 +29,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
-import math
-import os
 import signal
-import tempfile
 import threading
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -43,11 +40,13 @@ from typing import Any
 import torch
 
 from .arm import Arm, Table
+from .checkpoints import load_checkpoint, save_checkpoint, write_json_atomic
+from .config import PRESETS, TrainConfig, config_for
 from .lattice import ExtendedKohonenMap
 from .schedules import ExponentialSchedule
 
 __all__ = [
-    "TrainConfig",
+    "TrainConfig",  # re-exported from .config
     "PRESETS",
     "config_for",
     "TrialStream",
@@ -56,160 +55,6 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
 ]
-
-# --------------------------------------------------------------------- config
-
-
-@dataclass
-class TrainConfig:
-    """Everything that defines a run (DESIGN.md §3); the presets fill it in.
-
-    Sequences in ``sigma_out_i`` make a sweep: one ensemble member per value
-    and per seed (``seeds`` seeds each, all sharing seeds across values, so
-    the values start from the same disordered state, as in Fig. 13.10).
-    """
-
-    preset: str = "ballistic"  # the preset this configuration started from
-    trials: int = 10_000  # t_max: number of trial movements
-    shape: tuple[int, ...] = (15, 24)  # lattice shape (R = 360 sites)
-    alpha: float = 0.25  # initial error of A_r (13.8)
-    eps_i: float = 0.8  # ε: learning rate of w_r (13.6), initial → final
-    eps_f: float = 0.02
-    eps_out_i: float = 1.0  # ε′: learning rate of A* (13.5)
-    eps_out_f: float = 0.5
-    sigma_i: float = 3.0  # σ: neighbourhood range of w_r [lattice spacings]
-    sigma_f: float = 0.2
-    sigma_out_i: float | tuple[float, ...] = 3.0  # σ′: range of h′ for A_r (13.7)
-    sigma_out_f: float = 0.2
-    seed: int = 0  # seed of the first member; member seeds are seed, seed+1, …
-    seeds: int = 1  # seeds per setting, run as one ensemble
-    eval_every: int = 100  # trials between evaluations
-    n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
-    physics: str = "impulse"  # "impulse": v = J M⁻¹ τ; "pulse": simulate a finite pulse
-    pulse_duration: float = 1e-3  # Δt of the finite pulse [s] (physics="pulse")
-    block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 16 keeps
-    # ensemble members bit-identical to single runs: vectorized math has no tails inside a member)
-    dtype: str = "float64"
-    device: str = "cpu"
-    figures_at: tuple[int, ...] = (0, 500)  # trials at which figures are drawn (and at the end)
-
-    def settings(self) -> list[float]:
-        """The σ′_i values of the sweep (one for an ordinary run)."""
-        s = self.sigma_out_i
-        return [float(x) for x in s] if isinstance(s, (list, tuple)) else [float(s)]
-
-    @property
-    def ensemble(self) -> int:
-        return len(self.settings()) * self.seeds
-
-    def member_labels(self) -> list[str]:
-        """A label per member: 'seed 0', or 'sigma_out_i=0.5 seed 0' in a sweep."""
-        sweep = isinstance(self.sigma_out_i, (list, tuple))
-        return [
-            (f"sigma_out_i={s:g} " if sweep else "") + f"seed {self.seed + k}"
-            for s in self.settings()
-            for k in range(self.seeds)
-        ]
-
-    def member_seeds(self) -> list[int]:
-        return [self.seed + k for _ in self.settings() for k in range(self.seeds)]
-
-    def validate(self) -> TrainConfig:
-        """Check every field; raises ValueError naming the field and its valid range."""
-
-        def need(ok: bool, name: str, valid: str) -> None:
-            if not ok:
-                raise ValueError(f"{name} must be {valid}, got {getattr(self, name)!r}")
-
-        def pos_int(name: str) -> None:
-            v = getattr(self, name)
-            need(isinstance(v, int) and not isinstance(v, bool) and v > 0, name, "an int > 0")
-
-        def number(v: Any) -> bool:
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-        for name in ("trials", "seeds", "eval_every", "n_directions", "block"):
-            pos_int(name)
-        need(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", "an int >= 0")
-        need(
-            isinstance(self.shape, tuple)
-            and 1 <= len(self.shape) <= 3
-            and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in self.shape),
-            "shape",
-            "1 to 3 positive ints, e.g. (15, 24)",
-        )
-        need(math.prod(self.shape) <= 2048, "shape", "a lattice of at most 2048 sites")
-        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f", "pulse_duration"):
-            v = getattr(self, name)
-            need(number(v) and v >= 0, name, "a finite number >= 0")
-        for name in ("eps_i", "eps_f"):
-            v = getattr(self, name)
-            need(number(v) and 0 <= v <= 1, name, "a number in [0, 1]")
-        s = self.sigma_out_i
-        values = list(s) if isinstance(s, (list, tuple)) else [s]
-        need(
-            bool(values) and all(number(x) and x >= 0 for x in values),
-            "sigma_out_i",
-            "a number >= 0 or a tuple of them",
-        )
-        need(self.physics in ("impulse", "pulse"), "physics", "'impulse' or 'pulse'")
-        need(self.physics != "pulse" or self.pulse_duration > 0, "pulse_duration", "> 0 for physics='pulse'")
-        need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
-        need(
-            isinstance(self.figures_at, tuple) and all(isinstance(t, int) and t >= 0 for t in self.figures_at),
-            "figures_at",
-            "a tuple of trial counts >= 0",
-        )
-        try:
-            device = torch.device(self.device)
-        except (RuntimeError, TypeError):
-            need(False, "device", "a torch device such as 'cpu' or 'cuda'")
-        need(device.type != "cuda" or torch.cuda.is_available(), "device", "available (CUDA is not, on this machine)")
-        # schedules refuse x_i = 0 with x_f != 0 and the like; build them to check
-        pairs = [("eps", self.eps_i, self.eps_f), ("eps_out", self.eps_out_i, self.eps_out_f)]
-        pairs += [("sigma", self.sigma_i, self.sigma_f)] + [("sigma_out", x, self.sigma_out_f) for x in values]
-        for name, initial, final in pairs:
-            try:
-                ExponentialSchedule(initial, final, self.trials)
-            except ValueError as exc:
-                raise ValueError(f"{name}_i → {name}_f = {initial!r} → {final!r}: {exc}") from None
-        return self
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown configuration keys {unknown}; valid keys are {sorted(names)}")
-        d = dict(d)
-        for key in ("shape", "figures_at"):
-            if isinstance(d.get(key), list):
-                d[key] = tuple(d[key])
-        if isinstance(d.get("sigma_out_i"), list):
-            d["sigma_out_i"] = tuple(d["sigma_out_i"])
-        return cls(**d)
-
-
-PRESETS: dict[str, dict[str, Any]] = {
-    # Figs 13.1–13.8: the chapter's main simulation
-    "ballistic": {},
-    # Fig 13.9: no lateral interaction for A_r (h′ = δ_rs)
-    "no-lateral": {"sigma_out_i": 0.0, "sigma_out_f": 0.0},
-    # Fig 13.10: three initial ranges σ′_i from a badly disordered start (α = 2)
-    "lateral-range": {"alpha": 2.0, "sigma_out_i": (0.5, 1.0, 2.0)},
-}
-"""Named configurations, after the figures they reproduce (DESIGN.md §3)."""
-
-
-def config_for(preset: str, **overrides: Any) -> TrainConfig:
-    """The configuration of a preset, with fields overridden."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; valid presets are {sorted(PRESETS)}")
-    return TrainConfig.from_dict({**PRESETS[preset], "preset": preset, **overrides}).validate()
-
 
 # ----------------------------------------------------------------- the trials
 
@@ -331,6 +176,25 @@ def _table_spec(table: Table) -> dict[str, Any]:
     return {"x": list(table.x), "y": list(table.y), "z": float(table.z)}
 
 
+@dataclass
+class _Block:
+    """The current block of physics: trials [start, start + len) of the stream."""
+
+    start: int  # first trial of the block
+    stream_state: list[torch.Tensor]  # the trial stream's state before the block was drawn
+    data: dict[str, torch.Tensor] | None = None  # theta, u, P (impulse physics), v, skipped; trial-first
+
+
+@dataclass
+class _Statistics:
+    """Training statistics: the block's trials [counted_until, trial) are not yet counted."""
+
+    skipped: torch.Tensor  # (E,) trials with ‖v‖² ≤ 1e-12 so far
+    since_eval: torch.Tensor  # (E,) Σ ‖v − u‖ since the last evaluation
+    since_count: int = 0  # … over this many trials
+    counted_until: int = 0
+
+
 class Trainer:
     """Runs a configuration: one ensemble of lattices learning on one arm.
 
@@ -345,7 +209,16 @@ class Trainer:
         history: one dict per evaluation (trial, velocity_error, site_error_mean,
             site_error_max, train_velocity_error, skipped; lists over members).
         timing: seconds spent in start-up, the learning loop, physics, evaluation, logging.
+        run_id: a random id of this run, kept by checkpoints (a continued run keeps it).
+
+    The Trainer installs no signal handlers and changes no global numeric mode;
+    :meth:`run` can hold Ctrl-C back until the end of a stretch if asked
+    (``defer_sigint=True``), and stops early when its ``should_stop`` says so.
     """
+
+    STATE_KEYS = ("config", "arm", "table", "trial", "lattice", "block_start", "stream_at_block_start",
+                  "stream_now", "skipped", "since_eval", "since_count", "pending_eval", "history")  # fmt: skip
+    """The keys of :meth:`state_dict` that :meth:`load_state_dict` needs."""
 
     def __init__(self, config: TrainConfig, arm: Arm | None = None, table: Table | None = None) -> None:
         t0 = time.perf_counter()
@@ -369,20 +242,22 @@ class Trainer:
         )
         self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype)
         self.schedules = schedules(config)
+        self.run_id = uuid.uuid4().hex
         self.trial = 0
         self.history: list[dict[str, Any]] = []
         self.timing = Timing()
-        # The current block of physics: trials [_block_start, _block_start + block).
-        self._block: dict[str, torch.Tensor] | None = None
-        self._block_start = 0
-        self._block_state = self.stream.state()  # stream state at the block's start
-        # Training statistics: trials [_stats_from, trial) of the block are not yet counted.
-        self._stats_from = 0
-        self.skipped = torch.zeros(E, dtype=torch.long, device=self.device)  # ‖v‖² ≤ 1e-12 trials so far
-        self._since_eval = torch.zeros(E, dtype=self.dtype, device=self.device)  # Σ ‖v − u‖ since the last evaluation
-        self._since_count = 0  # … over this many trials
+        self._block = _Block(start=0, stream_state=self.stream.state())
+        self._stats = _Statistics(
+            skipped=torch.zeros(E, dtype=torch.long, device=self.device),
+            since_eval=torch.zeros(E, dtype=self.dtype, device=self.device),
+        )
         self._pending_eval = False  # an evaluation is due at this trial
         self.timing.startup = time.perf_counter() - t0
+
+    @property
+    def skipped(self) -> torch.Tensor:
+        """(E,) trials skipped so far by the ‖v‖² ≤ 1e-12 rule (counted up to the last stretch)."""
+        return self._stats.skipped
 
     # -- blocks of physics
     def _physics_block(self, start: int) -> None:
@@ -393,12 +268,12 @@ class Trainer:
         t0 = time.perf_counter()
         state = self.stream.state()
         try:
-            block = self._compute_block()
+            data = self._compute_block()
         except BaseException:
             self.stream.set_state(state)
             raise
-        self._block, self._block_state, self._block_start = block, state, start
-        self._stats_from = max(start, self.trial)
+        self._block = _Block(start=start, stream_state=state, data=data)
+        self._stats.counted_until = max(start, self.trial)
         self.timing.physics += time.perf_counter() - t0
 
     def _compute_block(self) -> dict[str, torch.Tensor]:
@@ -415,26 +290,29 @@ class Trainer:
             theta[:, e0:e1] = th.reshape(e1 - e0, N, n).transpose(0, 1)
             if P is not None:
                 P[:, e0:e1] = self.arm.pulse_matrix(th).reshape(e1 - e0, N, 3, n).transpose(0, 1)
-        block = {"theta": theta, "u": u.transpose(0, 1).contiguous()}
+        data = {"theta": theta, "u": u.transpose(0, 1).contiguous()}
         if P is not None:
-            block["P"] = P  # (N, E, 3, n) J M⁻¹ at each trial's θ
-        block["v"] = torch.zeros(N, E, 3, dtype=self.dtype, device=self.device)
-        block["skipped"] = torch.zeros(N, E, dtype=torch.bool, device=self.device)
-        return block
+            data["P"] = P  # (N, E, 3, n) J M⁻¹ at each trial's θ
+        data["v"] = torch.zeros(N, E, 3, dtype=self.dtype, device=self.device)
+        data["skipped"] = torch.zeros(N, E, dtype=torch.bool, device=self.device)
+        return data
+
+    def _in_block(self, trial: int) -> bool:
+        return self._block.data is not None and self._block.start <= trial < self._block.start + self.config.block
 
     def _tally(self) -> None:
-        """Count the block's trials [_stats_from, trial) into the training statistics."""
-        if self._block is None or self.trial <= self._stats_from:
+        """Count the block's trials [counted_until, trial) into the training statistics."""
+        st, b = self._stats, self._block
+        if b.data is None or self.trial <= st.counted_until:
             return
-        k0, k1 = self._stats_from - self._block_start, self.trial - self._block_start
-        b = self._block
-        self._since_eval += (b["v"][k0:k1] - b["u"][k0:k1]).norm(dim=-1).sum(0)
-        self._since_count += k1 - k0
-        self.skipped += b["skipped"][k0:k1].sum(0)
-        self._stats_from = self.trial
+        k0, k1 = st.counted_until - b.start, self.trial - b.start
+        st.since_eval += (b.data["v"][k0:k1] - b.data["u"][k0:k1]).norm(dim=-1).sum(0)
+        st.since_count += k1 - k0
+        st.skipped += b.data["skipped"][k0:k1].sum(0)
+        st.counted_until = self.trial
 
     def evaluate(self) -> Evaluation:
-        """Measure the lattice now (DESIGN.md §4)."""
+        """Measure the lattice now: velocity error and site errors (one physics pass)."""
         from .metrics import impulse_matrices, site_errors, velocity_error
 
         t0 = time.perf_counter()
@@ -447,7 +325,7 @@ class Trainer:
             velocity_error=velocity_error(lat, self.arm, n_directions=self.config.n_directions, impulse=impulse),
             site_errors=site_errors(lat, self.arm, impulse=impulse),
             train_velocity_error=None,
-            skipped=self.skipped.clone(),
+            skipped=self._stats.skipped.clone(),
             schedule={
                 name: torch.as_tensor(sched(t), dtype=torch.float64).expand(E) for name, sched in self.schedules.items()
             },
@@ -472,15 +350,28 @@ class Trainer:
         until: int | None = None,
         callback: Callable[[Trainer, Evaluation], None] | None = None,
         progress: Any = None,
+        *,
+        should_stop: Callable[[], bool] | None = None,
+        defer_sigint: bool = False,
     ) -> Trainer:
         """Learn until trial ``until`` (default: the end), evaluating at trial 0,
         every ``eval_every`` trials, at the ``figures_at`` trials and at the end, and
         calling ``callback`` with each evaluation.
 
-        ``progress``: an object with ``update(n)`` (e.g. a tqdm bar) or None.
-        Ctrl-C (SIGINT) is held back until the current stretch of trials is done,
-        so the lattice, the trial counter and the statistics always agree; any
-        exception leaves the trainer consistent and ``run`` can be called again.
+        Args:
+            until: the trial count to stop at.
+            callback: called with (trainer, evaluation) after each evaluation.
+            progress: an object with ``update(n)`` (e.g. a tqdm bar) or None.
+            should_stop: asked before every stretch of trials (at most one block, one
+                evaluation interval); ``True`` returns early, the state consistent at
+                whatever trial was reached (a checkpoint then resumes exactly).
+            defer_sigint: hold Ctrl-C (SIGINT) back until the current stretch is done
+                (in the main thread; the previous handler is restored after each
+                stretch). Off by default: a library installs no signal handlers unless
+                asked. Without it a KeyboardInterrupt may arrive anywhere.
+
+        Any exception raised by the trainer's own work leaves it consistent and
+        ``run`` can be called again.
         """
         cfg = self.config
         if until is None:
@@ -488,32 +379,33 @@ class Trainer:
         if not isinstance(until, int) or isinstance(until, bool) or until < 0:
             raise ValueError(f"until must be an int >= 0 (a trial count), got {until!r}")
         until = min(until, cfg.trials)
+        hold = _sigint_deferred if defer_sigint else contextlib.nullcontext
         if self.trial == 0 and not self.history:
             self._pending_eval = True
         if self._pending_eval:
-            self._evaluate_pending(callback)
-        while self.trial < until:
-            with _sigint_deferred():
-                if self._block is None or self.trial >= self._block_start + cfg.block:
+            self._evaluate_pending(callback, hold)
+        while self.trial < until and not (should_stop is not None and should_stop()):
+            with hold():
+                if not self._in_block(self.trial):
                     self._tally()
                     self._physics_block(self.trial)
-                stop = min(until, self._block_start + cfg.block, self._next_evaluation(self.trial))
+                stop = min(until, self._block.start + cfg.block, self._next_evaluation(self.trial))
                 self._stretch(stop, progress)
                 if self._is_evaluation(self.trial):
                     self._tally()
                     self._pending_eval = True
             if self._pending_eval:
-                self._evaluate_pending(callback)
+                self._evaluate_pending(callback, hold)
         return self
 
     def _stretch(self, stop: int, progress: Any) -> None:
         """Trials [trial, stop) of the current block, then the bookkeeping."""
-        cfg, lat, b, start = self.config, self.lattice, self._block, self.trial
+        cfg, lat, b, start = self.config, self.lattice, self._block.data, self.trial
         t0 = time.perf_counter()
         done = 0
         try:
             if cfg.physics == "impulse":
-                k0, k1 = start - self._block_start, stop - self._block_start
+                k0, k1 = start - self._block.start, stop - self._block.start
                 par = {
                     name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
                     for name, sched in self.schedules.items()
@@ -529,7 +421,7 @@ class Trainer:
                 done = stop - start
             else:
                 for t in range(start, stop):
-                    k = t - self._block_start
+                    k = t - self._block.start
                     b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
                     done += 1
         finally:
@@ -538,13 +430,14 @@ class Trainer:
             if progress is not None:
                 progress.update(done)
 
-    def _evaluate_pending(self, callback) -> None:
+    def _evaluate_pending(self, callback, hold=contextlib.nullcontext) -> None:
         """The evaluation due at this trial; if it fails it stays due (for the next ``run``)."""
         ev = self.evaluate()
-        with _sigint_deferred():  # record it and reset the statistics together
+        with hold():  # record it and reset the statistics together
+            st = self._stats
             first = self.trial == 0 and not self.history
-            ev.train_velocity_error = None if first else self._since_eval / max(self._since_count, 1)
-            self._since_eval, self._since_count = torch.zeros_like(self._since_eval), 0
+            ev.train_velocity_error = None if first else st.since_eval / max(st.since_count, 1)
+            st.since_eval, st.since_count = torch.zeros_like(st.since_eval), 0
             self._record(ev)
             self._pending_eval = False
         if callback is not None:
@@ -581,30 +474,33 @@ class Trainer:
     # -- checkpoints
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue the run exactly: configuration, arm and
-        table, lattice, random stream, statistics and history."""
+        table, lattice, random stream, statistics, history and the run id."""
+        from .checkpoints import CHECKPOINT_FORMAT
+
         self._tally()
+        st = self._stats
         return {
-            "format": "torch_ballistic.Trainer/1",
+            "format": CHECKPOINT_FORMAT,
+            "run_id": self.run_id,
             "config": self.config.to_dict(),
             "arm": _arm_spec(self.arm),
             "table": _table_spec(self.table),
             "trial": self.trial,
             "lattice": self.lattice.state_dict(),
-            "block_start": self._block_start,
-            "stream_at_block_start": self._block_state,
+            "block_start": self._block.start,
+            "stream_at_block_start": self._block.stream_state,
             "stream_now": self.stream.state(),
-            "skipped": self.skipped.clone(),
-            "since_eval": self._since_eval.clone(),
-            "since_count": self._since_count,
+            "skipped": st.skipped.clone(),
+            "since_eval": st.since_eval.clone(),
+            "since_count": st.since_count,
             "pending_eval": self._pending_eval,
             "history": [dict(h) for h in self.history],
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Continue from :meth:`state_dict`; refuses a state of another configuration, arm or table."""
-        keys = {"config", "arm", "table", "trial", "lattice", "block_start", "stream_at_block_start", "stream_now",
-                "skipped", "since_eval", "since_count", "pending_eval", "history"}  # fmt: skip
-        missing = sorted(keys - set(state))
+        """Continue from :meth:`state_dict`; refuses a state of another configuration,
+        arm or table, or one that is incomplete. Nothing changes if it refuses."""
+        missing = sorted(set(self.STATE_KEYS) - set(state))
         if missing:
             raise ValueError(f"not a torch_ballistic trainer state: missing {missing}")
         if TrainConfig.from_dict(state["config"]) != self.config:
@@ -615,15 +511,23 @@ class Trainer:
         trial = int(state["trial"])
         if not 0 <= trial <= self.config.trials:
             raise ValueError(f"the state's trial {trial} is outside [0, {self.config.trials}]")
+        E = self.config.ensemble
+        for key in ("skipped", "since_eval"):
+            x = state[key]
+            if not isinstance(x, torch.Tensor) or tuple(x.shape) != (E,):
+                raise ValueError(f"the state's {key} must be a tensor of shape ({E},); got {x!r}")
         self.lattice.load_state_dict(state["lattice"])
         self.trial = trial
+        self.run_id = str(state.get("run_id") or self.run_id)
         self.history = [dict(h) for h in state["history"]]
-        self.skipped = state["skipped"].to(self.device).clone()
-        self._since_eval = state["since_eval"].to(self.device, self.dtype).clone()
-        self._since_count = int(state["since_count"])
+        self._stats = _Statistics(
+            skipped=state["skipped"].to(self.device).clone(),
+            since_eval=state["since_eval"].to(self.device, self.dtype).clone(),
+            since_count=int(state["since_count"]),
+            counted_until=trial,
+        )
         self._pending_eval = bool(state["pending_eval"])
         start = int(state["block_start"])
-        self._block = None
         if start <= trial < start + self.config.block:
             # in a block: draw it again from the stream state at its start
             self.stream.set_state(state["stream_at_block_start"])
@@ -631,79 +535,8 @@ class Trainer:
         else:
             # at the end of a block: the next one comes from the stream as it is now
             self.stream.set_state(state["stream_now"])
-            self._block_start, self._block_state = trial, self.stream.state()
-        self._stats_from = trial
-
-
-_UMASK = os.umask(0)
-os.umask(_UMASK)
-
-
-def _write_atomic(path: str | os.PathLike, write: Callable[[Any], None], mode: str) -> None:
-    """Write a file atomically: ``write(f)`` into a temporary file in the same folder,
-    then rename it into place; on any failure the old file stays and no temporary remains."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
-    try:
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes it private; the final file gets the usual mode
-        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.close(fd)  # if fdopen never took it over
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def save_checkpoint(path: str | os.PathLike, trainer: Trainer) -> None:
-    """Write the trainer's state atomically: a temporary file, then a rename."""
-    state = trainer.state_dict()
-    _write_atomic(path, lambda f: torch.save(state, f), "wb")
-
-
-def load_checkpoint(path: str | os.PathLike, arm: Arm | None = None, table: Table | None = None) -> Trainer:
-    """A trainer continued from a checkpoint written by :func:`save_checkpoint`.
-
-    The arm and table are rebuilt from the checkpoint unless given (given ones must
-    match the checkpoint's).
-    """
-    path = os.fspath(path)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"could not read the checkpoint {path!r}: {exc}") from exc
-    if not isinstance(state, dict) or state.get("format") != "torch_ballistic.Trainer/1":
-        raise ValueError(f"{path!r} is not a torch_ballistic checkpoint")
-    config = TrainConfig.from_dict(state["config"])
-    dtype = getattr(torch, config.dtype)
-    if arm is None:
-        spec = state["arm"]
-        arm = Arm(
-            spec["urdf"],
-            spec["end_link"],
-            root_link=spec["root_link"],
-            gravity=spec["gravity"],
-            dtype=dtype,
-            device=config.device,
-            analytic_ik=spec["analytic_ik"],
-        )
-    if table is None:
-        spec = state["table"]
-        table = Table(x=tuple(spec["x"]), y=tuple(spec["y"]), z=spec["z"])
-    trainer = Trainer(config, arm=arm, table=table)
-    trainer.load_state_dict(state)
-    return trainer
-
-
-def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
-    """JSON to a temporary file in the same folder, then renamed into place."""
-    _write_atomic(path, lambda f: json.dump(data, f, indent=2), "w")
+            self._block = _Block(start=trial, stream_state=self.stream.state())
+        self._stats.counted_until = trial
 
 
 # ------------------------------------------------------------ the plain loop

@@ -1,0 +1,178 @@
+"""Run configuration: one typed dataclass for everything that defines a run, and the presets.
+
+:class:`TrainConfig` is what ``train.py`` and :class:`~torch_ballistic.training.Trainer`
+take; :data:`PRESETS` names the configurations that reproduce the chapter's figures
+(see docs/science.md for what they reproduce and how the results are measured).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from .schedules import ExponentialSchedule
+
+__all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES"]
+
+DEVICE_TYPES = ("cpu", "cuda")
+"""Devices a run can use."""
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a run (DESIGN.md §3); the presets fill it in.
+
+    Sequences in ``sigma_out_i`` make a sweep: one ensemble member per value
+    and per seed (``seeds`` seeds each, all sharing seeds across values, so
+    the values start from the same disordered state, as in Fig. 13.10).
+    """
+
+    preset: str = "ballistic"  # the preset this configuration started from
+    trials: int = 10_000  # t_max: number of trial movements
+    shape: tuple[int, ...] = (15, 24)  # lattice shape (R = 360 sites)
+    alpha: float = 0.25  # initial error of A_r (13.8)
+    eps_i: float = 0.8  # ε: learning rate of w_r (13.6), initial → final
+    eps_f: float = 0.02
+    eps_out_i: float = 1.0  # ε′: learning rate of A* (13.5)
+    eps_out_f: float = 0.5
+    sigma_i: float = 3.0  # σ: neighbourhood range of w_r [lattice spacings]
+    sigma_f: float = 0.2
+    sigma_out_i: float | tuple[float, ...] = 3.0  # σ′: range of h′ for A_r (13.7)
+    sigma_out_f: float = 0.2
+    seed: int = 0  # seed of the first member; member seeds are seed, seed+1, …
+    seeds: int = 1  # seeds per setting, run as one ensemble
+    eval_every: int = 100  # trials between evaluations
+    n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
+    physics: str = "impulse"  # "impulse": v = J M⁻¹ τ; "pulse": simulate a finite pulse
+    pulse_duration: float = 1e-3  # Δt of the finite pulse [s] (physics="pulse")
+    block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 16 keeps
+    # ensemble members bit-identical to single runs: vectorized math has no tails inside a member)
+    dtype: str = "float64"
+    device: str = "cpu"
+    figures_at: tuple[int, ...] = (0, 500)  # trials at which figures are drawn (and at the end)
+
+    def settings(self) -> list[float]:
+        """The σ′_i values of the sweep (one for an ordinary run)."""
+        s = self.sigma_out_i
+        return [float(x) for x in s] if isinstance(s, (list, tuple)) else [float(s)]
+
+    @property
+    def ensemble(self) -> int:
+        return len(self.settings()) * self.seeds
+
+    def member_labels(self) -> list[str]:
+        """A label per member: 'seed 0', or 'sigma_out_i=0.5 seed 0' in a sweep."""
+        sweep = isinstance(self.sigma_out_i, (list, tuple))
+        return [
+            (f"sigma_out_i={s:g} " if sweep else "") + f"seed {self.seed + k}"
+            for s in self.settings()
+            for k in range(self.seeds)
+        ]
+
+    def member_seeds(self) -> list[int]:
+        return [self.seed + k for _ in self.settings() for k in range(self.seeds)]
+
+    def validate(self) -> TrainConfig:
+        """Check every field; raises ValueError naming the field and its valid range."""
+
+        def need(ok: bool, name: str, valid: str) -> None:
+            if not ok:
+                raise ValueError(f"{name} must be {valid}, got {getattr(self, name)!r}")
+
+        def pos_int(name: str) -> None:
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v > 0, name, "an int > 0")
+
+        def number(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        for name in ("trials", "seeds", "eval_every", "n_directions", "block"):
+            pos_int(name)
+        need(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", "an int >= 0")
+        need(
+            isinstance(self.shape, tuple)
+            and 1 <= len(self.shape) <= 3
+            and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in self.shape),
+            "shape",
+            "1 to 3 positive ints, e.g. (15, 24)",
+        )
+        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f", "pulse_duration"):
+            v = getattr(self, name)
+            need(number(v) and v >= 0, name, "a finite number >= 0")
+        for name in ("eps_i", "eps_f"):
+            v = getattr(self, name)
+            need(number(v) and 0 <= v <= 1, name, "a number in [0, 1]")
+        s = self.sigma_out_i
+        values = list(s) if isinstance(s, (list, tuple)) else [s]
+        need(
+            bool(values) and all(number(x) and x >= 0 for x in values),
+            "sigma_out_i",
+            "a number >= 0 or a tuple of them",
+        )
+        need(self.physics in ("impulse", "pulse"), "physics", "'impulse' or 'pulse'")
+        need(self.physics != "pulse" or self.pulse_duration > 0, "pulse_duration", "> 0 for physics='pulse'")
+        need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
+        need(
+            isinstance(self.figures_at, tuple) and all(isinstance(t, int) and t >= 0 for t in self.figures_at),
+            "figures_at",
+            "a tuple of trial counts >= 0",
+        )
+        try:
+            device = torch.device(self.device) if isinstance(self.device, str) else None
+        except (RuntimeError, TypeError):
+            device = None
+        need(device is not None, "device", "a torch device such as 'cpu', 'cuda' or 'cuda:1'")
+        need(device.type in DEVICE_TYPES, "device", f"one of the device types {', '.join(DEVICE_TYPES)}")
+        need(device.type != "cpu" or device.index in (None, 0), "device", "'cpu' (the CPU has no other index)")
+        if device.type == "cuda":
+            need(torch.cuda.is_available(), "device", "available (CUDA is not, on this machine)")
+            count = torch.cuda.device_count()
+            need(device.index is None or device.index < count, "device", f"one of the {count} CUDA devices here")
+        # schedules refuse x_i = 0 with x_f != 0 and the like; build them to check
+        pairs = [("eps", self.eps_i, self.eps_f), ("eps_out", self.eps_out_i, self.eps_out_f)]
+        pairs += [("sigma", self.sigma_i, self.sigma_f)] + [("sigma_out", x, self.sigma_out_f) for x in values]
+        for name, initial, final in pairs:
+            try:
+                ExponentialSchedule(initial, final, self.trials)
+            except ValueError as exc:
+                raise ValueError(f"{name}_i → {name}_f = {initial!r} → {final!r}: {exc}") from None
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown configuration keys {unknown}; valid keys are {sorted(names)}")
+        d = dict(d)
+        for key in ("shape", "figures_at"):
+            if isinstance(d.get(key), list):
+                d[key] = tuple(d[key])
+        if isinstance(d.get("sigma_out_i"), list):
+            d["sigma_out_i"] = tuple(d["sigma_out_i"])
+        return cls(**d)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Figs 13.1–13.8: the chapter's main simulation
+    "ballistic": {},
+    # Fig 13.9: no lateral interaction for A_r (h′ = δ_rs)
+    "no-lateral": {"sigma_out_i": 0.0, "sigma_out_f": 0.0},
+    # Fig 13.10: three initial ranges σ′_i from a badly disordered start (α = 2)
+    "lateral-range": {"alpha": 2.0, "sigma_out_i": (0.5, 1.0, 2.0)},
+}
+"""Named configurations, after the figures they reproduce (DESIGN.md §3)."""
+
+
+def config_for(preset: str, **overrides: Any) -> TrainConfig:
+    """The configuration of a preset, with fields overridden."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; valid presets are {sorted(PRESETS)}")
+    return TrainConfig.from_dict({**PRESETS[preset], "preset": preset, **overrides}).validate()

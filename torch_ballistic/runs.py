@@ -1,0 +1,186 @@
+"""Run folders that one live run owns.
+
+A run folder holds one run: ``run.json`` (its run id), ``config.json``,
+``checkpoint.pt`` and the TensorBoard events. While a process writes to it,
+the folder is locked: ``.lock`` is created exclusively and holds the owner's
+pid, host and start time, and is removed when the run ends. A second run (or
+a resume) of the same folder is refused while the owner lives; a lock whose
+owner is gone (the process was killed) is reported as stale, with how to take
+the folder over.
+
+- :func:`safe_name` accepts a run name only as a single path component.
+- :func:`new_run_folder` refuses a folder that holds anything already (a run
+  that died before its first checkpoint still left files there).
+- :func:`check_resume` lets a checkpoint continue in its own folder only when
+  that folder belongs to the checkpoint's run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import os
+import socket
+
+from .checkpoints import write_json_atomic
+
+__all__ = ["RunFolderError", "RunLock", "safe_name", "new_run_folder", "check_resume", "LOCK_NAME", "MARKER_NAME"]
+
+LOCK_NAME = ".lock"
+MARKER_NAME = "run.json"
+
+
+class RunFolderError(ValueError):
+    """A run folder cannot be used (taken, foreign, or the name is unsafe)."""
+
+
+def safe_name(name: str) -> str:
+    """``name`` if it is a single, safe path component (no separators, not ``.``/``..``,
+    not hidden, no control characters), else RunFolderError saying why."""
+    bad = None
+    if not isinstance(name, str) or not name:
+        bad = "it is empty"
+    elif name in (".", ".."):
+        bad = "it names a folder above or the log folder itself"
+    elif "/" in name or "\\" in name or os.sep in name or (os.altsep and os.altsep in name):
+        bad = "it contains a path separator"
+    elif name.startswith("."):
+        bad = "it starts with a dot (hidden)"
+    elif any(ord(c) < 32 or ord(c) == 127 for c in name):
+        bad = "it contains control characters"
+    if bad:
+        raise RunFolderError(f"--name must be a single folder name inside the log folder; {name!r} is not: {bad}")
+    return name
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, owned by someone else
+        return True
+    return True
+
+
+class RunLock:
+    """The exclusive lock of a run folder (a context manager; :meth:`release` is idempotent)."""
+
+    def __init__(self, folder: str) -> None:
+        self.folder = folder
+        self.path = os.path.join(folder, LOCK_NAME)
+        self.held = False
+
+    def acquire(self) -> RunLock:
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "started": _dt.datetime.now().isoformat()}
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            raise RunFolderError(self._taken_message()) from None
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(info, f)
+        self.held = True
+        return self
+
+    def _taken_message(self) -> str:
+        try:
+            with open(self.path, encoding="utf-8") as f:
+                owner = json.load(f)
+            pid, host, started = int(owner["pid"]), str(owner["host"]), str(owner["started"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return (
+                f"run folder {self.folder!r} is locked ({self.path} exists but is unreadable); if no run uses "
+                f"the folder, delete {self.path} and try again"
+            )
+        here = host == socket.gethostname()
+        if here and not _pid_alive(pid):
+            return (
+                f"run folder {self.folder!r} has a stale lock: process {pid} (started {started}) is no longer "
+                f"running; if no run uses the folder, delete {self.path} and try again"
+            )
+        where = "" if here else f" on {host}"
+        return f"run folder {self.folder!r} is in use by process {pid}{where} (started {started}); wait for it"
+
+    def release(self) -> None:
+        if self.held:
+            self.held = False
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.path)
+
+    def __enter__(self) -> RunLock:
+        return self.acquire() if not self.held else self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def new_run_folder(logdir: str, name: str, run_id: str) -> tuple[str, RunLock]:
+    """Create and lock the folder of a new run; returns (folder, held lock).
+
+    Refused (RunFolderError) when the name is unsafe, ``logdir`` is not a folder, or the
+    run folder exists and holds anything: a finished run, a run that died before its
+    first checkpoint, or one that is running now. OSError for a failed write.
+    """
+    safe_name(name)
+    if os.path.exists(logdir) and not os.path.isdir(logdir):
+        raise RunFolderError(f"--logdir {logdir!r} is a file, not a folder")
+    folder = os.path.join(logdir, name)
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise RunFolderError(f"run folder {folder!r} is a file")
+    os.makedirs(folder, exist_ok=True)
+    lock = RunLock(folder).acquire()
+    try:
+        others = sorted(e for e in os.listdir(folder) if e != LOCK_NAME)
+        if others:
+            shown = ", ".join(others[:4]) + (", …" if len(others) > 4 else "")
+            raise RunFolderError(
+                f"run folder {folder!r} already holds a run ({shown}); pick another --name, or continue it with "
+                f"--resume {os.path.join(folder, 'checkpoint.pt')}"
+            )
+        write_json_atomic(os.path.join(folder, MARKER_NAME), {"run_id": run_id})
+    except BaseException:
+        lock.release()
+        raise
+    return folder, lock
+
+
+def folder_run_id(folder: str) -> str | None:
+    """The run id recorded in a run folder, or None (no marker: a folder of an older version)."""
+    try:
+        with open(os.path.join(folder, MARKER_NAME), encoding="utf-8") as f:
+            return str(json.load(f)["run_id"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def check_resume(checkpoint: str, run_id: str | None) -> tuple[str, RunLock]:
+    """Lock the folder of ``checkpoint`` to continue its run there; returns (folder, lock).
+
+    Allowed when the folder's recorded run is the checkpoint's run, or, for a folder
+    without a record (older versions), when the checkpoint is the folder's own
+    ``checkpoint.pt``. Otherwise the folder holds another run, which continuing there
+    would overwrite and splice: RunFolderError says so and what to do instead.
+    """
+    folder = os.path.dirname(os.path.abspath(checkpoint))
+    lock = RunLock(folder).acquire()
+    try:
+        owner = folder_run_id(folder)
+        own_file = os.path.abspath(checkpoint) == os.path.join(folder, "checkpoint.pt")
+        if owner is not None and owner != run_id:
+            raise RunFolderError(
+                f"--resume {checkpoint!r}: its folder {folder!r} holds another run (run {owner}, the checkpoint is "
+                f"of run {run_id}); continuing there would overwrite that run's checkpoint and mix the curves. "
+                f"Copy the checkpoint into an empty folder of its own and resume it there"
+            )
+        if owner is None and not own_file and os.path.exists(os.path.join(folder, "checkpoint.pt")):
+            raise RunFolderError(
+                f"--resume {checkpoint!r}: its folder {folder!r} holds a run of its own (checkpoint.pt) that may be "
+                f"another run; copy the checkpoint into an empty folder of its own and resume it there"
+            )
+        if owner is None:
+            write_json_atomic(os.path.join(folder, MARKER_NAME), {"run_id": run_id})
+    except BaseException:
+        lock.release()
+        raise
+    return folder, lock
