@@ -1,4 +1,4 @@
-"""What the chapter claims, with the default presets (DESIGN.md §4), full length."""
+"""What the chapter claims, with the default presets (docs/science.md §4), full length."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Velocity and site errors (DESIGN.md §4) against answers known by hand."""
+"""Velocity and site errors (docs/science.md §4) against answers known by hand."""
 
 import math
 

@@ -24,7 +24,7 @@ DEVICE_TYPES = ("cpu", "cuda")
 
 @dataclass
 class TrainConfig:
-    """Everything that defines a run (DESIGN.md §3); the presets fill it in.
+    """Everything that defines a run (docs/science.md §3); the presets fill it in.
 
     Sequences in ``sigma_out_i`` make a sweep: one ensemble member per value
     and per seed (``seeds`` seeds each, all sharing seeds across values, so
@@ -168,7 +168,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Fig 13.10: three initial ranges σ′_i from a badly disordered start (α = 2)
     "lateral-range": {"alpha": 2.0, "sigma_out_i": (0.5, 1.0, 2.0)},
 }
-"""Named configurations, after the figures they reproduce (DESIGN.md §3)."""
+"""Named configurations, after the figures they reproduce (docs/science.md §3)."""
 
 
 def config_for(preset: str, **overrides: Any) -> TrainConfig:

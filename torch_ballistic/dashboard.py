@@ -1,4 +1,4 @@
-"""TensorBoard logging of a training run (DESIGN.md §5).
+"""TensorBoard logging of a training run (docs/science.md §5).
 
 One run folder per lattice: a single lattice writes into the run folder
 itself, an ensemble writes one sub-folder per member so that TensorBoard
@@ -60,7 +60,7 @@ def figure_data(trainer: Trainer, member: int, errors: torch.Tensor | None = Non
 
 
 class TensorBoardLogger:
-    """A :meth:`Trainer.run` callback that writes DESIGN.md §5's tags.
+    """A :meth:`Trainer.run` callback that writes the tags of docs/science.md §5.
 
     Args:
         logdir: the run folder.

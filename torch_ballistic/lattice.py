@@ -33,7 +33,7 @@ from . import compiled as _compiled
 
 __all__ = ["ExtendedKohonenMap", "SKIP_THRESHOLD"]
 
-#: A trial with ‖v‖² at or below this teaches A nothing (DESIGN.md §3, step 4).
+#: A trial with ‖v‖² at or below this teaches A nothing (docs/science.md §3, step 4).
 SKIP_THRESHOLD = 1e-12
 
 # Lattices up to this many sites keep an (R, R) table of squared lattice

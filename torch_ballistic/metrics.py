@@ -1,4 +1,4 @@
-"""How well a lattice has learned the arm (DESIGN.md §4).
+"""How well a lattice has learned the arm (docs/science.md §4).
 
 - velocity error ⟨‖v − u‖⟩: mean over all sites r and a fixed, even set of unit
   directions u of the error of the movement that A_r produces (Fig. 13.10);
@@ -113,7 +113,7 @@ def velocity_error(
         lattice's dtype and on its device.
     """
     if not isinstance(n_directions, numbers.Integral) or isinstance(n_directions, bool) or n_directions < 1:
-        raise ValueError(f"n_directions must be a positive int (DESIGN.md asks for >= 64); got {n_directions!r}")
+        raise ValueError(f"n_directions must be a positive int (at least 64 are recommended, docs/science.md §4); got {n_directions!r}")
     dtype, device = _check(lattice, arm, "velocity_error")
     if impulse is not None:
         impulse = _impulse(impulse, lattice.w.to(device=device, dtype=dtype), "velocity_error")

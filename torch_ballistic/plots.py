@@ -8,7 +8,7 @@ reference, and there is nothing to ``close``.
 
 Inputs may be torch tensors (any device, with or without grad) or anything
 :func:`numpy.asarray` accepts. Positions are in metres in the arm's base frame:
-origin at the base, the xy-plane is the table (DESIGN.md §1).
+origin at the base, the xy-plane is the table (docs/science.md §1).
 
 =============================  ==================================================
 function                       reproduces
@@ -71,7 +71,7 @@ class _Area(NamedTuple):
 
 
 DEFAULT_TABLE = _Area(x=(-0.25, 0.25), y=(0.10, 0.90))
-"""The chapter's working area (DESIGN.md §1): x ∈ [−0.25, 0.25], y ∈ [0.10, 0.90] m."""
+"""The chapter's working area (docs/science.md §1): x ∈ [−0.25, 0.25], y ∈ [0.10, 0.90] m."""
 
 
 # --------------------------------------------------------------------------- inputs
