@@ -196,7 +196,7 @@ def test_disabled_nests_and_restores():
 
 def test_float32_lattice_learns_like_float64():
     lat, theta, u, P, params = problem("ballistic", (6, 8), 1, N=500)
-    lat32 = ExtendedKohonenMap((6, 8), dtype=torch.float32)
+    lat32 = ExtendedKohonenMap((6, 8), ensemble=1, dtype=torch.float32)
     lat32.load_state_dict({k: v.float() for k, v in lat.state_dict().items() if v.is_floating_point()}, strict=False)
     lat32.grid.copy_(lat.grid)
     lat.learn_(theta, u, P, **params)

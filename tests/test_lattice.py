@@ -223,7 +223,7 @@ def test_ensemble_equals_single_runs_bitwise(shape):
     skipped = drive(ensemble, gens, tables, steps, tensor_params=True)
 
     for k in range(E):
-        single = ExtendedKohonenMap(shape)
+        single = ExtendedKohonenMap(shape, ensemble=1)
         single.initialize_(arm, table, generator=torch.Generator().manual_seed(10 + k))
         assert torch.equal(single.w[0], w_init[k]) and torch.equal(single.A[0], A_init[k])
         member_tables = {name: tab[:, k : k + 1] for name, tab in tables.items()}
@@ -265,7 +265,7 @@ def test_initialize_generators():
     shared = ExtendedKohonenMap((4,), ensemble=3).initialize_(arm, table, generator=torch.Generator().manual_seed(12))
     g = torch.Generator().manual_seed(12)
     for k in range(3):  # one generator: the members draw from it in turn
-        single = ExtendedKohonenMap((4,)).initialize_(arm, table, generator=g)
+        single = ExtendedKohonenMap((4,), ensemble=1).initialize_(arm, table, generator=g)
         assert torch.equal(single.w[0], shared.w[k]) and torch.equal(single.A[0], shared.A[k])
     assert not torch.equal(shared.w[0], shared.w[1])
     alpha0 = ExtendedKohonenMap((4,), ensemble=2).initialize_(arm, table, alpha=0.0)
@@ -303,19 +303,21 @@ def test_forward_and_gradient_after_update():
 
 
 def test_forward_batches_broadcast_like_a_loop():
+    """Batch-first inputs (..., E, features): the batch shapes of θ and u broadcast, a member
+    axis of 1 serves every member."""
     lat = random_lattice((3, 3), ensemble=2, seed=15)
     g = torch.Generator().manual_seed(16)
-    theta = torch.randn(2, 5, 3, generator=g, dtype=F64)
-    u = torch.randn(1, 4, 5, 3, generator=g, dtype=F64)  # leading 1, extra batch dim
+    theta = torch.randn(5, 2, 3, generator=g, dtype=F64)  # (B, E, 3)
+    u = torch.randn(4, 5, 1, 3, generator=g, dtype=F64)  # extra batch dim, member axis of 1
     tau = lat(theta, u)
-    assert tau.shape == (2, 4, 5, 3)
+    assert tau.shape == (4, 5, 2, 3)
     s = lat.winner(theta)
-    assert s.shape == (2, 5)
+    assert s.shape == (5, 2)
     for k, i, j in itertools.product(range(2), range(4), range(5)):
-        dist = [float(torch.linalg.vector_norm(lat.w[k, r] - theta[k, j])) for r in range(9)]
-        assert int(s[k, j]) == dist.index(min(dist))
-        expected = lat.A[k, s[k, j]] @ u[0, i, j]
-        assert torch.allclose(tau[k, i, j], expected, rtol=0, atol=1e-14)
+        dist = [float(torch.linalg.vector_norm(lat.w[k, r] - theta[j, k])) for r in range(9)]
+        assert int(s[j, k]) == dist.index(min(dist))
+        expected = lat.A[k, s[j, k]] @ u[i, j, 0]
+        assert torch.allclose(tau[i, j, k], expected, rtol=0, atol=1e-14)
     point = torch.tensor([0.2, 0.1, -0.3], dtype=F64)  # 1-D: the same for every member
     assert lat(point, point).shape == (2, 3)
     assert torch.equal(lat.winner(point), lat.winner(point.expand(2, 3)))
@@ -457,7 +459,7 @@ def test_validate_false_skips_only_the_value_checks():
         (dict(shape=()), ValueError, r"shape must be 1 to 3 positive ints"),
         (dict(shape=(2.5, 3)), ValueError, r"shape must be 1 to 3 positive ints"),
         (dict(shape=(-4,)), ValueError, r"shape must be 1 to 3 positive ints"),
-        (dict(ensemble=0), ValueError, r"ensemble must be a positive int; got 0"),
+        (dict(ensemble=0), ValueError, r"ensemble must be None \(a single lattice\) or a positive int; got 0"),
         (dict(in_features=-3), ValueError, r"in_features must be a positive int"),
         (dict(dtype=torch.int32), TypeError, r"dtype must be a floating torch.dtype"),
     ],
@@ -543,3 +545,62 @@ def test_to_float32_moves_every_buffer_and_repr():
     for part in ("shape=(15, 24)", "in_features=3", "out_features=3", "velocity_features=3", "ensemble=3"):
         assert part in text
     assert not any(b.requires_grad for b in lat32.buffers())
+
+
+# ------------------------------------------------- a single lattice: no member axis
+
+
+def test_a_single_lattice_has_no_member_axis_and_equals_a_one_member_ensemble():
+    arm, table = FakeArm(), FakeTable()
+    one = ExtendedKohonenMap((4, 5)).initialize_(arm, table, generator=torch.Generator().manual_seed(3))
+    ens = ExtendedKohonenMap((4, 5), ensemble=1).initialize_(arm, table, generator=[torch.Generator().manual_seed(3)])
+    assert one.ensemble is None and one.w.shape == (20, 3) and one.A.shape == (20, 3, 3)
+    assert torch.equal(one.w, ens.w[0]) and torch.equal(one.A, ens.A[0])
+    g = torch.Generator().manual_seed(4)
+    for _ in range(50):
+        theta, u = torch.randn(3, generator=g, dtype=F64) * 0.3, torch.randn(3, generator=g, dtype=F64)
+        tau = one(theta, u)  # (3,)
+        assert tau.shape == (3,) and torch.equal(tau, ens(theta[None], u[None])[0])
+        v = tau * 0.7
+        skipped = one.update_(theta, u, tau, v, eps=0.5, eps_out=0.8, sigma=1.0, sigma_out=1.5)
+        assert skipped.shape == () and not bool(skipped)
+        ens.update_(theta[None], u[None], tau[None], v[None], eps=0.5, eps_out=0.8, sigma=1.0, sigma_out=1.5)
+    assert torch.equal(one.w, ens.w[0]) and torch.equal(one.A, ens.A[0])
+
+
+def test_a_single_lattice_takes_plain_batches():
+    """(B, 3) is a batch of B points for a single lattice, whatever B is."""
+    lat = random_lattice((3, 4), ensemble=None, seed=5)
+    ens = random_lattice((3, 4), ensemble=1, seed=5)
+    theta = torch.randn(7, 2, 3, dtype=F64)
+    u = torch.randn(7, 2, 3, dtype=F64)
+    assert lat.winner(theta).shape == (7, 2)
+    assert torch.equal(lat.winner(theta), ens.winner(theta[:, :, None, :])[..., 0])  # batch-first, member axis 1
+    tau = lat(theta, u)
+    assert tau.shape == (7, 2, 3)
+    s = lat.winner(theta)
+    torch.testing.assert_close(tau, (lat.A[s] @ u[..., None])[..., 0], rtol=0, atol=1e-15)
+    N = 30
+    th_n, u_n = torch.randn(N, 3, dtype=F64) * 0.3, torch.randn(N, 3, dtype=F64)
+    P = torch.eye(3, dtype=F64).expand(N, 3, 3) * 0.9
+    v, skipped = lat.learn_(th_n, u_n, P, eps=0.3, eps_out=0.5, sigma=1.0, sigma_out=1.0)
+    assert v.shape == (N, 3) and skipped.shape == (N,)
+
+
+def test_an_ensemble_reads_the_member_axis_just_before_the_features():
+    """For an ensemble the member axis is explicit: (B, E, 3) is B points for each member,
+    (E, 3) one trial per member, and a batch without a member axis is refused."""
+    E = 3
+    lat = random_lattice((3, 4), ensemble=E, seed=6)
+    theta = torch.randn(5, E, 3, dtype=F64)
+    s = lat.winner(theta)
+    assert s.shape == (5, E)
+    for k in range(E):
+        single = ExtendedKohonenMap((3, 4))
+        single.w.copy_(lat.w[k])
+        single.A.copy_(lat.A[k])
+        assert torch.equal(s[:, k], single.winner(theta[:, k]))
+    assert lat(theta, theta).shape == (5, E, 3)
+    assert lat(theta[:, :1], theta).shape == (5, E, 3)  # a member axis of 1 broadcasts
+    with pytest.raises(ValueError, match=r"theta must have shape \(\.\.\., 3, 3\): a member axis of size 3"):
+        lat.winner(torch.randn(5, 3, dtype=F64)[:, None, :].expand(5, 2, 3))

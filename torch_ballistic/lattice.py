@@ -112,7 +112,7 @@ class ExtendedKohonenMap(nn.Module):
         out_features: int = 3,
         *,
         velocity_features: int = 3,
-        ensemble: int = 1,
+        ensemble: int | None = None,
         dtype: torch.dtype = torch.float64,
         device=None,
     ):
@@ -129,11 +129,13 @@ class ExtendedKohonenMap(nn.Module):
             raise ValueError(
                 f"shape must be 1 to 3 positive ints (a 1-, 2- or 3-dimensional lattice, e.g. (15, 24)); got {shape!r}"
             )
+        if ensemble is not None and (not isinstance(ensemble, numbers.Integral) or isinstance(ensemble, bool)
+                                     or ensemble <= 0):  # fmt: skip
+            raise ValueError(f"ensemble must be None (a single lattice) or a positive int; got {ensemble!r}")
         for name, n in (
             ("in_features", in_features),
             ("out_features", out_features),
             ("velocity_features", velocity_features),
-            ("ensemble", ensemble),
         ):
             if not isinstance(n, numbers.Integral) or isinstance(n, bool) or n <= 0:
                 raise ValueError(f"{name} must be a positive int; got {n!r}")
@@ -143,12 +145,14 @@ class ExtendedKohonenMap(nn.Module):
         self.in_features = int(in_features)
         self.out_features = int(out_features)
         self.velocity_features = int(velocity_features)
-        self.ensemble = int(ensemble)
+        self.ensemble = None if ensemble is None else int(ensemble)
+        self._E = 1 if ensemble is None else int(ensemble)  # members held (1 for a single lattice)
         self.n_sites = math.prod(self.shape)
-        E, R = self.ensemble, self.n_sites
+        E, R = self._E, self.n_sites
+        lead = () if self.ensemble is None else (E,)
         factory = {"dtype": dtype, "device": device}
-        self.register_buffer("w", torch.zeros(E, R, self.in_features, **factory))
-        self.register_buffer("A", torch.zeros(E, R, self.out_features, self.velocity_features, **factory))
+        self.register_buffer("w", torch.zeros(*lead, R, self.in_features, **factory))
+        self.register_buffer("A", torch.zeros(*lead, R, self.out_features, self.velocity_features, **factory))
         grid = _grid(self.shape).to(device)
         self.register_buffer("grid", grid)
         dist2 = None
@@ -161,11 +165,28 @@ class ExtendedKohonenMap(nn.Module):
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.w.dtype
+        return self._buffers["w"].dtype
 
     @property
     def device(self) -> torch.device:
-        return self.w.device
+        return self._buffers["w"].device
+
+    @property
+    def _wE(self) -> Tensor:
+        """w with a member axis, (E', R, in): the buffer itself, or a view of it (E' = 1)."""
+        w = self._buffers["w"]
+        return w if self.ensemble is not None else w.unsqueeze(0)
+
+    @property
+    def _AE(self) -> Tensor:
+        """A with a member axis, (E', R, out, vel)."""
+        A = self._buffers["A"]
+        return A if self.ensemble is not None else A.unsqueeze(0)
+
+    def members_view(self) -> tuple[Tensor, Tensor]:
+        """(w, A) with a member axis whatever the lattice: (E, R, in) and (E, R, out, vel) for
+        an ensemble, (1, R, in) and (1, R, out, vel) views of a single lattice's buffers."""
+        return self._wE, self._AE
 
     def extra_repr(self) -> str:
         return (
@@ -206,7 +227,7 @@ class ExtendedKohonenMap(nn.Module):
 
     def _batched(self, x, name: str, features: int, meaning: str) -> Tensor:
         """Returns x as (E or 1, *batch, features)."""
-        x = self._floating(x, name, self.w)
+        x = self._floating(x, name, self._wE)
         if x.ndim == 0 or x.shape[-1] != features:
             got = x.shape[-1] if x.ndim else 0
             raise ValueError(
@@ -215,9 +236,9 @@ class ExtendedKohonenMap(nn.Module):
             )
         if x.ndim == 1:
             return x[None]
-        if x.shape[0] not in (1, self.ensemble):
+        if x.shape[0] not in (1, self._E):
             raise ValueError(
-                f"{name} must have a leading ensemble dimension of size {self.ensemble} (or 1, "
+                f"{name} must have a leading ensemble dimension of size {self._E} (or 1, "
                 f"broadcast to every member); got shape {tuple(x.shape)} (meaning "
                 f"{x.shape[0]} members)"
             )
@@ -226,7 +247,7 @@ class ExtendedKohonenMap(nn.Module):
     def _trial(self, x, name: str, features: int, meaning: str, like: Tensor) -> Tensor:
         """Returns one trial per member as (E or 1, features)."""
         x = self._floating(x, name, like)
-        shape, E = x.shape, self.ensemble
+        shape, E = x.shape, self._E
         if len(shape) == 2 and shape[1] == features and (shape[0] == E or shape[0] == 1):
             return x
         if len(shape) == 1 and shape[0] == features:
@@ -249,15 +270,13 @@ class ExtendedKohonenMap(nn.Module):
         if isinstance(x, Tensor):
             if not x.is_floating_point():
                 raise TypeError(f"{name} must be a floating tensor; got dtype {x.dtype}")
-            if x.ndim > 1 or (x.ndim == 1 and x.shape[0] not in (1, self.ensemble)):
+            if x.ndim > 1 or (x.ndim == 1 and x.shape[0] not in (1, self._E)):
                 raise ValueError(
-                    f"{name} must be a python number or a tensor of shape ({self.ensemble},) "
+                    f"{name} must be a python number or a tensor of shape ({self._E},) "
                     f"(one value per member) or (); got shape {tuple(x.shape)}"
                 )
-            return self._floating(x, name, self.w).reshape(-1, 1)
-        raise TypeError(
-            f"{name} must be a python number or a tensor of shape ({self.ensemble},); got {type(x).__name__}"
-        )
+            return self._floating(x, name, self._wE).reshape(-1, 1)
+        raise TypeError(f"{name} must be a python number or a tensor of shape ({self._E},); got {type(x).__name__}")
 
     @staticmethod
     def _check_values(arrays: dict[str, Tensor], params: dict[str, tuple]) -> None:
@@ -297,7 +316,7 @@ class ExtendedKohonenMap(nn.Module):
         (h = 0): h = δ_rs without NaNs. Returns a float, or for σ of shape (E|1, 1) a
         tensor of that shape.
         """
-        cmax = torch.finfo(self.w.dtype).max
+        cmax = torch.finfo(self._wE.dtype).max
         if isinstance(sigma, Tensor):
             return torch.div(-0.5, sigma.square()).clamp_(min=-cmax)
         s2 = sigma * sigma
@@ -307,13 +326,13 @@ class ExtendedKohonenMap(nn.Module):
         """(*s.shape, R) squared lattice distances ‖r − s‖² to the sites s."""
         if self.grid_dist2 is not None:
             return self.grid_dist2[s]
-        return (self.grid - self.grid[s][..., None, :]).square().sum(-1).to(self.w.dtype)
+        return (self.grid - self.grid[s][..., None, :]).square().sum(-1).to(self._wE.dtype)
 
     # ------------------------------------------------------------ execution
 
     def _compiled_ok(self, *tensors: Tensor) -> bool:
         """Whether the compiled CPU kernels run this call: CPU buffers, contiguous, numba present."""
-        if self.w.device.type != "cpu" or not (self.w.is_contiguous() and self.A.is_contiguous()):
+        if self._wE.device.type != "cpu" or not (self._wE.is_contiguous() and self._AE.is_contiguous()):
             return False
         if any(t.device.type != "cpu" for t in tensors):
             return False
@@ -332,8 +351,9 @@ class ExtendedKohonenMap(nn.Module):
         if cache is None or cache[0] is not w or cache[1] is not A or cache[2] != (w.data_ptr(), A.data_ptr()):
             views = None
             if w.is_cpu and A.is_cpu and w.is_contiguous() and A.is_contiguous() and _compiled.available():
-                w_np = w.numpy()
-                views = (w_np, A.numpy().reshape(A.shape[0], A.shape[1], -1), self._shape3(), w_np.dtype)
+                E, R = self._E, self.n_sites
+                w_np = w.numpy().reshape(E, R, -1)
+                views = (w_np, A.numpy().reshape(E, R, -1), self._shape3(), w_np.dtype)
             cache = (w, A, (w.data_ptr(), A.data_ptr()), views)
             self.__dict__["_views_cache"] = cache
         return cache[3] if _compiled.available() else None
@@ -350,7 +370,7 @@ class ExtendedKohonenMap(nn.Module):
     # ------------------------------------------------------------ the learner
 
     @torch.no_grad()
-    def winner(self, theta: Tensor) -> Tensor:
+    def _winner_members(self, theta: Tensor) -> Tensor:
         """The winning site s = argmin_r ‖w_r − θ‖ (Euclidean, joint space).
 
         Args:
@@ -368,10 +388,10 @@ class ExtendedKohonenMap(nn.Module):
         if self._compiled_ok(theta):
             batch = theta.shape[1:-1]
             th = theta.reshape(theta.shape[0], -1, self.in_features).contiguous()
-            out = torch.empty(self.ensemble, th.shape[1], dtype=torch.int64)
-            if not _compiled.kernels().winners(self.w.numpy(), th.numpy(), out.numpy()):
+            out = torch.empty(self._E, th.shape[1], dtype=torch.int64)
+            if not _compiled.kernels().winners(self._wE.numpy(), th.numpy(), out.numpy()):
                 self._check_values({"theta": theta}, {})
-            return out.reshape(self.ensemble, *batch)
+            return out.reshape(self._E, *batch)
         self._check_values({"theta": theta}, {})
         return self._winner(theta)
 
@@ -379,10 +399,10 @@ class ExtendedKohonenMap(nn.Module):
         """(E, *batch) winners of theta (E|1, *batch, in): argmin_r ‖w_r − θ‖² (the torch path)."""
         lead, batch = theta.shape[0], theta.shape[1:-1]
         points = theta.reshape(lead, -1, 1, self.in_features)  # (E', B, 1, in)
-        dist2 = (self.w[:, None] - points).square().sum(-1)  # (E, B, R) ‖w_r − θ‖²
-        return dist2.argmin(-1).reshape(self.ensemble, *batch)
+        dist2 = (self._wE[:, None] - points).square().sum(-1)  # (E, B, R) ‖w_r − θ‖²
+        return dist2.argmin(-1).reshape(self._E, *batch)
 
-    def forward(self, theta: Tensor, u: Tensor) -> Tensor:
+    def _forward_members(self, theta: Tensor, u: Tensor) -> Tensor:
         """The torque pulse of the winning site, τ = A_s u (13.4).
 
         Differentiable in u (the winner search is not). On the CPU, without a
@@ -399,7 +419,7 @@ class ExtendedKohonenMap(nn.Module):
         """
         views = self._views()
         if views is not None:  # one trial per member on the CPU: straight to the kernel
-            E, dtype = self.ensemble, views[3]
+            E, dtype = self._E, views[3]
             th = _one_trial(theta, dtype, E, self.in_features)
             uu = _one_trial(u, dtype, E, self.velocity_features)
             if th is not None and uu is not None:
@@ -418,15 +438,15 @@ class ExtendedKohonenMap(nn.Module):
         ):
             th = theta.reshape(theta.shape[0], -1, self.in_features).contiguous()
             uu = u.reshape(u.shape[0], -1, self.velocity_features).contiguous()
-            tau = torch.empty(self.ensemble, th.shape[1], self.out_features, dtype=self.dtype)
-            if not _compiled.kernels().forward(self.w.numpy(), self._A_flat(), th.numpy(), uu.numpy(), tau.numpy()):
+            tau = torch.empty(self._E, th.shape[1], self.out_features, dtype=self.dtype)
+            if not _compiled.kernels().forward(self._wE.numpy(), self._A_flat(), th.numpy(), uu.numpy(), tau.numpy()):
                 self._check_values({"theta": theta}, {})
-            return tau.reshape(self.ensemble, *batch, self.out_features)
+            return tau.reshape(self._E, *batch, self.out_features)
         self._check_values({"theta": theta}, {})
         with torch.no_grad():
             s = self._winner(theta)  # (E, *batch)
         members = self._members.reshape(-1, *([1] * (s.ndim - 1)))
-        A_s = self.A[members, s]  # (E, *batch, out, vel)
+        A_s = self._AE[members, s]  # (E, *batch, out, vel)
         # Align the batch dimensions of A_s and u (inserted after the ensemble dimension).
         n_u, n_t = u.ndim - 2, s.ndim - 1
         if n_u > n_t:
@@ -441,8 +461,8 @@ class ExtendedKohonenMap(nn.Module):
         theta (E|1, in), tau (E|1, out), v (E|1, vel); parameters python floats or
         (E|1, 1) tensors, already checked. Returns (E,) skip flags.
         """
-        w, A, dist2 = self.w, self.A, self.grid_dist2
-        E, R = self.ensemble, self.n_sites
+        w, A, dist2 = self._wE, self._AE, self.grid_dist2
+        E, R = self._E, self.n_sites
         c = self._neighbourhood_coefficient(sigma)
         c_out = self._neighbourhood_coefficient(sigma_out)
         theta_row = theta[:, None, :]  # (E|1, 1, in)
@@ -466,7 +486,7 @@ class ExtendedKohonenMap(nn.Module):
         skipped = skipped.view(-1)
         return skipped if skipped.shape[0] == E else skipped.expand(E)
 
-    def update_(
+    def _update_members(
         self,
         theta: Tensor,
         u: Tensor,
@@ -525,7 +545,7 @@ class ExtendedKohonenMap(nn.Module):
         if type(eps) is float and type(eps_out) is float and type(sigma) is float and type(sigma_out) is float:
             views = self._views()
         if views is not None:  # one trial per member, python-number parameters: straight to the kernel
-            E, dtype, k = self.ensemble, views[3], self.velocity_features
+            E, dtype, k = self._E, views[3], self.velocity_features
             th = _one_trial(theta, dtype, E, self.in_features)
             uu = _one_trial(u, dtype, E, k)
             ta = _one_trial(tau, dtype, E, self.out_features)
@@ -545,7 +565,7 @@ class ExtendedKohonenMap(nn.Module):
 
     def _update_general(self, theta, u, tau, v, eps, eps_out, sigma, sigma_out, validate: bool) -> Tensor:
         """update_ for any accepted input: casts, broadcasts, checks, then the kernel or torch."""
-        w = self.w
+        w = self._wE
         theta = self._trial(theta, "theta", self.in_features, "joint", w)
         u = self._trial(u, "u", self.velocity_features, "velocity", w)
         tau = self._trial(tau, "tau", self.out_features, "torque", w)
@@ -559,7 +579,7 @@ class ExtendedKohonenMap(nn.Module):
         if self._compiled_ok(theta, u, tau, v):
             K = _compiled.kernels()
             table = _param_table(K.np, (eps, eps_out, sigma, sigma_out))  # (E|1, 4)
-            skipped = torch.empty(self.ensemble, dtype=torch.bool)
+            skipped = torch.empty(self._E, dtype=torch.bool)
             status = K.update(
                 w.numpy(),
                 self._A_flat(),
@@ -578,12 +598,12 @@ class ExtendedKohonenMap(nn.Module):
             return skipped
         if validate:
             self._check_values(arrays, params)
-        s = self._winner(theta[:, None, :]).view(self.ensemble)  # (E,)
+        s = self._winner(theta[:, None, :]).view(self._E)  # (E,)
         return self._rule(s, theta, tau, v, eps, eps_out, sigma, sigma_out)
 
     def _schedule_values(self, x, name: str, upper: float | None, N: int) -> Tensor:
         """A learn_ parameter as a float64 (N, E|1) tensor; python numbers checked here."""
-        E = self.ensemble
+        E = self._E
         if _is_real(x):
             self._param(x, name, upper)
             return torch.full((N, 1), float(x), dtype=torch.float64)
@@ -610,7 +630,7 @@ class ExtendedKohonenMap(nn.Module):
         return x.to(device="cpu", dtype=torch.float64)
 
     @torch.no_grad()
-    def learn_(
+    def _learn_members(
         self,
         theta: Tensor,
         u: Tensor,
@@ -652,8 +672,8 @@ class ExtendedKohonenMap(nn.Module):
 
         Nothing is written unless every check passes.
         """
-        E, n, m, k = self.ensemble, self.in_features, self.out_features, self.velocity_features
-        w = self.w
+        E, n, m, k = self._E, self.in_features, self.out_features, self.velocity_features
+        w = self._wE
         theta = self._floating(theta, "theta", w)
         N = theta.shape[0] if theta.ndim == 3 else None
         for name, x, shape, meaning in (
@@ -732,7 +752,7 @@ class ExtendedKohonenMap(nn.Module):
         for t in range(N):
             th, u_t = theta[t], u[t]  # (E, n), (E, k)
             s = self._winner(th[:, None, :]).view(E)
-            A_s = self.A[self._members, s]  # (E, m, k)
+            A_s = self._AE[self._members, s]  # (E, m, k)
             tau = (A_s * u_t[:, None, :]).sum(-1)  # (13.4) τ = A_s u
             v = torch.sum(P[t] * tau[:, None, :], -1, out=v_out[t])  # the plant: v = P τ
             eps_t, eo_t, sg_t, so_t = (col[t].reshape(-1, 1) for col in columns)
@@ -755,10 +775,203 @@ class ExtendedKohonenMap(nn.Module):
                     + (f", member {first[1]}" if col.shape[1] > 1 else "")
                 )
 
+    # --------------------------------------------------- the public methods
+    #
+    # A single lattice (ensemble=None) takes plain batch-first inputs (..., features); an
+    # ensemble takes a member axis just before the features, (..., E, features), of size E
+    # or 1 (broadcast), or a 1-D (features,) for every member. Both forms are turned into
+    # the member-first form the methods above work on: (E|1, ..., features).
+
+    def _members_first(self, x, name: str, features: int, meaning: str) -> Tensor:
+        """A public batch-first input as (E|1, *batch, features)."""
+        if not isinstance(x, Tensor):
+            raise TypeError(f"{name} must be a torch.Tensor; got {type(x).__name__}")
+        if x.ndim == 0 or x.shape[-1] != features:
+            got = x.shape[-1] if x.ndim else 0
+            want = f"(..., {features})" if self.ensemble is None else f"(..., {self._E}, {features}) or ({features},)"
+            raise ValueError(
+                f"{name} must have shape {want} ({features} {meaning} components); got shape {tuple(x.shape)} "
+                f"(meaning {got} components)"
+            )
+        if self.ensemble is None:
+            return x.unsqueeze(0)
+        if x.ndim == 1:
+            return x
+        if x.shape[-2] not in (1, self._E):
+            raise ValueError(
+                f"{name} must have shape (..., {self._E}, {features}): a member axis of size {self._E} (or 1, for "
+                f"every member) just before the {features} {meaning} components; got shape {tuple(x.shape)}"
+            )
+        return x.movedim(-2, 0)
+
+    def _batch_first(self, y: Tensor, batched: bool) -> Tensor:
+        """A member-first result (E, *batch, f) in the public form."""
+        if self.ensemble is None:
+            return y[0]
+        return y.movedim(0, -2) if batched else y
+
+    @torch.no_grad()
+    def winner(self, theta: Tensor) -> Tensor:
+        """The winning site s = argmin_r ‖w_r − θ‖ (Euclidean, joint space).
+
+        Args:
+            theta: joint configurations θ [rad], finite: (..., in_features) for a single
+                lattice; (..., E, in_features), (..., 1, in_features) or (in_features,)
+                for an ensemble.
+
+        Returns:
+            int64 site indices into the R sites (row-major over ``shape``), ties to the
+            lowest index: (...) for a single lattice, (..., E) for an ensemble.
+        """
+        x = self._members_first(theta, "theta", self.in_features, "joint")
+        s = self._winner_members(x)  # (E, *batch)
+        if self.ensemble is None:
+            return s[0]
+        return s.movedim(0, -1)
+
+    def forward(self, theta: Tensor, u: Tensor) -> Tensor:
+        """The torque pulse of the winning site, τ = A_s u (13.4).
+
+        Differentiable in u (the winner search is not). On the CPU, without a gradient
+        to track, the compiled kernel runs (the same result).
+
+        Args:
+            theta: joint configurations θ [rad], finite: (..., in_features) for a single
+                lattice; (..., E, in_features), (..., 1, in_features) or (in_features,)
+                for an ensemble.
+            u: desired end-effector velocities [m/s], likewise with velocity_features;
+                the batch shapes of ``theta`` and ``u`` broadcast.
+
+        Returns:
+            τ = A_s u [N·m·s]: (..., out_features) for a single lattice, (..., E,
+            out_features) for an ensemble.
+        """
+        if self.ensemble is None and theta.__class__ is Tensor and theta.ndim == 1 and u.__class__ is Tensor:
+            if u.ndim == 1:  # one trial of a single lattice: the lean path
+                return self._forward_members(theta, u)[0]
+        elif self.ensemble is not None and theta.__class__ is Tensor and theta.ndim <= 2 and u.__class__ is Tensor:
+            if u.ndim <= 2:  # one trial per member: the lean path
+                return self._forward_members(theta, u)
+        th = self._members_first(theta, "theta", self.in_features, "joint")
+        uu = self._members_first(u, "u", self.velocity_features, "velocity")
+        tau = self._forward_members(th, uu)
+        return self._batch_first(tau, tau.ndim > 2 or self.ensemble is None)
+
+    def update_(self, theta: Tensor, u: Tensor, tau: Tensor, v: Tensor, *, eps, eps_out, sigma, sigma_out,
+                validate: bool = True) -> Tensor:  # fmt: skip
+        """One learning step, in place (equations 13.5–13.7).
+
+        With s = argmin_r ‖w_r − θ‖ the winner of θ,
+
+            A* = A_s + ε′ / ‖v‖² (τ − A_s v) vᵀ                        (13.5)
+            w_r ← w_r + ε h_rs (θ − w_r)                                (13.6)
+            A_r ← A_r + h′_rs (A* − A_r)                                (13.7)
+            h_rs = exp(−‖r − s‖² / (2σ²)),  h′_rs likewise with σ′,
+
+        ‖r − s‖ the distance of lattice coordinates, and σ = 0 meaning h_rs = δ_rs. A
+        trial whose ‖v‖² ≤ 1e-12 takes A* = A_s (it teaches A nothing); w is still
+        updated. This is the reference of the rule; :meth:`learn_` runs many trials of
+        it at once. On the CPU the compiled kernel runs (separable neighbourhoods,
+        weights below 1e−24 taken as 0); elsewhere torch operations; both agree to
+        rounding.
+
+        Args:
+            theta: the trial's joint configuration θ [rad]: (in_features,) for a single
+                lattice; (E, in_features), (1, in_features) or (in_features,) — one trial
+                per member — for an ensemble.
+            u: the desired velocity [m/s], likewise ((13.5)–(13.7) do not use it; it is
+                checked with the rest of the trial).
+            tau: the torque pulse τ that was executed [N·m·s], likewise.
+            v: the end-effector velocity it produced [m/s], likewise.
+            eps: ε ∈ [0, 1], a python number (or, for an ensemble, a tensor of shape (E,)).
+            eps_out: ε′ ≥ 0, likewise.
+            sigma: σ ≥ 0 [lattice spacings], likewise.
+            sigma_out: σ′ ≥ 0 [lattice spacings], likewise.
+            validate: check θ, u, τ, v for non-finite values and tensor parameters for
+                their ranges. A loop that has checked its inputs in bulk may pass
+                ``False``. Shapes, dtypes and python-number parameters are always checked.
+
+        Returns:
+            bool: whether the trial was skipped by the ‖v‖² ≤ 1e-12 rule: a 0-d tensor for
+            a single lattice, (E,) for an ensemble.
+
+        Nothing is written unless every check passes.
+        """
+        if self.ensemble is not None:
+            return self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
+                                        sigma_out=sigma_out, validate=validate)  # fmt: skip
+        for name, x, f in (("theta", theta, self.in_features), ("u", u, self.velocity_features),
+                           ("tau", tau, self.out_features), ("v", v, self.velocity_features)):  # fmt: skip
+            if isinstance(x, Tensor) and tuple(x.shape) != (f,):
+                raise ValueError(
+                    f"{name} must have shape ({f},) (one trial of a single lattice); got shape {tuple(x.shape)}"
+                )
+        for p, pname in ((eps, "eps"), (eps_out, "eps_out"), (sigma, "sigma"), (sigma_out, "sigma_out")):
+            if isinstance(p, Tensor) and p.numel() != 1:
+                raise ValueError(
+                    f"{pname} of a single lattice must be a number; got a tensor of shape {tuple(p.shape)}"
+                )
+        skipped = self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
+                                       sigma_out=sigma_out, validate=validate)  # fmt: skip
+        return skipped[0]
+
+    def learn_(self, theta: Tensor, u: Tensor, P: Tensor, *, eps, eps_out, sigma, sigma_out, validate: bool = True,
+               out: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """N trials with a linear plant, in place: the rule of :meth:`update_` applied trial
+        after trial.
+
+        Trial t: s = argmin_r ‖w_r − θ_t‖, τ = A_s u_t (13.4), the plant's response
+        v = P_t τ (the arm at rest: P = J M⁻¹), then (13.5)–(13.7) with the parameters
+        of trial t. The result equals calling :meth:`forward` and :meth:`update_` for
+        t = 0 … N−1 (to rounding). On the CPU one compiled call runs all N trials
+        (members in parallel threads); elsewhere a loop of torch operations without host
+        synchronisation.
+
+        Args:
+            theta: joint configurations θ [rad]: (N, in_features) for a single lattice,
+                (N, E, in_features) for an ensemble.
+            u: desired velocities [m/s]: (N, velocity_features), or (N, E, velocity_features).
+            P: the plant at each trial, v = P τ [m/s per N·m·s]: (N, velocity_features,
+                out_features), or (N, E, velocity_features, out_features).
+            eps, eps_out, sigma, sigma_out: ε ∈ [0, 1], ε′, σ, σ′ ≥ 0 per trial: python
+                numbers, or float tensors of shape (N,) (per trial, e.g. a schedule's
+                ``values``); for an ensemble also (N, E) (per trial and member) or (1, E)
+                (per member).
+            validate: check θ, u, P for non-finite values and tensor parameters for their
+                ranges before the first trial.
+            out: optional (v, skipped) tensors of the shapes returned, to write into.
+
+        Returns:
+            (v, skipped): the velocities produced, (N, velocity_features) or (N, E,
+            velocity_features), and the trials skipped by the ‖v‖² ≤ 1e-12 rule, (N,) or
+            (N, E) bool.
+
+        Nothing is written unless every check passes.
+        """
+        if self.ensemble is not None:
+            return self._learn_members(theta, u, P, eps=eps, eps_out=eps_out, sigma=sigma, sigma_out=sigma_out,
+                                       validate=validate, out=out)  # fmt: skip
+        n, k, m = self.in_features, self.velocity_features, self.out_features
+        N = theta.shape[0] if isinstance(theta, Tensor) and theta.ndim == 2 else None
+        for name, x, shape in (("theta", theta, (N, n)), ("u", u, (N, k)), ("P", P, (N, k, m))):
+            if not isinstance(x, Tensor) or tuple(x.shape) != shape or N is None:
+                got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
+                want = "(N, " + ", ".join(map(str, shape[1:])) + ")" if N is None else str(shape)
+                raise ValueError(f"{name} must have shape {want} (N trials of a single lattice); got {got}")
+        if out is not None:
+            v_out, s_out = out
+            if not (isinstance(v_out, Tensor) and isinstance(s_out, Tensor)):
+                raise ValueError("out must be (v, skipped) tensors")
+            out = (v_out.unsqueeze(1), s_out.unsqueeze(1))
+        v, skipped = self._learn_members(theta.unsqueeze(1), u.unsqueeze(1), P.unsqueeze(1), eps=eps,
+                                         eps_out=eps_out, sigma=sigma, sigma_out=sigma_out, validate=validate,
+                                         out=out)  # fmt: skip
+        return v[:, 0], skipped[:, 0]
+
     # --------------------------------------------------------- initialization
 
     def _generators(self, generator) -> list:
-        E = self.ensemble
+        E = self._E
         if generator is None or isinstance(generator, torch.Generator):
             return [generator] * E
         if isinstance(generator, Sequence) and not isinstance(generator, str | bytes):
@@ -800,7 +1013,7 @@ class ExtendedKohonenMap(nn.Module):
         Returns:
             self.
         """
-        E, R = self.ensemble, self.n_sites
+        E, R = self._E, self.n_sites
         n_joints = getattr(arm, "n_joints", None)
         if n_joints != self.in_features or n_joints != self.out_features:
             raise ValueError(
@@ -855,6 +1068,6 @@ class ExtendedKohonenMap(nn.Module):
                 )
             ws.append(w_k)
             As.append(A_k)
-        self.w.copy_(torch.stack(ws))
-        self.A.copy_(torch.stack(As))
+        self._wE.copy_(torch.stack(ws))
+        self._AE.copy_(torch.stack(As))
         return self

@@ -17,10 +17,17 @@ from torch import Tensor
 
 from .lattice import ExtendedKohonenMap
 
-__all__ = ["fibonacci_sphere", "impulse_matrices", "site_errors", "velocity_error"]
+__all__ = ["ARM_BATCH", "fibonacci_sphere", "impulse_matrices", "site_errors", "velocity_error"]
 
 _EVAL_ELEMENTS = 1 << 21  # velocity components evaluated at once
-_EVAL_CONFIGS = 1 << 14  # arm configurations per batched arm call
+ARM_BATCH = 16_384
+"""Arm configurations per batched physics call (bounds the memory of one call)."""
+
+
+def _members_out(lattice: ExtendedKohonenMap, x: Tensor) -> Tensor:
+    """A per-member result (E, ...) as the lattice's public form: without the member axis
+    for a single lattice."""
+    return x[0] if lattice.ensemble is None else x
 
 
 def fibonacci_sphere(n: int, *, dtype: torch.dtype = torch.float64, device=None) -> Tensor:
@@ -63,7 +70,9 @@ def _check(lattice, arm, what: str) -> tuple[torch.dtype, torch.device]:
 
 
 def _impulse(impulse, w: Tensor, name: str) -> Tensor:
-    """A given A(w_r) of shape (E, R, 3, 3), cast like w."""
+    """A given A(w_r) of shape (E, R, 3, 3) (or (R, 3, 3) for a single lattice), cast like w (E', R, n)."""
+    if isinstance(impulse, Tensor) and impulse.ndim == 3 and w.shape[0] == 1:
+        impulse = impulse.unsqueeze(0)
     if not isinstance(impulse, Tensor) or tuple(impulse.shape) != (*w.shape[:2], 3, 3):
         got = tuple(impulse.shape) if isinstance(impulse, Tensor) else type(impulse).__name__
         raise ValueError(
@@ -78,9 +87,10 @@ def impulse_matrices(lattice: ExtendedKohonenMap, arm) -> Tensor:
     members: (E, R, 3, 3) in the arm's dtype and on its device. Pass it as ``impulse=``
     to :func:`velocity_error` and :func:`site_errors` to evaluate the arm once for both."""
     dtype, device = _check(lattice, arm, "impulse_matrices")
-    w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
-    chunk = max(1, _EVAL_CONFIGS // w.shape[1])
-    return torch.cat([arm.impulse_matrix(w[e0 : e0 + chunk]) for e0 in range(0, w.shape[0], chunk)])
+    w = lattice.members_view()[0].to(device=device, dtype=dtype)  # (E, R, 3)
+    chunk = max(1, ARM_BATCH // w.shape[1])
+    out = torch.cat([arm.impulse_matrix(w[e0 : e0 + chunk]) for e0 in range(0, w.shape[0], chunk)])
+    return _members_out(lattice, out)
 
 
 @torch.no_grad()
@@ -109,21 +119,25 @@ def velocity_error(
             by a solve, and the arm is not evaluated again.
 
     Returns:
-        (E,) the velocity error of each member [m/s per m/s, dimensionless], in the
-        lattice's dtype and on its device.
+        (E,) the velocity error of each member (a 0-d tensor for a single lattice)
+        [m/s per m/s, dimensionless], in the lattice's dtype and on its device.
     """
     if not isinstance(n_directions, numbers.Integral) or isinstance(n_directions, bool) or n_directions < 1:
-        raise ValueError(f"n_directions must be a positive int (at least 64 are recommended, docs/science.md §4); got {n_directions!r}")
+        raise ValueError(
+            f"n_directions must be a positive int (at least 64 are recommended, docs/science.md §4); "
+            f"got {n_directions!r}"
+        )
     dtype, device = _check(lattice, arm, "velocity_error")
     if impulse is not None:
-        impulse = _impulse(impulse, lattice.w.to(device=device, dtype=dtype), "velocity_error")
+        impulse = _impulse(impulse, lattice.members_view()[0].to(device=device, dtype=dtype), "velocity_error")
     u = fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (n, 3)
-    w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
-    A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
+    w_m, A_m = lattice.members_view()
+    w = w_m.to(device=device, dtype=dtype)  # (E, R, 3)
+    A = A_m.to(device=device, dtype=dtype)  # (E, R, 3, 3)
     pulses = torch.eye(lattice.out_features, dtype=dtype, device=device)  # (3, 3) rows e_j
     R = w.shape[1]
     # members in chunks, so that the arm's batches and the (chunk, R, n, 3) velocities stay small
-    chunk = max(1, min(_EVAL_CONFIGS // R, _EVAL_ELEMENTS // (R * n_directions * 3)))
+    chunk = max(1, min(ARM_BATCH // R, _EVAL_ELEMENTS // (R * n_directions * 3)))
     means = []
     for e0 in range(0, w.shape[0], chunk):
         w_c, A_c = w[e0 : e0 + chunk], A[e0 : e0 + chunk]
@@ -137,7 +151,7 @@ def velocity_error(
         c = D.shape[0]
         err = (D.reshape(-1, 3) @ u.T).reshape(c, R, 3, n_directions)  # (c, R, 3, n) v − u, one GEMM
         means.append(err.square().sum(2).sqrt().mean(dim=(1, 2)))  # ⟨‖v − u‖⟩ per member
-    return torch.cat(means).to(device=lattice.device, dtype=lattice.dtype)
+    return _members_out(lattice, torch.cat(means).to(device=lattice.device, dtype=lattice.dtype))
 
 
 @torch.no_grad()
@@ -151,20 +165,21 @@ def site_errors(lattice: ExtendedKohonenMap, arm, *, impulse: Tensor | None = No
         impulse: optionally A(w_r), (E, R, 3, 3), computed already.
 
     Returns:
-        (E, R) e_r of every member and site [units of A], in the lattice's dtype and
-        on its device.
+        (E, R) e_r of every member and site ((R,) for a single lattice) [units of A],
+        in the lattice's dtype and on its device.
     """
     dtype, device = _check(lattice, arm, "site_errors")
-    w = lattice.w.to(device=device, dtype=dtype)  # (E, R, 3)
-    A = lattice.A.to(device=device, dtype=dtype)  # (E, R, 3, 3)
+    w_m, A_m = lattice.members_view()
+    w = w_m.to(device=device, dtype=dtype)  # (E, R, 3)
+    A = A_m.to(device=device, dtype=dtype)  # (E, R, 3, 3)
     if impulse is not None:
         error = torch.linalg.matrix_norm(A - _impulse(impulse, w, "site_errors"))
-        return error.to(device=lattice.device, dtype=lattice.dtype)
-    chunk = max(1, _EVAL_CONFIGS // w.shape[1])
+        return _members_out(lattice, error.to(device=lattice.device, dtype=lattice.dtype))
+    chunk = max(1, ARM_BATCH // w.shape[1])
     error = torch.cat(
         [
             torch.linalg.matrix_norm(A[e0 : e0 + chunk] - arm.impulse_matrix(w[e0 : e0 + chunk]))  # (c, R)
             for e0 in range(0, w.shape[0], chunk)
         ]
     )  # (E, R) Frobenius norms of A_r − A(w_r)
-    return error.to(device=lattice.device, dtype=lattice.dtype)
+    return _members_out(lattice, error.to(device=lattice.device, dtype=lattice.dtype))

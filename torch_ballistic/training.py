@@ -43,6 +43,7 @@ from .arm import Arm, Table
 from .checkpoints import load_checkpoint, save_checkpoint, write_json_atomic
 from .config import PRESETS, TrainConfig, config_for
 from .lattice import ExtendedKohonenMap
+from .metrics import ARM_BATCH
 from .schedules import ExponentialSchedule
 
 __all__ = [
@@ -109,9 +110,6 @@ def schedules(config: TrainConfig) -> dict[str, ExponentialSchedule]:
         "sigma": ExponentialSchedule(config.sigma_i, config.sigma_f, t_max),
         "sigma_out": ExponentialSchedule(sig_out, torch.full_like(sig_out, config.sigma_out_f), t_max),
     }
-
-
-_PHYSICS_BATCH = 16_384  # configurations per batched physics call
 
 
 # ---------------------------------------------------------------- the trainer
@@ -283,7 +281,7 @@ class Trainer:
         n = self.arm.n_joints
         theta = torch.empty(N, E, n, dtype=self.dtype, device=self.device)
         P = torch.empty(N, E, 3, n, dtype=self.dtype, device=self.device) if self.config.physics == "impulse" else None
-        group = max(1, _PHYSICS_BATCH // N)  # members per batched call, bounding memory
+        group = max(1, ARM_BATCH // N)  # members per batched call, bounding memory
         for e0 in range(0, E, group):
             e1 = min(E, e0 + group)
             th = self.arm.inverse_kinematics(pts[e0:e1].reshape(-1, 3))  # ((e1-e0) N, n)
