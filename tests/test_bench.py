@@ -7,9 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_bench_arm_reports_the_ratio():
     out = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "bench_arm.py"), "--json", "--repeat", "1", "--sizes", "1,64"],
@@ -22,6 +25,7 @@ def test_bench_arm_reports_the_ratio():
         assert r["ratio"] == r["impulse_matrix_s"] / r["pk_jacobian_s"]
 
 
+@pytest.mark.slow
 def test_bench_training_rows():
     for kind, e in (("ensemble", 4), ("plain", 1)):
         out = subprocess.run(

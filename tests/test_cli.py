@@ -77,6 +77,7 @@ def test_event_files_hold_every_tag(short_run):
     assert "_hparams_/experiment" in acc.PluginTagToContent("hparams")  # and as hparams
 
 
+@pytest.mark.slow
 def test_lateral_range_writes_one_run_per_member(tmp_path):
     status = train.main(
         ["--preset", "lateral-range", "--seeds", "2", *SMALL, "--logdir", str(tmp_path), "--name", "sweep"]
@@ -182,6 +183,7 @@ def test_ctrl_c_writes_a_checkpoint_that_resumes(tmp_path, monkeypatch):
     assert load_checkpoint(events / "checkpoint.pt").trial == 30000
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_a_signal_from_outside_checkpoints_and_resumes_bit_exactly(tmp_path, sig, status):
     """Ctrl-C (SIGINT) or SIGTERM sent to the process: it writes a checkpoint and exits with
@@ -254,6 +256,7 @@ def test_tensorboard_server_serves_the_velocity_error(short_run):
     assert values == pytest.approx([e.value for e in acc.Scalars("eval/velocity_error")])
 
 
+@pytest.mark.slow
 def test_train_py_help_documents_each_option():
     out = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], capture_output=True, text=True,
                          cwd=ROOT, check=True).stdout  # fmt: skip

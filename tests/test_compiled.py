@@ -205,6 +205,7 @@ def test_float32_lattice_learns_like_float64():
     assert float((lat32.A.double() - lat.A).abs().max()) < 1e-4
 
 
+@pytest.mark.slow
 def test_full_ballistic_run_equals_its_torch_execution():
     """The whole `ballistic` experiment: the compiled Trainer and the Trainer on torch
     operations give the same lattice and the same learning curve, to rounding."""

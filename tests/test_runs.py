@@ -63,6 +63,7 @@ def test_a_copied_checkpoint_resumes_in_an_empty_folder_of_its_own(tmp_path):
     assert train.main(["--resume", str(fresh / "checkpoint.pt"), "--no-progress"]) == 0
 
 
+@pytest.mark.slow
 def test_two_runs_in_one_folder_at_once_the_second_refuses(tmp_path, capsys):
     cmd = [sys.executable, str(ROOT / "train.py"), "--trials", "50000000", "--eval-every", "5000", "--checkpoint-every",
            "20000", "--set", "figures_at=()", "--set", "shape=(4,4)", "--logdir", str(tmp_path), "--name", "busy",

@@ -19,6 +19,7 @@ def small(preset: str = "ballistic", **kw):
     return config_for(preset, **base)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("preset", ["ballistic", "no-lateral", "lateral-range"])
 def test_fast_path_equals_plain_loop(preset):
     """Blocked physics and the compiled rule give the lattice of the plain loop on torch
@@ -167,6 +168,7 @@ def test_skip_rule_is_counted():
     assert bool((tr.lattice.A == 0).all())
 
 
+@pytest.mark.slow
 def test_pulse_physics_runs_and_learns():
     cfg = small(trials=60, eval_every=30, physics="pulse", pulse_duration=1e-3)
     tr = Trainer(cfg).run()
