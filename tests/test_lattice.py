@@ -604,3 +604,18 @@ def test_an_ensemble_reads_the_member_axis_just_before_the_features():
     assert lat(theta[:, :1], theta).shape == (5, E, 3)  # a member axis of 1 broadcasts
     with pytest.raises(ValueError, match=r"theta must have shape \(\.\.\., 3, 3\): a member axis of size 3"):
         lat.winner(torch.randn(5, 3, dtype=F64)[:, None, :].expand(5, 2, 3))
+
+
+@pytest.mark.parametrize("ensemble", [None, 2])
+def test_nan_configurations_are_refused_not_sent_to_site_0(ensemble):
+    lat = random_lattice((3, 4), ensemble=ensemble, seed=8)
+    w0, A0 = lat.w.clone(), lat.A.clone()
+    bad = torch.tensor([0.1, float("nan"), 0.2], dtype=F64)
+    u = torch.ones(3, dtype=F64)
+    batch = bad.expand(5, 3) if ensemble is None else bad.expand(5, ensemble, 3)
+    for call in (lambda: lat.winner(bad), lambda: lat(bad, u), lambda: lat(batch, u), lambda: lat.winner(batch)):
+        with pytest.raises(ValueError, match="theta must be finite"):
+            call()
+    with pytest.raises(ValueError, match="theta must be finite"):
+        lat.update_(bad, u, u, u, eps=0.5, eps_out=0.5, sigma=1.0, sigma_out=1.0)
+    assert torch.equal(lat.w, w0) and torch.equal(lat.A, A0)

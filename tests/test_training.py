@@ -338,3 +338,10 @@ def test_trainer_installs_no_signal_handler_unless_asked(monkeypatch):
     assert installed == []
     Trainer(small(trials=200)).run(defer_sigint=True)
     assert installed and installed[0][0] == signal.SIGINT
+
+
+def test_removed_names_say_what_replaces_them():
+    with pytest.raises(AttributeError, match="use ExtendedKohonenMap.learn_"):
+        training.lean_step  # noqa: B018
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        training.nothing  # noqa: B018

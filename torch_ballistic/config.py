@@ -14,6 +14,7 @@ from typing import Any
 
 import torch
 
+from .lattice import lattice_shape
 from .schedules import ExponentialSchedule
 
 __all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES"]
@@ -93,13 +94,11 @@ class TrainConfig:
         for name in ("trials", "seeds", "eval_every", "n_directions", "block"):
             pos_int(name)
         need(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", "an int >= 0")
-        need(
-            isinstance(self.shape, tuple)
-            and 1 <= len(self.shape) <= 3
-            and all(isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in self.shape),
-            "shape",
-            "1 to 3 positive ints, e.g. (15, 24)",
-        )
+        try:
+            ok = isinstance(self.shape, tuple) and lattice_shape(self.shape) == self.shape
+        except ValueError:
+            ok = False
+        need(ok, "shape", "1 to 3 positive ints, e.g. (15, 24)")
         for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f", "pulse_duration"):
             v = getattr(self, name)
             need(number(v) and v >= 0, name, "a finite number >= 0")

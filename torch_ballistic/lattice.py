@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from . import compiled as _compiled
 
-__all__ = ["ExtendedKohonenMap", "SKIP_THRESHOLD"]
+__all__ = ["ExtendedKohonenMap", "SKIP_THRESHOLD", "lattice_shape"]
 
 #: A trial with ‖v‖² at or below this teaches A nothing (docs/science.md §3, step 4).
 SKIP_THRESHOLD = 1e-12
@@ -62,6 +62,23 @@ def _one_trial(x, dtype, E: int, f: int):
     if len(shape) == 1 and shape[0] == f:
         return a.reshape(1, f)
     return None
+
+
+def lattice_shape(shape, dims: tuple[int, ...] = (1, 2, 3)) -> tuple[int, ...]:
+    """``shape`` as a tuple of positive ints with a number of axes in ``dims``, an int n
+    meaning (n,); ValueError otherwise. The one check of lattice shapes in this package."""
+    if isinstance(shape, numbers.Integral) and not isinstance(shape, bool):
+        shape = (shape,)
+    ok = isinstance(shape, Sequence) and not isinstance(shape, str | bytes) and len(shape) in dims
+    ok = ok and all(isinstance(n, numbers.Integral) and not isinstance(n, bool) and n > 0 for n in shape)
+    if not ok:
+        if tuple(dims) == (1, 2, 3):
+            want = "1 to 3 positive ints (a 1-, 2- or 3-dimensional lattice, e.g. (15, 24))"
+        else:
+            want = "a lattice shape " + " or ".join({1: "(R,)", 2: "(n, m)", 3: "(n, m, k)"}[d] for d in dims)
+            want += " of positive ints"
+        raise ValueError(f"shape must be {want}; got {shape!r}")
+    return tuple(int(n) for n in shape)
 
 
 def _param_table(np, params: tuple) -> object:
@@ -117,18 +134,7 @@ class ExtendedKohonenMap(nn.Module):
         device=None,
     ):
         super().__init__()
-        if isinstance(shape, numbers.Integral) and not isinstance(shape, bool):
-            shape = (shape,)
-        shape = tuple(shape) if isinstance(shape, Sequence) else shape
-        if (
-            not isinstance(shape, tuple)
-            or not 1 <= len(shape) <= 3
-            or not all(isinstance(n, numbers.Integral) and not isinstance(n, bool) for n in shape)
-            or not all(n > 0 for n in shape)
-        ):
-            raise ValueError(
-                f"shape must be 1 to 3 positive ints (a 1-, 2- or 3-dimensional lattice, e.g. (15, 24)); got {shape!r}"
-            )
+        shape = lattice_shape(shape)
         if ensemble is not None and (not isinstance(ensemble, numbers.Integral) or isinstance(ensemble, bool)
                                      or ensemble <= 0):  # fmt: skip
             raise ValueError(f"ensemble must be None (a single lattice) or a positive int; got {ensemble!r}")

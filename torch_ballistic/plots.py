@@ -97,19 +97,11 @@ def _as_array(value: Any, name: str) -> np.ndarray:
 
 def _check_shape(shape: Any) -> tuple[int, ...]:
     """A 1-D (R,) or 2-D (n, m) lattice shape of positive ints."""
-    if isinstance(shape, int | np.integer):
-        shape = (shape,)
-    try:
-        dims = tuple(shape)
-    except TypeError as err:
-        raise ValueError(f"shape must be a lattice shape (R,) or (n, m); got {shape!r}") from err
-    if (
-        len(dims) not in (1, 2)
-        or not all(isinstance(d, int | np.integer) and not isinstance(d, bool) for d in dims)
-        or not all(d >= 1 for d in dims)
-    ):
-        raise ValueError(f"shape must be a lattice shape (R,) or (n, m) of positive ints; got {shape!r}")
-    return tuple(int(d) for d in dims)
+    from .lattice import lattice_shape
+
+    if isinstance(shape, np.ndarray | np.integer):
+        shape = shape.tolist()
+    return lattice_shape(shape, dims=(1, 2))
 
 
 def _check_points(value: Any, name: str, num: int | None = None) -> np.ndarray:

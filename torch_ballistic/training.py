@@ -592,3 +592,16 @@ __all__ += [
     "initial_generators",
     "write_json_atomic",
 ]
+
+
+_REMOVED = {
+    "lean_step": "the lattice owns the learning rule now: use ExtendedKohonenMap.learn_ (compiled on the CPU)",
+    "step_parameters": "schedules are evaluated per stretch: use ExponentialSchedule.values(start, stop)",
+    "exp_floor": "the compiled kernels skip weights below 1e-24 instead (see torch_ballistic.compiled)",
+}
+
+
+def __getattr__(name: str):
+    if name in _REMOVED:
+        raise AttributeError(f"torch_ballistic.training.{name} was removed: {_REMOVED[name]}")
+    raise AttributeError(f"module 'torch_ballistic.training' has no attribute {name!r}")
