@@ -2,19 +2,21 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
 import torch
-from arms import ARMS, BOX_ARM_URDF, configurations, make_arm
+from arms import ARMS, BOX_ARM_URDF, PRISMATIC_ARM_URDF, configurations, make_arm
 
 import torch_ballistic as tb
+from torch_ballistic.chain import Chain
 
 F64 = torch.float64
 
 
 def test_default_arm_geometry():
-    """The Ritter arm of DESIGN.md §1, read back from the packaged URDF."""
+    """The default (Ritter) arm, read back from the packaged URDF."""
     arm = tb.Arm.default()
     assert arm.n_joints == 3
     assert arm.joint_names == ["yaw", "shoulder", "elbow"]
@@ -260,3 +262,202 @@ def test_inertia_must_be_positive_semidefinite():
 def test_table_rejects_malformed_ranges():
     with pytest.raises(ValueError, match=r"Table.x must be \(low, high\)"):
         tb.Table(x=0.3)
+
+
+# ------------------------------------------------------- the chain description
+def test_chain_of_the_default_arm():
+    arm = tb.Arm.default()
+    c = arm.chain
+    assert isinstance(c, Chain)
+    assert c.frame_names == ("base", "column", "upper_arm", "forearm", "tip")
+    assert c.frame_joints == ("", "yaw", "shoulder", "elbow", "tip_joint")
+    assert c.parents == (-1, 0, 1, 2, 3)
+    assert c.joint_names == ("yaw", "shoulder", "elbow") and list(c.joint_names) == arm.joint_names
+    assert c.n_joints == arm.n_joints == 3 and c.n_frames == 5 and c.tip_frame == 4
+    assert c.dof_frames == (1, 2, 3) and c.frame_dof == (-1, 0, 1, 2, -1)
+    assert c.revolute == (True, True, True)
+    assert torch.equal(c.axes, torch.tensor([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [0.0, -1.0, 0.0]], dtype=F64))
+    assert c.axis_columns == ((2, 1.0), (1, -1.0), (1, -1.0))
+    assert torch.equal(
+        c.joint_origins[:, :3, 3],
+        torch.tensor([[0, 0, 0], [0, 0, 0], [0, 0, 0.5], [0.75, 0, 0], [0.75, 0, 0]], dtype=F64),
+    )
+    assert torch.equal(c.joint_origins[:, :3, :3], torch.eye(3, dtype=F64).expand(5, 3, 3))
+    # three unit point masses: at the shoulder, the elbow and the tip
+    assert [(b.link, b.frame, b.mass) for b in c.bodies] == [
+        ("upper_arm", 2, 1.0),
+        ("forearm", 3, 1.0),
+        ("tip", 4, 1.0),
+    ]
+    assert c.body_frames == (2, 3, 4) and not c.has_rotational_inertia
+    assert torch.equal(c.body_mass, torch.ones(3, dtype=F64))
+    assert torch.equal(c.body_com, torch.zeros(3, 3, dtype=F64))
+    assert torch.equal(c.body_inertia, torch.zeros(3, 3, 3, dtype=F64))
+    assert c.dtype == F64 and c.device == torch.device("cpu")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.revolute = (False, False, False)
+    assert repr(c).startswith(
+        "Chain(frames=['base', 'column', 'upper_arm', 'forearm', 'tip'], joints=[('yaw', 'revolute')"
+    )
+
+
+def test_chain_of_user_arms():
+    boxes = make_arm("boxes", dtype=torch.float32).chain
+    assert boxes.frame_names == ("base", "link1", "link2", "link3", "hand") and boxes.tip_frame == 4
+    assert boxes.dtype == torch.float32 and boxes.body_inertia.dtype == torch.float32
+    assert boxes.has_rotational_inertia and [b.mass for b in boxes.bodies] == [2.5, 1.5, 0.8]
+    torch.testing.assert_close(boxes.axes.norm(dim=-1), torch.ones(3))
+    assert boxes.axis_columns[0] == (2, 1.0) and boxes.axis_columns[1] == (None, 0.0)
+    assert boxes.bodies[0].com == (0.02, -0.01, 0.15)  # exact URDF numbers, float64
+    telescope = make_arm("prismatic").chain
+    assert telescope.revolute == (True, False, True)
+    assert telescope.joint_names == ("yaw", "extend", "pitch")
+
+
+@pytest.mark.parametrize("dtype", [F64, torch.float32])
+def test_chain_from_urdf_equals_the_arms(dtype):
+    arm = make_arm("boxes", dtype=dtype)
+    chain = Chain.from_urdf(BOX_ARM_URDF, "hand", dtype=dtype)
+    for f in dataclasses.fields(Chain):
+        mine, theirs = getattr(chain, f.name), getattr(arm.chain, f.name)
+        assert torch.equal(mine, theirs) if isinstance(mine, torch.Tensor) else mine == theirs, f.name
+
+
+def test_chain_checks_its_fields():
+    c = tb.Arm.default().chain
+    with pytest.raises(ValueError, match="Chain: 3 joint names need as many dof_frames"):
+        dataclasses.replace(c, revolute=(True, True))
+    with pytest.raises(ValueError, match=r"Chain: dof_frames must increase within 1 … 4"):
+        dataclasses.replace(c, dof_frames=(2, 1, 3))
+    with pytest.raises(ValueError, match=r"Chain: 3 bodies \(L >= 1\) need body_mass \(L,\)"):
+        dataclasses.replace(c, body_mass=torch.ones(2, dtype=F64))
+
+
+# ------------------------------------------------------------------ bad URDFs
+def _broken(old: str, new: str, urdf: str = BOX_ARM_URDF) -> str:
+    """The URDF with one defect: ``old`` (which must occur once) replaced by ``new``."""
+    assert urdf.count(old) == 1, old
+    return urdf.replace(old, new)
+
+
+_LONE_TREE = (
+    '<link name="f1"/><link name="f2"/>'
+    '<joint name="fj" type="revolute"><parent link="f1"/><child link="f2"/><axis xyz="0 0 1"/></joint>'
+)
+
+BAD_URDFS = {
+    # non-finite numbers
+    "nan joint origin": (
+        _broken('<origin xyz="0.01 0 0.3"', '<origin xyz="nan 0 0.3"'),
+        r"joint 'j2' has a non-finite <origin xyz>: \[nan, 0.0, 0.3\]",
+    ),
+    "inf joint rpy": (
+        _broken('rpy="0.2 0 0.1"', 'rpy="0.2 inf 0.1"'),
+        r"joint 'j2' has a non-finite <origin rpy>: \[0.2, inf, 0.1\]",
+    ),
+    "-inf fixed joint origin": (
+        _broken('<origin xyz="0.5 0.05 0" rpy="0 0 0.2"/>', '<origin xyz="0.5 -inf 0" rpy="0 0 0.2"/>'),
+        r"joint 'hand_joint' has a non-finite <origin xyz>: \[0.5, -inf, 0.0\]",
+    ),
+    "nan axis": (
+        _broken('<axis xyz="0 1 -0.1"/>', '<axis xyz="0 nan -0.1"/>'),
+        r"joint 'j3' has a non-finite <axis xyz>: \[0.0, nan, -0.1\]",
+    ),
+    "nan mass": (_broken('<mass value="1.5"/>', '<mass value="nan"/>'), r"link 'link2' has a non-finite <mass value>"),
+    "inf inertia": (
+        _broken('iyy="0.046"', 'iyy="inf"'),
+        r"link 'link2' has a non-finite <inertia ixx=\"0.004\" .*iyy=\"inf\"",
+    ),
+    "nan inertial origin": (
+        _broken('<origin xyz="0.25 -0.02 0.01"', '<origin xyz="0.25 -0.02 nan"'),
+        r"link 'link3' has a non-finite <inertial><origin xyz>",
+    ),
+    "negative mass": (
+        _broken('<mass value="1.5"/>', '<mass value="-1.5"/>'),
+        r"link 'link2' has a negative <mass value>: -1.5 \[kg\]; a mass must be >= 0",
+    ),
+    # links and joints that are not a serial chain
+    "missing child link": (
+        _broken('<child link="link3"/>', '<child link="link9"/>'),
+        r"joint 'j3' names child link 'link9', which is not a link of the URDF; its links are \['base'",
+    ),
+    "missing parent link": (
+        _broken('<parent link="link2"/>', '<parent link="linkX"/>'),
+        r"joint 'j3' names parent link 'linkX', which is not a link of the URDF",
+    ),
+    "cycle": (
+        _broken('<parent link="base"/><child link="link1"/>', '<parent link="link3"/><child link="link1"/>'),
+        r"the joints \['j2', 'j3', 'j1'\] form a cycle: link1 -> link2 -> link3 -> link1 \(parent -> child\)",
+    ),
+    "joint onto itself": (
+        _broken('<parent link="link2"/><child link="link3"/>', '<parent link="link3"/><child link="link3"/>'),
+        r"the joints \['j3'\] form a cycle: link3 -> link3",
+    ),
+    "two parents": (
+        _broken('<parent link="link2"/><child link="link3"/>', '<parent link="link1"/><child link="link2"/>'),
+        r"link 'link2' is the child of two joints, 'j2' and 'j3'; the links and joints of a URDF must form a tree",
+    ),
+    "end link in a second tree": (
+        _broken('<link name="base"/>', '<link name="base"/>' + _LONE_TREE),
+        r"the URDF is not one tree: its joints hang from several root links \['f1', 'base'\]; end_link 'hand'",
+    ),
+    "duplicate link": (
+        _broken('<link name="hand"/>', '<link name="hand"/><link name="link2"/>'),
+        r"the URDF names more than one link 'link2'",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_URDFS))
+def test_bad_urdf_is_refused_with_a_clear_error(case):
+    urdf, match = BAD_URDFS[case]
+    with pytest.raises(ValueError, match=match):
+        tb.Arm(urdf, "hand")
+
+
+def test_bad_urdf_file_is_refused(tmp_path):
+    path = tmp_path / "nan.urdf"
+    path.write_text(_broken('<origin xyz="0 0 0.1"', '<origin xyz="0 0 nan"'))
+    with pytest.raises(ValueError, match=r"joint 'j1' has a non-finite <origin xyz>: \[0.0, 0.0, nan\]"):
+        tb.Arm.from_urdf(path, "hand")
+    with pytest.raises(ValueError, match=r"joint 'j1' has a non-finite <origin xyz>"):
+        Chain.from_urdf(path.read_text(), "hand")
+
+
+def test_end_link_must_be_reached_from_root_link():
+    with pytest.raises(
+        ValueError,
+        match=r"end_link 'link1' is not reached from root_link 'link3': the links above 'link1' are link1 <- base",
+    ):
+        tb.Arm.from_urdf(BOX_ARM_URDF, "link1", root_link="link3")
+    side = _broken('<parent link="link3"/><child link="hand"/>', '<parent link="link1"/><child link="hand"/>')
+    with pytest.raises(ValueError, match=r"end_link 'hand' is not reached from root_link 'link2'"):
+        tb.Arm.from_urdf(side, "hand", root_link="link2")
+    # from the middle of the chain it is fine
+    arm = tb.Arm.from_urdf(BOX_ARM_URDF, "hand", root_link="link1")
+    assert arm.joint_names == ["j2", "j3"] and arm.chain.frame_names[0] == "link1"
+
+
+def test_unconnected_end_link_and_no_joints():
+    lonely = _broken('<link name="hand"/>', '<link name="hand"/><link name="lonely"/>')
+    with pytest.raises(ValueError, match=r"end_link 'lonely' is not connected to the tree of root link 'base'"):
+        tb.Arm.from_urdf(lonely, "lonely")
+    with pytest.raises(ValueError, match=r"the URDF has no joints"):
+        tb.Arm.from_urdf('<robot name="r"><link name="tip"/></robot>', "tip")
+    with pytest.raises(ValueError, match=r"the chain from the root to 'base' has no movable joint"):
+        tb.Arm.from_urdf(BOX_ARM_URDF, "base")
+
+
+def test_a_nan_in_an_unused_arm_part_is_still_refused():
+    """Numbers are checked everywhere: a second tree, a visual, the prismatic arm's joints."""
+    visual = _broken(
+        '<link name="hand"/>',
+        '<link name="hand"><visual><origin xyz="0 nan 0"/><geometry><sphere radius="0.1"/></geometry></visual></link>',
+    )
+    with pytest.raises(ValueError, match=r"link 'hand' has a non-finite <visual><origin xyz>"):
+        tb.Arm.from_urdf(visual, "hand")
+    tele = _broken(
+        '<origin xyz="0.3 0 0.2" rpy="0 0.4 0"/>', '<origin xyz="0.3 0 0.2" rpy="0 nan 0"/>', PRISMATIC_ARM_URDF
+    )
+    with pytest.raises(ValueError, match=r"joint 'extend' has a non-finite <origin rpy>"):
+        tb.Arm.from_urdf(tele, "tip")

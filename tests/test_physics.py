@@ -14,6 +14,8 @@ from arms import ARMS, configurations, make_arm
 from torch.autograd.functional import hessian, jacobian
 
 import torch_ballistic as tb
+from torch_ballistic import dynamics
+from torch_ballistic.chain import Chain, joint_axes, point_jacobian, tip_jacobian
 
 F64 = torch.float64
 
@@ -23,7 +25,7 @@ def _link_kinematics(arm: tb.Arm, q: torch.Tensor):
     massive links for one configuration q (n,), differentiable to any order."""
     R, o = arm.frames(q.unsqueeze(0))
     out_c, out_R = [], []
-    for body in arm._bodies:
+    for body in arm.chain.bodies:
         Rk, ok = R[body.frame, 0], o[body.frame, 0]
         out_c.append(ok + Rk @ torch.as_tensor(body.com, dtype=q.dtype))
         out_R.append(Rk)
@@ -37,7 +39,7 @@ def _kinetic_energy(arm: tb.Arm, q: torch.Tensor, qd: torch.Tensor) -> torch.Ten
     dR = jacobian(lambda x: _link_kinematics(arm, x)[1], q, create_graph=True)  # (L, 3, 3, n)
     _, R = _link_kinematics(arm, q)
     T = q.new_zeros(())
-    for i, body in enumerate(arm._bodies):
+    for i, body in enumerate(arm.chain.bodies):
         v = dc[i] @ qd
         Rdot = dR[i] @ qd
         W = Rdot @ R[i].T  # skew(ω)
@@ -49,7 +51,7 @@ def _kinetic_energy(arm: tb.Arm, q: torch.Tensor, qd: torch.Tensor) -> torch.Ten
 
 def _potential_energy(arm: tb.Arm, q: torch.Tensor) -> torch.Tensor:
     c, _ = _link_kinematics(arm, q)
-    m = torch.tensor([b.mass for b in arm._bodies], dtype=q.dtype)
+    m = torch.tensor([b.mass for b in arm.chain.bodies], dtype=q.dtype)
     return -(m[:, None] * c * arm.gravity).sum()
 
 
@@ -196,3 +198,37 @@ def test_free_motion_conserves_energy():
     assert float(E[0].min()) > 0
     torch.testing.assert_close(E, E[:1].expand_as(E), rtol=1e-8, atol=0)
     assert float((traj.theta[-1] - traj.theta[k]).abs().max()) > 1e-3  # it did move
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_dynamics_need_only_the_chain_and_the_frames(name):
+    """The functions of a Chain built apart from the arm, on the arm's frames, give the arm's results."""
+    arm = make_arm(name)
+    chain = Chain.from_urdf(arm.urdf, arm.end_link)
+    g = torch.Generator().manual_seed(15)
+    q = configurations(name, 8, seed=16)
+    qd, qdd, tau = (torch.randn(8, 3, generator=g, dtype=F64) for _ in range(3))
+    R, o = arm.frames(q)
+    assert torch.equal(tip_jacobian(chain, R, o), arm.jacobian(q))
+    assert torch.equal(dynamics.mass_matrix_from_frames(chain, R, o), arm.mass_matrix(q))
+    assert torch.equal(dynamics.rnea(chain, R, o, qd, qdd, arm.gravity), arm.inverse_dynamics(q, qd, qdd))
+    assert torch.equal(dynamics.forward_dynamics(chain, R, o, qd, tau, arm.gravity), arm.forward_dynamics(q, qd, tau))
+    # the Jacobian of each body's centre of mass against finite differences of its position
+    zs, ps = joint_axes(chain, R, o)
+    h = 1e-6
+    for i, body in enumerate(chain.bodies):
+        k = body.frame
+
+        def com(x, k=k, i=i):
+            Rx, ox = arm.frames(x)
+            return ox[k] + (Rx[k] * chain.body_com[i]).sum(-1)
+
+        Jc = point_jacobian(chain, zs, ps, com(q), k)
+        for j in range(3):
+            e = torch.zeros(3, dtype=F64)
+            e[j] = h
+            torch.testing.assert_close(Jc[..., j], (com(q + e) - com(q - e)) / (2 * h), rtol=0, atol=1e-8)
+    traj = dynamics.simulate(chain, arm.frames, arm.gravity, q, qd, tau, 1e-3, (2, 4), t_end=3e-3)
+    ref = arm.simulate(q.reshape(2, 4, 3), tau.reshape(2, 4, 3), 1e-3, dtheta=qd.reshape(2, 4, 3), t_end=3e-3)
+    assert traj.theta.shape == (len(traj.t), 2, 4, 3)
+    assert torch.equal(traj.tip_velocity, ref.tip_velocity) and torch.equal(traj.theta, ref.theta)

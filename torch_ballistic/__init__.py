@@ -7,10 +7,12 @@ Schulten, *Neural Computation and Self-Organizing Maps* (1992).
 from .arm import DEFAULT_GRAVITY as DEFAULT_GRAVITY
 from .arm import Arm as Arm
 from .arm import Table as Table
+from .chain import Chain as Chain
 from .dynamics import Trajectory as Trajectory
 from .lattice import SKIP_THRESHOLD as SKIP_THRESHOLD
 from .lattice import ExtendedKohonenMap as ExtendedKohonenMap
 from .metrics import fibonacci_sphere as fibonacci_sphere
+from .metrics import impulse_matrices as impulse_matrices
 from .metrics import site_errors as site_errors
 from .metrics import velocity_error as velocity_error
 from .schedules import ExponentialSchedule as ExponentialSchedule

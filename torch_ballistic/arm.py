@@ -1,10 +1,13 @@
 """The robot arm: kinematics from pytorch-kinematics, masses from the URDF.
 
 An :class:`Arm` is built from a URDF (a serial chain of revolute or prismatic
-joints whose links carry ``<inertial>`` masses).  Its kinematics — every frame
-in one forward pass — comes from :mod:`pytorch_kinematics`; the dynamics
-(mass matrix, recursive Newton–Euler, pulse simulation) live in
-:mod:`torch_ballistic.dynamics` and are reached through the methods here.
+joints whose links carry ``<inertial>`` masses), which it checks and reads once
+into a :class:`~torch_ballistic.chain.Chain` (``arm.chain``: plain tuples and
+tensors).  Its kinematics — every frame in one forward pass — comes from
+:mod:`pytorch_kinematics`; the Jacobians (:mod:`torch_ballistic.chain`) and the
+dynamics (mass matrix, recursive Newton–Euler, pulse simulation, in
+:mod:`torch_ballistic.dynamics`) are functions of the chain and those frames,
+reached through the methods here.
 
 The default arm (:meth:`Arm.default`) is the three-link arm of Ritter,
 Martinetz & Schulten, ch. 13, shipped as ``data/ritter_arm.urdf``.
@@ -20,14 +23,12 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
-from typing import NamedTuple
 
-import numpy as np
 import pytorch_kinematics as pk
 import torch
-from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
 from . import dynamics
+from .chain import Chain, joint_axes, parse_urdf, serial_path, tip_jacobian
 
 __all__ = ["Arm", "Table", "DEFAULT_GRAVITY"]
 
@@ -35,25 +36,6 @@ DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 """Gravitational acceleration in the base frame [m/s²] (z up)."""
 
 _DEFAULT_URDF = "ritter_arm.urdf"
-
-
-class _Body(NamedTuple):
-    """Mass data of one link, in its own frame (float64 numpy)."""
-
-    frame: int  # index of the link's frame in the serial chain
-    mass: float  # [kg]
-    com: np.ndarray  # (3,) centre of mass in the link frame [m]
-    inertia: np.ndarray  # (3, 3) inertia about the com, link-frame axes [kg·m²]
-
-
-def _rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes x, y, z) to a rotation matrix."""
-    r, p, y = (float(a) for a in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    return rz @ ry @ rx
 
 
 def _read_urdf(urdf: str | os.PathLike) -> str:
@@ -72,23 +54,6 @@ def _read_urdf(urdf: str | os.PathLike) -> str:
     return urdf
 
 
-def _urdf_axis(joint) -> np.ndarray:
-    axis = np.asarray(joint.axis if joint.axis is not None else (1.0, 0.0, 0.0), dtype=float)
-    norm = np.linalg.norm(axis)
-    if not norm > 0:
-        raise ValueError(f"joint {joint.name!r} has a zero axis")
-    return axis / norm
-
-
-def _urdf_origin(joint) -> np.ndarray:
-    """(4, 4) float64 transform of a URDF joint origin."""
-    T = np.eye(4)
-    if joint.origin is not None:
-        T[:3, :3] = _rpy_matrix(joint.origin.rpy or (0.0, 0.0, 0.0))
-        T[:3, 3] = np.asarray(joint.origin.xyz or (0.0, 0.0, 0.0), dtype=float)
-    return T
-
-
 def _broadcast_shapes(shapes: list[tuple[int, ...]]) -> tuple[int, ...] | None:
     """The broadcast of several shapes (numpy rules), or None if they do not broadcast.
 
@@ -105,40 +70,31 @@ def _broadcast_shapes(shapes: list[tuple[int, ...]]) -> tuple[int, ...] | None:
     return tuple(out)
 
 
-def _refine_chain(chain: pk.SerialChain, frames: list, robot: URDF) -> None:
-    """Recompute the chain's constant transforms and joint axes in the chain's dtype.
+def _refine_chain(pk_chain: pk.SerialChain, frames: list, chain: Chain) -> None:
+    """Give pytorch-kinematics' chain the joint origins and axes of ``chain`` (in its dtype).
 
     pytorch-kinematics parses URDF numbers in float32 (and normalizes axes
     there), so a float64 chain would carry rotations that are orthogonal only
-    to ~1e-7.  Rebuilding the static offsets and axes from the URDF's own
-    numbers makes a float64 arm exact.  (Only for the pytorch-kinematics
-    layout that keeps them in ``_static_offsets``; otherwise nothing changes.)
+    to ~1e-7.  Taking the static offsets and axes that :class:`Chain` built
+    from the URDF's own numbers makes a float64 arm exact.  (Only for the
+    pytorch-kinematics layout that keeps them in ``_static_offsets``, and only
+    without ``<link><origin>`` offsets; otherwise nothing changes.)
     """
-    if not hasattr(chain, "_static_offsets") or chain._static_offsets.shape[0] != len(frames):
+    if not hasattr(pk_chain, "_static_offsets") or pk_chain._static_offsets.shape[0] != len(frames):
         return
-    offsets = [np.eye(4)]
     for f in frames[1:]:
         if f.link.offset is not None and not torch.allclose(
             f.link.offset.get_matrix().double(), torch.eye(4, dtype=torch.float64)
         ):
             return
-        offsets.append(_urdf_origin(robot.joint_map[f.joint.name]))
-    kw = dict(dtype=chain.dtype, device=chain.device)
-    chain._static_offsets = torch.tensor(np.stack(offsets), **kw)
-    axes = chain.axes.clone()
-    for f in frames[1:]:
-        if f.joint.joint_type != "fixed":
-            j = chain.get_joint_parameter_names().index(f.joint.name)
-            axes[j] = torch.tensor(_urdf_axis(robot.joint_map[f.joint.name]), **kw)
-    chain.axes = axes
-    if hasattr(chain, "_serial_dof_axes"):
-        chain._serial_dof_axes = torch.stack(
-            [
-                axes[chain.get_joint_parameter_names().index(f.joint.name)]
-                for f in frames
-                if f.joint.joint_type != "fixed"
-            ]
-        )
+    pk_chain._static_offsets = chain.joint_origins.clone()
+    names = pk_chain.get_joint_parameter_names()
+    axes = pk_chain.axes.clone()
+    for name, row in zip(chain.joint_names, chain.axes, strict=True):
+        axes[names.index(name)] = row
+    pk_chain.axes = axes
+    if hasattr(pk_chain, "_serial_dof_axes"):
+        pk_chain._serial_dof_axes = torch.stack([axes[names.index(name)] for name in chain.joint_names])
 
 
 class Arm:
@@ -149,9 +105,19 @@ class Arm:
     ``theta: (..., n)`` [rad, or m for prismatic joints] with any leading batch
     dimensions, in the arm's dtype and on its device, and are differentiable.
 
+    The URDF is read once into :attr:`chain`, a :class:`~torch_ballistic.chain.Chain`
+    (frames, joint axes and types, masses, centres of mass and inertia tensors
+    as plain tuples and tensors); forward kinematics of all frames comes from
+    pytorch-kinematics (:meth:`frames`), and the Jacobians and dynamics are
+    functions of the chain and those frames (:mod:`torch_ballistic.chain`,
+    :mod:`torch_ballistic.dynamics`).
+
     Attributes:
         urdf: the URDF text the arm was built from.
         end_link: name of the link whose origin is the end effector ("tip").
+        root_link: name of the chain's first link ("" for the URDF's root).
+        chain: the chain description from ``root_link`` to ``end_link``, in
+            the arm's dtype and on its device.
         n_joints: number of actuated joints n.
         joint_names: their names, in order.
         dtype, device: of every tensor the arm returns.
@@ -169,6 +135,14 @@ class Arm:
         device: str | torch.device = "cpu",
         analytic_ik: bool = False,
     ) -> None:
+        """An arm from URDF text; see :meth:`from_urdf` (which also takes a path).
+
+        Raises:
+            ValueError: naming the problem and the offending link or joint, for a
+                URDF that does not describe a serial chain from ``root_link`` to
+                ``end_link`` with finite numbers and masses (see
+                :meth:`Chain.from_urdf <torch_ballistic.chain.Chain.from_urdf>`).
+        """
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         self.urdf = urdf
@@ -177,106 +151,34 @@ class Arm:
         self.dtype = dtype
         self.device = torch.device(device)
 
-        try:
-            robot = URDF.from_xml_string(urdf)
-        except Exception as exc:  # the parser raises many kinds of errors
-            raise ValueError(f"could not parse the URDF: {exc}") from exc
-        link_names = [link.name for link in robot.links]
-        if end_link not in link_names:
-            raise ValueError(f"end_link {end_link!r} is not a link of the URDF; its links are {link_names}")
-        if root_link and root_link not in link_names:
-            raise ValueError(f"root_link {root_link!r} is not a link of the URDF; its links are {link_names}")
-        for joint in robot.joints:
-            if joint.type not in ("revolute", "continuous", "prismatic", "fixed"):
-                raise ValueError(
-                    f"joint {joint.name!r} is of type {joint.type!r}; only revolute, continuous, "
-                    "prismatic and fixed joints are supported"
-                )
+        # Check the URDF and read it into the chain description, before
+        # pytorch-kinematics sees it (whose errors come from deep inside).
+        robot = parse_urdf(urdf)
+        links = serial_path(robot, end_link, root_link)
+        self.chain: Chain = Chain._from_robot(robot, links, dtype=dtype, device=self.device)
+        self.joint_names = list(self.chain.joint_names)
+        self.n_joints = self.chain.n_joints
 
         # pytorch-kinematics parses URDF numbers in float32 and cannot build a
         # SerialChain from a chain already moved to float64: build, then move.
-        chain = pk.build_serial_chain_from_urdf(urdf, end_link, root_link)
-        self._chain = chain.to(dtype=dtype, device=self.device)
-        frames = chain._serial_frames
-        self._frame_names = [f.name.strip("\n") for f in frames]
-        _refine_chain(self._chain, frames, robot)
-        self.joint_names = [f.joint.name for f in frames if f.joint.joint_type != "fixed"]
-        self.n_joints = len(self.joint_names)
-        if self.n_joints == 0:
-            raise ValueError(f"the chain from the root to {end_link!r} has no movable joint")
-
-        # Per degree of freedom: the frame it moves, its type and its local axis.
-        dof_frames, revolute, axes = [], [], []
-        for k, f in enumerate(frames):
-            if f.joint.joint_type != "fixed":
-                dof_frames.append(k)
-                revolute.append(f.joint.joint_type == "revolute")
-                axes.append(_urdf_axis(robot.joint_map[f.joint.name]))
-        self._dof_frames = dof_frames
-        self._revolute = revolute
-        self._frame_dof = [-1] * len(frames)
-        for j, k in enumerate(dof_frames):
-            self._frame_dof[k] = j
-
-        # Bodies: links on the chain that carry mass.
-        on_chain = set(self._frame_names)
-        bodies: list[_Body] = []
-        for link in robot.links:
-            inertial = link.inertial
-            if inertial is None or inertial.mass is None or float(inertial.mass) == 0.0:
-                continue
-            if link.name not in on_chain:
-                raise ValueError(
-                    f"link {link.name!r} carries mass but is not on the chain from the root to "
-                    f"{end_link!r}; only serial chains are supported"
-                )
-            mass = float(inertial.mass)
-            if not math.isfinite(mass) or mass < 0:
-                raise ValueError(f"link {link.name!r} has mass {mass}; expected a finite mass >= 0")
-            xyz = inertial.origin.xyz if inertial.origin is not None and inertial.origin.xyz else [0, 0, 0]
-            rpy = inertial.origin.rpy if inertial.origin is not None and inertial.origin.rpy else [0, 0, 0]
-            inertia = np.array(inertial.inertia.to_matrix() if inertial.inertia else np.zeros((3, 3)), dtype=float)
-            if not (
-                np.allclose(inertia, inertia.T)
-                and np.linalg.eigvalsh(inertia).min() >= -1e-12 * max(1.0, abs(inertia).max())
-            ):
-                raise ValueError(
-                    f"link {link.name!r} has an inertia tensor that is not symmetric positive semidefinite: "
-                    f"{inertia.tolist()}"
-                )
-            rot = _rpy_matrix(rpy)
-            bodies.append(
-                _Body(
-                    frame=self._frame_names.index(link.name),
-                    mass=mass,
-                    com=np.asarray(xyz, dtype=float),
-                    inertia=rot @ inertia @ rot.T,
-                )
+        pk_chain = pk.build_serial_chain_from_urdf(urdf, end_link, root_link)
+        frames = pk_chain._serial_frames
+        if [f.name.strip("\n") for f in frames] != list(self.chain.frame_names):
+            raise RuntimeError(
+                f"pytorch-kinematics built the chain {[f.name for f in frames]}, but the URDF's chain from the "
+                f"root to {end_link!r} is {list(self.chain.frame_names)}"
             )
-        if not bodies:
-            raise ValueError(
-                "the URDF gives no link on the chain a mass (<inertial><mass value=.../>); the dynamics need masses"
-            )
-        self._bodies = bodies
-
-        # Tensors the physics uses, on the arm's device and dtype.
-        kw = dict(dtype=dtype, device=self.device)
-        self._axes = torch.tensor(np.stack(axes), **kw)  # (n, 3) local joint axes
-        self._axis_columns = []  # (column, sign) where an axis is ± a coordinate axis
-        for a in axes:
-            nz = np.flatnonzero(a)
-            ok = len(nz) == 1 and abs(a[nz[0]]) == 1.0
-            self._axis_columns.append((int(nz[0]), float(a[nz[0]])) if ok else (None, 0.0))
-        self._body_frames = [b.frame for b in bodies]
-        self._body_mass = torch.tensor([b.mass for b in bodies], **kw)  # (L,)
-        self._body_com = torch.tensor(np.stack([b.com for b in bodies]), **kw)  # (L, 3)
-        self._body_inertia = torch.tensor(np.stack([b.inertia for b in bodies]), **kw)  # (L, 3, 3)
-        self._has_rotational_inertia = any(b.inertia.any() for b in bodies)
-        self._tip_frame = len(frames) - 1
+        self._pk_chain = pk_chain.to(dtype=dtype, device=self.device)
+        _refine_chain(self._pk_chain, frames, self.chain)
         self.gravity = self._as_vector(gravity, "gravity")
         self._ik: Callable[[torch.Tensor], torch.Tensor] | None = None
         if analytic_ik:
             self._ik = _YawPitchPitchIK.from_arm(self)
+
+    @property
+    def _chain(self) -> pk.SerialChain:
+        """The pytorch-kinematics SerialChain that computes :meth:`frames` (read by bench/bench_arm.py)."""
+        return self._pk_chain
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -286,9 +188,15 @@ class Arm:
         device: str | torch.device = "cpu",
         gravity: Sequence[float] | torch.Tensor = DEFAULT_GRAVITY,
     ) -> Arm:
-        """The Ritter arm of DESIGN.md §1, from the URDF shipped in the package.
+        """The default arm: the three-link Ritter arm (see the package README), from the packaged URDF.
 
-        Inverse kinematics is in closed form (elbow up).
+        A yaw joint at the base, a 0.5 m column, shoulder and elbow about −y,
+        two 0.75 m links, unit point masses at the shoulder, the elbow and the
+        tip.  Inverse kinematics is in closed form (elbow up).
+
+        Args:
+            dtype, device: of all tensors.
+            gravity: (3,) [m/s²] in the base frame.
         """
         text = resources.files("torch_ballistic").joinpath("data", _DEFAULT_URDF).read_text("utf-8")
         return cls(text, "tip", gravity=gravity, dtype=dtype, device=device, analytic_ik=True)
@@ -316,6 +224,18 @@ class Arm:
                 from the URDF text in its own dtype, so a float64 arm is exact
                 (for the pytorch-kinematics layouts it knows; otherwise the
                 float32-rounded numbers stay).
+
+        Raises:
+            ValueError: naming the problem and the offending link or joint, for
+                URDF text that does not parse; a missing ``end_link`` or
+                ``root_link``; an unsupported joint type; a joint whose parent
+                or child link is missing; a link that is the child of two
+                joints; a cycle; an ``end_link`` not reached from
+                ``root_link``; a non-finite number (nan, inf) in an
+                ``<origin xyz/rpy>``, ``<axis>``, ``<mass>`` or ``<inertia>``;
+                a negative mass; a zero axis; an inertia tensor that is not
+                symmetric positive semidefinite; a chain without a movable
+                joint or without masses, or a link with mass off the chain.
         """
         return cls(_read_urdf(urdf), end_link, root_link=root_link, gravity=gravity, dtype=dtype, device=device)
 
@@ -335,7 +255,7 @@ class Arm:
     def __repr__(self) -> str:
         return (
             f"Arm(joints={self.joint_names}, end_link={self.end_link!r}, "
-            f"masses={[b.mass for b in self._bodies]}, dtype={self.dtype}, device={self.device})"
+            f"masses={[b.mass for b in self.chain.bodies]}, dtype={self.dtype}, device={self.device})"
         )
 
     # ------------------------------------------------------------- checking
@@ -385,41 +305,8 @@ class Arm:
         Returns:
             R: (F, B, 3, 3) frame orientations; o: (F, B, 3) frame origins [m].
         """
-        T = self._chain.forward_kinematics_tensor(theta, analytical_grad=False)  # (F, B, 4, 4)
+        T = self._pk_chain.forward_kinematics_tensor(theta, analytical_grad=False)  # (F, B, 4, 4)
         return T[..., :3, :3], T[..., :3, 3]
-
-    def _joint_axes(self, R: torch.Tensor, o: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """World axes z_j = R_j a_j and origins p_j of the joints: two lists of n (B, 3).
-
-        An axis along ± a coordinate axis is a (signed) column of R, no arithmetic.
-        """
-        zs, ps = [], []
-        for j, k in enumerate(self._dof_frames):
-            col, sign = self._axis_columns[j]
-            if col is None:
-                zs.append((R[k] * self._axes[j]).sum(-1))
-            else:
-                zs.append(R[k, :, :, col] if sign > 0 else -R[k, :, :, col])
-            ps.append(o[k])
-        return zs, ps
-
-    def _point_columns(
-        self, zs: list[torch.Tensor], ps: list[torch.Tensor], x: torch.Tensor, frame: int
-    ) -> torch.Tensor:
-        """Linear Jacobian of a point x (B, 3) rigidly attached to ``frame``.
-
-        Column j: revolute z_j × (x − p_j), prismatic z_j; zero for joints after
-        the frame.  Returns (B, 3, n).
-        """
-        cols = []
-        for j, k in enumerate(self._dof_frames):
-            if k > frame:
-                cols.append(torch.zeros_like(x))
-            elif self._revolute[j]:
-                cols.append(torch.linalg.cross(zs[j], x - ps[j], dim=-1))
-            else:
-                cols.append(zs[j])
-        return torch.stack(cols, dim=-1)
 
     def forward_kinematics(self, theta: torch.Tensor) -> torch.Tensor:
         """Tip position q(θ).
@@ -429,7 +316,7 @@ class Arm:
         """
         batch, (th,) = self._broadcast((theta, "theta", self.n_joints))
         _, o = self.frames(th)
-        return o[self._tip_frame].reshape(*batch, 3)
+        return o[self.chain.tip_frame].reshape(*batch, 3)
 
     def jacobian(self, theta: torch.Tensor) -> torch.Tensor:
         """Linear Jacobian J(θ) = ∂q/∂θ of the tip, base frame.
@@ -439,18 +326,13 @@ class Arm:
         """
         batch, (th,) = self._broadcast((theta, "theta", self.n_joints))
         R, o = self.frames(th)
-        return self._tip_jacobian(R, o).reshape(*batch, 3, self.n_joints)
-
-    def _tip_jacobian(self, R: torch.Tensor, o: torch.Tensor) -> torch.Tensor:
-        """(B, 3, n) linear Jacobian of the tip from the frames of one FK pass."""
-        zs, ps = self._joint_axes(R, o)
-        return self._point_columns(zs, ps, o[self._tip_frame], self._tip_frame)
+        return tip_jacobian(self.chain, R, o).reshape(*batch, 3, self.n_joints)
 
     def _jacobian_and_mass(self, R: torch.Tensor, o: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """J (B, 3, n) and M (B, n, n) from one FK pass, sharing the joint axes."""
-        axes = self._joint_axes(R, o)
-        J = self._point_columns(*axes, o[self._tip_frame], self._tip_frame)
-        return J, dynamics.mass_matrix_from_frames(self, R, o, axes=axes, tip_jacobian=J)
+        axes = joint_axes(self.chain, R, o)
+        J = tip_jacobian(self.chain, R, o, axes=axes)
+        return J, dynamics.mass_matrix_from_frames(self.chain, R, o, axes=axes, tip_jacobian=J)
 
     # ------------------------------------------------------------- dynamics
     def mass_matrix(self, theta: torch.Tensor) -> torch.Tensor:
@@ -463,7 +345,7 @@ class Arm:
         """
         batch, (th,) = self._broadcast((theta, "theta", self.n_joints))
         R, o = self.frames(th)
-        return dynamics.mass_matrix_from_frames(self, R, o).reshape(*batch, self.n_joints, self.n_joints)
+        return dynamics.mass_matrix_from_frames(self.chain, R, o).reshape(*batch, self.n_joints, self.n_joints)
 
     def _require_square(self, what: str) -> None:
         if self.n_joints != 3:
@@ -519,7 +401,8 @@ class Arm:
         """
         n = self.n_joints
         batch, (th, dth) = self._broadcast((theta, "theta", n), (dtheta, "dtheta", n))
-        return dynamics.rnea(self, th, dth, torch.zeros_like(dth)).reshape(*batch, n)
+        R, o = self.frames(th)
+        return dynamics.rnea(self.chain, R, o, dth, torch.zeros_like(dth), self.gravity).reshape(*batch, n)
 
     def inverse_dynamics(self, theta: torch.Tensor, dtheta: torch.Tensor, ddtheta: torch.Tensor) -> torch.Tensor:
         """τ = M θ̈ + C θ̇ + g (13.1), by recursive Newton–Euler.
@@ -528,7 +411,8 @@ class Arm:
         """
         n = self.n_joints
         batch, (th, dth, ddth) = self._broadcast((theta, "theta", n), (dtheta, "dtheta", n), (ddtheta, "ddtheta", n))
-        return dynamics.rnea(self, th, dth, ddth).reshape(*batch, n)
+        R, o = self.frames(th)
+        return dynamics.rnea(self.chain, R, o, dth, ddth, self.gravity).reshape(*batch, n)
 
     def forward_dynamics(self, theta: torch.Tensor, dtheta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """Joint accelerations θ̈ = M⁻¹ (τ − C θ̇ − g).
@@ -537,7 +421,8 @@ class Arm:
         """
         n = self.n_joints
         batch, (th, dth, ta) = self._broadcast((theta, "theta", n), (dtheta, "dtheta", n), (tau, "tau", n))
-        return dynamics.forward_dynamics(self, th, dth, ta).reshape(*batch, n)
+        R, o = self.frames(th)
+        return dynamics.forward_dynamics(self.chain, R, o, dth, ta, self.gravity).reshape(*batch, n)
 
     def simulate(
         self,
@@ -571,7 +456,17 @@ class Arm:
             dtheta = torch.zeros_like(theta) if isinstance(theta, torch.Tensor) else theta
         batch, (th, ta, dth) = self._broadcast((theta, "theta", n), (tau, "tau", n), (dtheta, "dtheta", n))
         return dynamics.simulate(
-            self, th, dth, ta, pulse_duration, batch, t_end=t_end, steps_per_pulse=steps_per_pulse, dt=dt
+            self.chain,
+            self.frames,
+            self.gravity,
+            th,
+            dth,
+            ta,
+            pulse_duration,
+            batch,
+            t_end=t_end,
+            steps_per_pulse=steps_per_pulse,
+            dt=dt,
         )
 
     # ------------------------------------------------------ inverse kinematics
@@ -626,7 +521,7 @@ class Arm:
     def _numeric_ik(
         self, pts: torch.Tensor, initial: torch.Tensor | None, tol: float | None, max_iter: int
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        n = self.n_joints
+        n, tip = self.n_joints, self.chain.tip_frame
         if tol is None:
             tol = 1e-10 if self.dtype == torch.float64 else 1e-5
         if initial is None:
@@ -638,19 +533,19 @@ class Arm:
         with torch.no_grad():
             for _ in range(max_iter):
                 R, o = self.frames(theta)
-                err = pts - o[self._tip_frame]  # (B, 3)
+                err = pts - o[tip]  # (B, 3)
                 if bool((err.norm(dim=-1) < tol).all()):
                     break
-                J = self._tip_jacobian(R, o)  # (B, 3, n)
+                J = tip_jacobian(self.chain, R, o)  # (B, 3, n)
                 Jt = J.transpose(-1, -2)
                 step = torch.linalg.solve(Jt @ J + lam * eye, (Jt @ err.unsqueeze(-1))).squeeze(-1)
                 cand = theta + step
                 _, oc = self.frames(cand)
-                better = (pts - oc[self._tip_frame]).norm(dim=-1) < err.norm(dim=-1)
+                better = (pts - oc[tip]).norm(dim=-1) < err.norm(dim=-1)
                 theta = torch.where(better[:, None], cand, theta)
                 lam = torch.where(better[:, None, None], lam * 0.3, lam * 10.0).clamp(1e-12, 1e6)
             _, o = self.frames(theta)
-            ok = (pts - o[self._tip_frame]).norm(dim=-1) < tol
+            ok = (pts - o[tip]).norm(dim=-1) < tol
         return theta, ok
 
 
@@ -672,9 +567,10 @@ class _YawPitchPitchIK:
     def from_arm(cls, arm: Arm) -> _YawPitchPitchIK:
         zero = torch.zeros(1, arm.n_joints, dtype=arm.dtype, device=arm.device)
         o = arm.frames(zero)[1].double().cpu()  # (F, 1, 3)
-        if arm.n_joints != 3 or not all(arm._revolute):
+        chain = arm.chain
+        if arm.n_joints != 3 or not all(chain.revolute):
             raise ValueError("analytic_ik needs a yaw-pitch-pitch arm with 3 revolute joints")
-        sh, el, tip = (o[k, 0] for k in (arm._dof_frames[1], arm._dof_frames[2], arm._tip_frame))
+        sh, el, tip = (o[k, 0] for k in (chain.dof_frames[1], chain.dof_frames[2], chain.tip_frame))
         ik = cls(h=float(sh[2]), l1=float((el - sh).norm()), l2=float((tip - el).norm()))
         # check the closed form on a few elbow-up poses: this arm must be of that kind
         probe = torch.tensor(
@@ -682,9 +578,9 @@ class _YawPitchPitchIK:
             dtype=arm.dtype,
             device=arm.device,
         )
-        pts = arm.frames(probe)[1][arm._tip_frame]
+        pts = arm.frames(probe)[1][chain.tip_frame]
         theta, ok = ik(pts)
-        err = float((arm.frames(theta)[1][arm._tip_frame] - pts).norm(dim=-1).max())
+        err = float((arm.frames(theta)[1][chain.tip_frame] - pts).norm(dim=-1).max())
         if not bool(ok.all()) or err > (1e-6 if arm.dtype == torch.float64 else 1e-3):
             raise ValueError(
                 "analytic_ik: this arm is not a yaw-pitch-pitch arm like the default one (the closed form "

@@ -8,22 +8,30 @@
   the bias by Newton–Euler, then a solve with M).
 - :func:`simulate`: Runge–Kutta integration through a finite torque pulse.
 
-All functions take flat, validated inputs ``(B, n)``; :class:`~torch_ballistic.arm.Arm`
-does the checking and reshaping.  Everything is in the base (world) frame.
+The functions take the arm's :class:`~torch_ballistic.chain.Chain` (joint axes
+and types, masses, centres of mass, inertia tensors) and the frames of one
+forward-kinematics pass, ``R: (F, B, 3, 3)`` orientations and ``o: (F, B, 3)``
+origins [m] (:meth:`Arm.frames <torch_ballistic.arm.Arm.frames>`, computed by
+pytorch-kinematics); :func:`simulate` takes the forward-kinematics function
+itself.  Inputs are flat and validated, ``(B, n)``:
+:class:`~torch_ballistic.arm.Arm` does the checking and reshaping.  Everything
+is in the base (world) frame.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import torch
 
-if TYPE_CHECKING:
-    from .arm import Arm
+from .chain import Chain, joint_axes, point_jacobian, tip_jacobian
 
-__all__ = ["Trajectory", "mass_matrix_from_frames", "rnea", "forward_dynamics", "simulate"]
+Frames = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""Forward kinematics of all frames: theta (B, n) -> R (F, B, 3, 3), o (F, B, 3) [m]."""
+
+__all__ = ["Frames", "Trajectory", "mass_matrix_from_frames", "rnea", "forward_dynamics", "simulate"]
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -31,7 +39,7 @@ def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def mass_matrix_from_frames(
-    arm: Arm,
+    chain: Chain,
     R: torch.Tensor,
     o: torch.Tensor,
     *,
@@ -45,48 +53,51 @@ def mass_matrix_from_frames(
     linear terms are one batched product Gᵀ G with G the stacked √m_l Jᵥ,ₗ.
 
     Args:
-        R: (F, B, 3, 3) frame orientations; o: (F, B, 3) frame origins.
-        axes: the joints' world axes and origins, if already computed.
+        chain: the arm's chain.
+        R: (F, B, 3, 3) frame orientations; o: (F, B, 3) frame origins [m].
+        axes: the joints' world axes and origins, ``joint_axes(chain, R, o)``,
+            if already computed.
         tip_jacobian: (B, 3, n) the tip's Jacobian, reused for a body whose
             centre of mass is the tip.
     Returns:
-        (B, n, n) M(θ).
+        (B, n, n) M(θ) [kg·m² for revolute joints, kg for prismatic ones].
     """
-    zs, ps = axes if axes is not None else arm._joint_axes(R, o)
+    zs, ps = axes if axes is not None else joint_axes(chain, R, o)
     blocks = []
-    for i, body in enumerate(arm._bodies):
+    for i, body in enumerate(chain.bodies):
         k = body.frame
-        if body.com.any():
-            x = o[k] + (R[k] * arm._body_com[i]).sum(-1)  # o + R c_local
-            Jv = arm._point_columns(zs, ps, x, k)
-        elif k == arm._tip_frame and tip_jacobian is not None:
+        if any(body.com):
+            x = o[k] + (R[k] * chain.body_com[i]).sum(-1)  # o + R c_local
+            Jv = point_jacobian(chain, zs, ps, x, k)
+        elif k == chain.tip_frame and tip_jacobian is not None:
             Jv = tip_jacobian
         else:
-            Jv = arm._point_columns(zs, ps, o[k], k)
+            Jv = point_jacobian(chain, zs, ps, o[k], k)
         blocks.append(Jv * math.sqrt(body.mass))  # (B, 3, n)
     G = torch.cat(blocks, dim=-2) if len(blocks) > 1 else blocks[0]  # (B, 3L, n)
     M = G.transpose(-1, -2) @ G
-    if arm._has_rotational_inertia:
-        for i, body in enumerate(arm._bodies):
-            if not body.inertia.any():
+    if chain.has_rotational_inertia:
+        for i, body in enumerate(chain.bodies):
+            if not any(any(row) for row in body.inertia):
                 continue
             k = body.frame
             cols = [
-                zs[j] if (arm._revolute[j] and f <= k) else torch.zeros_like(zs[j])
-                for j, f in enumerate(arm._dof_frames)
+                zs[j] if (chain.revolute[j] and f <= k) else torch.zeros_like(zs[j])
+                for j, f in enumerate(chain.dof_frames)
             ]
             Jw = torch.stack(cols, dim=-1)  # (B, 3, n)
-            Iw = R[k] @ arm._body_inertia[i] @ R[k].transpose(-1, -2)  # (B, 3, 3)
+            Iw = R[k] @ chain.body_inertia[i] @ R[k].transpose(-1, -2)  # (B, 3, 3)
             M = M + Jw.transpose(-1, -2) @ Iw @ Jw
     return M
 
 
 def rnea(
-    arm: Arm,
-    theta: torch.Tensor,
+    chain: Chain,
+    R: torch.Tensor,
+    o: torch.Tensor,
     dtheta: torch.Tensor,
     ddtheta: torch.Tensor,
-    frames: tuple[torch.Tensor, torch.Tensor] | None = None,
+    gravity: torch.Tensor,
 ) -> torch.Tensor:
     """Recursive Newton–Euler inverse dynamics in the base frame.
 
@@ -101,44 +112,46 @@ def rnea(
         τ = z · N_k (revolute) or z · F_k (prismatic).
 
     Args:
-        theta, dtheta, ddtheta: (B, n).
-        frames: ``arm.frames(theta)`` if already computed.
+        chain: the arm's chain.
+        R: (F, B, 3, 3) frame orientations; o: (F, B, 3) frame origins [m], at θ.
+        dtheta, ddtheta: (B, n) joint velocities [rad/s or m/s] and accelerations [rad/s² or m/s²].
+        gravity: (3,) gravitational acceleration in the base frame [m/s²].
     Returns:
         (B, n) τ = M θ̈ + C θ̇ + g [N·m or N].
     """
-    R, o = frames if frames is not None else arm.frames(theta)
     F, B = o.shape[0], o.shape[1]
-    zero = torch.zeros(B, 3, dtype=theta.dtype, device=theta.device)
+    zero = torch.zeros(B, 3, dtype=dtheta.dtype, device=dtheta.device)
     w, dw = zero, zero
-    a = (-arm.gravity).expand(B, 3)
-    body_of = {f: i for i, f in enumerate(arm._body_frames)}
+    a = (-gravity).expand(B, 3)
+    body_of = {f: i for i, f in enumerate(chain.body_frames)}
+    rotational = chain.has_rotational_inertia
     forces: list[tuple[torch.Tensor, torch.Tensor] | None] = [None] * F
     axes_w: list[torch.Tensor | None] = [None] * F
     for k in range(F):
         if k > 0:
             r = o[k] - o[k - 1]
             a = a + _cross(dw, r) + _cross(w, _cross(w, r))
-            j = arm._frame_dof[k]
+            j = chain.frame_dof[k]
             if j >= 0:
-                z = (R[k] * arm._axes[j]).sum(-1)  # (B, 3)
+                z = (R[k] * chain.axes[j]).sum(-1)  # (B, 3)
                 axes_w[k] = z
                 qd, qdd = dtheta[:, j : j + 1], ddtheta[:, j : j + 1]
-                if arm._revolute[j]:
+                if chain.revolute[j]:
                     dw = dw + z * qdd + _cross(w, z * qd)
                     w = w + z * qd
                 else:
                     a = a + 2.0 * _cross(w, z * qd) + z * qdd
         i = body_of.get(k)
         if i is not None:
-            rho = (R[k] * arm._body_com[i]).sum(-1)  # (B, 3) R c_local
+            rho = (R[k] * chain.body_com[i]).sum(-1)  # (B, 3) R c_local
             ac = a + _cross(dw, rho) + _cross(w, _cross(w, rho))
-            f = arm._body_mass[i] * ac
+            f = chain.body_mass[i] * ac
             n = _cross(rho, f)
-            if arm._has_rotational_inertia:
-                Iw = R[k] @ arm._body_inertia[i] @ R[k].transpose(-1, -2)  # (B, 3, 3)
+            if rotational:
+                Iw = R[k] @ chain.body_inertia[i] @ R[k].transpose(-1, -2)  # (B, 3, 3)
                 n = n + (Iw @ dw.unsqueeze(-1)).squeeze(-1) + _cross(w, (Iw @ w.unsqueeze(-1)).squeeze(-1))
             forces[k] = (f, n)
-    tau = [zero[:, 0]] * arm.n_joints
+    tau = [zero[:, 0]] * chain.n_joints
     Fc, Nc = zero, zero  # force/moment that frame k+1 and beyond exert, about o_{k+1}
     for k in range(F - 1, 0, -1):
         if k < F - 1:
@@ -146,21 +159,33 @@ def rnea(
         if forces[k] is not None:
             f, n = forces[k]
             Fc, Nc = Fc + f, Nc + n
-        j = arm._frame_dof[k]
+        j = chain.frame_dof[k]
         if j >= 0:
             z = axes_w[k]
-            tau[j] = ((Nc if arm._revolute[j] else Fc) * z).sum(-1)
+            tau[j] = ((Nc if chain.revolute[j] else Fc) * z).sum(-1)
     return torch.stack(tau, dim=-1)
 
 
-def forward_dynamics(arm: Arm, theta: torch.Tensor, dtheta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+def forward_dynamics(
+    chain: Chain,
+    R: torch.Tensor,
+    o: torch.Tensor,
+    dtheta: torch.Tensor,
+    tau: torch.Tensor,
+    gravity: torch.Tensor,
+) -> torch.Tensor:
     """θ̈ = M(θ)⁻¹ (τ − C(θ, θ̇) θ̇ − g(θ)).
 
-    Args: theta, dtheta, tau: (B, n).  Returns: (B, n).
+    Args:
+        chain: the arm's chain.
+        R: (F, B, 3, 3) frame orientations; o: (F, B, 3) frame origins [m], at θ.
+        dtheta: (B, n) joint velocities; tau: (B, n) joint torques [N·m or N].
+        gravity: (3,) gravitational acceleration in the base frame [m/s²].
+    Returns:
+        (B, n) joint accelerations [rad/s² or m/s²].
     """
-    R, o = arm.frames(theta)
-    bias = rnea(arm, theta, dtheta, torch.zeros_like(dtheta), frames=(R, o))
-    M = mass_matrix_from_frames(arm, R, o)
+    bias = rnea(chain, R, o, dtheta, torch.zeros_like(dtheta), gravity)
+    M = mass_matrix_from_frames(chain, R, o)
     return torch.linalg.solve(M, (tau - bias).unsqueeze(-1)).squeeze(-1)
 
 
@@ -183,9 +208,12 @@ class Trajectory:
     pulse_index: int
 
 
-def _rk4_step(arm: Arm, th: torch.Tensor, dth: torch.Tensor, torque: torch.Tensor, h: float):
+def _rk4_step(
+    chain: Chain, frames: Frames, gravity: torch.Tensor, th: torch.Tensor, dth: torch.Tensor, torque, h: float
+):
     def f(q, qd):
-        return qd, forward_dynamics(arm, q, qd, torque)
+        R, o = frames(q)
+        return qd, forward_dynamics(chain, R, o, qd, torque, gravity)
 
     k1q, k1v = f(th, dth)
     k2q, k2v = f(th + 0.5 * h * k1q, dth + 0.5 * h * k1v)
@@ -197,7 +225,9 @@ def _rk4_step(arm: Arm, th: torch.Tensor, dth: torch.Tensor, torque: torch.Tenso
 
 
 def simulate(
-    arm: Arm,
+    chain: Chain,
+    frames: Frames,
+    gravity: torch.Tensor,
     theta: torch.Tensor,
     dtheta: torch.Tensor,
     tau: torch.Tensor,
@@ -210,7 +240,22 @@ def simulate(
 ) -> Trajectory:
     """Integrate (13.1) with torque τ/Δt on [0, Δt], then zero torque to ``t_end``.
 
-    Args: theta, dtheta, tau: (B, n) flat; batch: the shape B unflattens to.
+    Classical Runge–Kutta: ``steps_per_pulse`` steps during the pulse, then
+    steps of ``dt`` (default Δt / steps_per_pulse), the last one shortened to
+    end at ``t_end``.
+
+    Args:
+        chain: the arm's chain.
+        frames: forward kinematics of all frames (:meth:`Arm.frames <torch_ballistic.arm.Arm.frames>`).
+        gravity: (3,) gravitational acceleration in the base frame [m/s²].
+        theta, dtheta: (B, n) start configuration and velocities; tau: (B, n) pulse [N·m·s].
+        pulse_duration: Δt > 0 [s].
+        batch: the shape B unflattens to in the result.
+        t_end: end time [s], >= Δt (default Δt).
+        steps_per_pulse: RK4 steps during the pulse.
+        dt: step of the free phase [s].
+    Returns:
+        :class:`Trajectory`.
     """
     if not isinstance(pulse_duration, (int, float)) or not (pulse_duration > 0 and math.isfinite(pulse_duration)):
         raise ValueError(f"pulse_duration must be a finite number > 0 [s], got {pulse_duration!r}")
@@ -229,7 +274,7 @@ def simulate(
     th, dth = theta, dtheta
     torque = tau / pulse_duration
     for i in range(steps_per_pulse):
-        th, dth = _rk4_step(arm, th, dth, torque, h_pulse)
+        th, dth = _rk4_step(chain, frames, gravity, th, dth, torque, h_pulse)
         times.append((i + 1) * h_pulse)
         ths.append(th)
         dths.append(dth)
@@ -237,7 +282,7 @@ def simulate(
     t = float(pulse_duration)
     for _ in range(n_free):
         h = min(h_free, t_end - t)
-        th, dth = _rk4_step(arm, th, dth, zero, h)
+        th, dth = _rk4_step(chain, frames, gravity, th, dth, zero, h)
         t += h
         times.append(t)
         ths.append(th)
@@ -247,9 +292,9 @@ def simulate(
     dtheta_t = torch.stack(dths)
     T, B, n = theta_t.shape
     flat = theta_t.reshape(T * B, n)
-    R, o = arm.frames(flat)
-    tip = o[arm._tip_frame]
-    J = arm._tip_jacobian(R, o)  # (T*B, 3, n)
+    R, o = frames(flat)
+    tip = o[chain.tip_frame]
+    J = tip_jacobian(chain, R, o)  # (T*B, 3, n)
     vel = (J @ dtheta_t.reshape(T * B, n, 1)).squeeze(-1)
     return Trajectory(
         t=torch.tensor(times, dtype=theta.dtype, device=theta.device),
