@@ -218,3 +218,20 @@ def test_full_ballistic_run_equals_its_torch_execution():
     curve_ref = torch.tensor([h["velocity_error"][0] for h in ref.history])
     assert float((curve - curve_ref).abs().max()) < 1e-10
     assert curve[-1] < curve[0] / 20  # it learned (0.55 → 0.014 here)
+
+
+def test_without_numba_the_torch_path_runs():
+    """Where numba cannot be imported, the same API runs on torch operations."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import torch, torch_ballistic as tb\n"
+        "from torch_ballistic import compiled\n"
+        "assert not compiled.available() and 'numba' in compiled.unavailable_reason()\n"
+        "tr = tb.Trainer(tb.config_for('ballistic', trials=300, shape=(4, 5), eval_every=100)).run()\n"
+        "print(tr.history[-1]['velocity_error'][0] < tr.history[0]['velocity_error'][0])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "True"

@@ -37,8 +37,9 @@ import contextlib
 import math
 import os
 import threading
+import warnings
 
-__all__ = ["available", "disabled", "kernels", "threads"]
+__all__ = ["available", "disabled", "kernels", "threads", "unavailable_reason", "warm_up"]
 
 # status codes of the kernels
 OK = 0
@@ -91,13 +92,47 @@ def kernels():
                 _kernels = _build()
             except ImportError as exc:  # numba absent: the torch path runs
                 _error = exc
+            except Exception as exc:  # numba present but unable to compile here: the torch path runs
+                _error = exc
+                warnings.warn(
+                    f"torch_ballistic: the compiled learning rule is unavailable ({type(exc).__name__}: {exc}); "
+                    f"the torch operations run instead (slower, the same results to rounding)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
     return _kernels
+
+
+def unavailable_reason() -> str | None:
+    """Why the compiled kernels cannot run (numba missing, or failing here), or None."""
+    kernels()
+    return None if _error is None else f"{type(_error).__name__}: {_error}"
 
 
 def _build():
-    from . import _kernels  # imports numba (about 0.1 s) and loads the cached machine code
+    from . import _kernels  # imports numba (about 0.1 s); machine code is loaded or compiled on first use
 
+    _kernels.learn_serial(*_probe_args("float64"))  # compiles (or loads) now, so that a failure falls back
     return _kernels
+
+
+def _probe_args(dtype: str) -> tuple:
+    """The smallest valid arguments of the multi-trial kernels (one site, one trial)."""
+    import numpy as np
+
+    dt = np.dtype(dtype)
+    return (
+        np.zeros((1, 1, 3), dt),  # w
+        np.zeros((1, 1, 9), dt),  # A, flat
+        np.zeros((1, 1, 3), dt),  # theta
+        np.zeros((1, 1, 3), dt),  # u
+        np.zeros((1, 1, 3, 3), dt),  # P
+        np.zeros((1, 1, 4)),  # ε, ε′, σ, σ′
+        np.ones(3, np.int64),  # lattice shape
+        np.zeros((1, 1, 3), dt),  # v_out
+        np.zeros((1, 1), np.bool_),  # skipped_out
+        True,
+    )
 
 
 def threads() -> int:
@@ -123,20 +158,7 @@ def warm_up(dtype: str = "float64", ensemble: bool = False) -> float:
     K = kernels()
     if K is None or not available():
         return time.perf_counter() - t0
-    np = K.np
-    dt = np.dtype(dtype)
-    args = (
-        np.zeros((1, 1, 3), dt),  # w
-        np.zeros((1, 1, 9), dt),  # A, flat
-        np.zeros((1, 1, 3), dt),  # theta
-        np.zeros((1, 1, 3), dt),  # u
-        np.zeros((1, 1, 3, 3), dt),  # P
-        np.zeros((1, 1, 4)),  # ε, ε′, σ, σ′
-        np.ones(3, np.int64),  # lattice shape
-        np.zeros((1, 1, 3), dt),  # v_out
-        np.zeros((1, 1), np.bool_),  # skipped_out
-        True,
-    )
+    args = _probe_args(dtype)
     K.learn_serial(*args)
     if ensemble:
         K.learn_parallel(*args)
