@@ -15,7 +15,8 @@ peak memory and start-up are its own). CPU rows; CUDA rows too when present.
     lattice's ``forward`` and ``update_``, torch operations only): trials/s;
 (e) ``step``: ``forward`` then ``update_`` for one trial at a time (E = 1,
     R = 360, the ``ballistic`` schedules, v = P τ precomputed per trial, not
-    timed): µs per trial — what a non-linear plant pays per trial;
+    timed): µs per trial — what a non-linear plant pays per trial; ``step1``
+    the same on a single lattice (no member axis);
 (f) ``compile``: the first call of every kernel with an empty numba cache
     (compilation), and a fresh process's ``import numba`` plus first calls with
     the cache filled (what every run pays);
@@ -79,33 +80,38 @@ def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled
     }
 
 
-def _step_us(dtype: str, trials: int) -> dict:
-    """forward then update_ per trial, E = 1, R = 360, ballistic schedules."""
+def _step_us(dtype: str, trials: int, single: bool = False) -> dict:
+    """forward then update_ per trial, R = 360, ballistic schedules: an ensemble of one
+    member (inputs (1, 3)), or with ``single`` a lattice without member axis (inputs (3,))."""
     import torch_ballistic as tb
     from torch_ballistic.training import TrialStream, initial_generators, schedules
 
     cfg = tb.config_for("ballistic", dtype=dtype, trials=10_000)
     dt = getattr(torch, dtype)
     arm, table = tb.Arm.default(dtype=dt), tb.Table()
-    lat = tb.ExtendedKohonenMap(cfg.shape, ensemble=1, dtype=dt)
-    lat.initialize_(arm, table, alpha=cfg.alpha, generator=initial_generators([0]))
+    lat = tb.ExtendedKohonenMap(cfg.shape, ensemble=None if single else 1, dtype=dt)
+    lat.initialize_(
+        arm, table, alpha=cfg.alpha, generator=initial_generators([0])[0] if single else initial_generators([0])
+    )
     pts, u = TrialStream([0], table, 1024, dt).next_block()
     theta = arm.inverse_kinematics(pts[0])[:, None, :]  # (1024, 1, 3)
     P = arm.pulse_matrix(theta)  # (1024, 1, 3, 3)
     u = u[0][:, None, :]
+    if single:
+        theta, P, u = theta[:, 0].contiguous(), P[:, 0].contiguous(), u[:, 0].contiguous()
     sched = schedules(cfg)
     par = [
         (float(sched["eps"](t)), float(sched["eps_out"](t)), float(sched["sigma"](t)), float(sched["sigma_out"](t)))
         for t in range(trials)
     ]
     # v = P τ for each trial's τ is computed before the timing, from a dry run on a copy
-    dry = tb.ExtendedKohonenMap(cfg.shape, ensemble=1, dtype=dt)
+    dry = tb.ExtendedKohonenMap(cfg.shape, ensemble=None if single else 1, dtype=dt)
     dry.load_state_dict(lat.state_dict())
     vs = []
     for t in range(trials):
         k = t % 1024
         tau = dry(theta[k], u[k])
-        v = (P[k] @ tau[:, :, None])[..., 0]
+        v = (P[k] @ tau[..., None])[..., 0]
         e, eo, s, so = par[t]
         dry.update_(theta[k], u[k], tau, v, eps=e, eps_out=eo, sigma=s, sigma_out=so)
         vs.append(v)
@@ -161,8 +167,8 @@ def run_row(kind: str, dtype: str, device: str, ensemble: int, trials: int) -> d
             plain_loop(cfg, until=trials)
             seconds = time.perf_counter() - t0
         row.update(seconds=seconds, rate=trials / seconds)
-    elif kind == "step":
-        row.update(_step_us(dtype, trials))
+    elif kind in ("step", "step1"):
+        row.update(_step_us(dtype, trials, single=kind == "step1"))
     elif kind == "compile":
         row.update(_compile_seconds())
     else:  # book, ensemble, torch
@@ -227,7 +233,7 @@ def main(argv=None) -> int:
             plan += [("ensemble", dtype, device, e, args.ensemble_trials) for e in (1, 16, 256)]
             plan += [("torch", dtype, device, 1, args.torch_trials), ("plain", dtype, device, 1, args.plain_trials)]
             if device == "cpu":
-                plan += [("step", dtype, device, 1, args.step_trials)]
+                plan += [("step", dtype, device, 1, args.step_trials), ("step1", dtype, device, 1, args.step_trials)]
     results = []
     for i, (kind, dtype, device, e, trials) in enumerate(plan):
         if not args.json:
@@ -255,6 +261,7 @@ def main(argv=None) -> int:
             torch_row = next(r for r in rows if r["row"] == "torch")
             plain = next(r for r in rows if r["row"] == "plain")
             step = next((r for r in rows if r["row"] == "step"), None)
+            step1 = next((r for r in rows if r["row"] == "step1"), None)
             summary.append(
                 {
                     "device": device,
@@ -268,6 +275,7 @@ def main(argv=None) -> int:
                     "compiled_over_torch": loop_med / torch_row["loop_rate"],
                     "compiled_over_plain": rate_med / plain["rate"],
                     "step_us_per_trial": None if step is None else step["us_per_trial"],
+                    "step_single_us_per_trial": None if step1 is None else step1["us_per_trial"],
                     "ensembles": [
                         {
                             "E": r["ensemble"],
@@ -326,7 +334,8 @@ def main(argv=None) -> int:
         print(f"{d:6} {t:7} {'(c) torch step':30} {s['torch_step_trials_per_s']:>12,.0f} t/s")
         print(f"{d:6} {t:7} {'(d) plain loop':30} {s['plain_trials_per_s']:>12,.0f} t/s")
         if s["step_us_per_trial"] is not None:
-            print(f"{d:6} {t:7} {'(e) forward + update_':30} {s['step_us_per_trial']:>11.1f} us/trial")
+            print(f"{d:6} {t:7} {'(e) forward + update_, E = 1':30} {s['step_us_per_trial']:>11.1f} us/trial")
+            print(f"{d:6} {t:7} {'(e) the same, single lattice':30} {s['step_single_us_per_trial']:>11.1f} us/trial")
     c = compile_info
     print(
         f"(f) compile: first calls {c['first_call_compile_s']:.1f} s with an empty cache; cached: import numba "

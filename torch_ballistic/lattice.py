@@ -408,7 +408,7 @@ class ExtendedKohonenMap(nn.Module):
         dist2 = (self._wE[:, None] - points).square().sum(-1)  # (E, B, R) ‖w_r − θ‖²
         return dist2.argmin(-1).reshape(self._E, *batch)
 
-    def _forward_members(self, theta: Tensor, u: Tensor) -> Tensor:
+    def _forward_members(self, theta: Tensor, u: Tensor, squeeze: bool = False) -> Tensor:
         """The torque pulse of the winning site, τ = A_s u (13.4).
 
         Differentiable in u (the winner search is not). On the CPU, without a
@@ -433,7 +433,7 @@ class ExtendedKohonenMap(nn.Module):
                 tau = K.np.empty((E, self.out_features), dtype=dtype)
                 if not K.forward_one(views[0], views[1], th, uu, tau):
                     self._check_values({"theta": theta}, {})
-                return torch.from_numpy(tau)
+                return torch.from_numpy(tau[0] if squeeze else tau)
         theta = self._batched(theta, "theta", self.in_features, "joint")
         u = self._batched(u, "u", self.velocity_features, "velocity")
         batch, batch_u = theta.shape[1:-1], u.shape[1:-1]
@@ -447,7 +447,8 @@ class ExtendedKohonenMap(nn.Module):
             tau = torch.empty(self._E, th.shape[1], self.out_features, dtype=self.dtype)
             if not _compiled.kernels().forward(self._wE.numpy(), self._A_flat(), th.numpy(), uu.numpy(), tau.numpy()):
                 self._check_values({"theta": theta}, {})
-            return tau.reshape(self._E, *batch, self.out_features)
+            tau = tau.reshape(self._E, *batch, self.out_features)
+            return tau[0] if squeeze else tau
         self._check_values({"theta": theta}, {})
         with torch.no_grad():
             s = self._winner(theta)  # (E, *batch)
@@ -459,7 +460,8 @@ class ExtendedKohonenMap(nn.Module):
             A_s = A_s.reshape(A_s.shape[0], *([1] * (n_u - n_t)), *A_s.shape[1:])
         elif n_t > n_u:
             u = u.reshape(u.shape[0], *([1] * (n_t - n_u)), *u.shape[1:])
-        return (A_s * u[..., None, :]).sum(-1)
+        tau = (A_s * u[..., None, :]).sum(-1)
+        return tau[0] if squeeze else tau
 
     def _rule(self, s: Tensor, theta: Tensor, tau: Tensor, v: Tensor, eps, eps_out, sigma, sigma_out) -> Tensor:
         """(13.5)–(13.7) for winners s (E,), in place: the torch execution of the rule.
@@ -504,6 +506,7 @@ class ExtendedKohonenMap(nn.Module):
         sigma,
         sigma_out,
         validate: bool = True,
+        squeeze: bool = False,
     ) -> Tensor:
         """One learning step per member, in place (equations 13.5–13.7).
 
@@ -565,9 +568,10 @@ class ExtendedKohonenMap(nn.Module):
                     w_np, A_np, th, uu, ta, vv, eps, eps_out, sigma, sigma_out, shape3, skipped, validate
                 )
                 if status == _compiled.OK:
-                    return torch.from_numpy(skipped)
+                    return torch.from_numpy(skipped.reshape(()) if squeeze else skipped)
         with torch.no_grad():
-            return self._update_general(theta, u, tau, v, eps, eps_out, sigma, sigma_out, validate)
+            skipped = self._update_general(theta, u, tau, v, eps, eps_out, sigma, sigma_out, validate)
+        return skipped[0] if squeeze else skipped
 
     def _update_general(self, theta, u, tau, v, eps, eps_out, sigma, sigma_out, validate: bool) -> Tensor:
         """update_ for any accepted input: casts, broadcasts, checks, then the kernel or torch."""
@@ -854,14 +858,16 @@ class ExtendedKohonenMap(nn.Module):
         """
         if self.ensemble is None and theta.__class__ is Tensor and theta.ndim == 1 and u.__class__ is Tensor:
             if u.ndim == 1:  # one trial of a single lattice: the lean path
-                return self._forward_members(theta, u)[0]
+                return self._forward_members(theta, u, squeeze=True)
         elif self.ensemble is not None and theta.__class__ is Tensor and theta.ndim <= 2 and u.__class__ is Tensor:
             if u.ndim <= 2:  # one trial per member: the lean path
                 return self._forward_members(theta, u)
         th = self._members_first(theta, "theta", self.in_features, "joint")
         uu = self._members_first(u, "u", self.velocity_features, "velocity")
+        if self.ensemble is None:
+            return self._forward_members(th, uu, squeeze=True)
         tau = self._forward_members(th, uu)
-        return self._batch_first(tau, tau.ndim > 2 or self.ensemble is None)
+        return self._batch_first(tau, tau.ndim > 2)
 
     def update_(self, theta: Tensor, u: Tensor, tau: Tensor, v: Tensor, *, eps, eps_out, sigma, sigma_out,
                 validate: bool = True) -> Tensor:  # fmt: skip
@@ -906,6 +912,10 @@ class ExtendedKohonenMap(nn.Module):
         if self.ensemble is not None:
             return self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
                                         sigma_out=sigma_out, validate=validate)  # fmt: skip
+        one_d = theta.__class__ is Tensor and theta.ndim == 1 and u.__class__ is Tensor and u.ndim == 1
+        if one_d and tau.__class__ is Tensor and tau.ndim == 1 and v.__class__ is Tensor and v.ndim == 1:
+            return self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
+                                        sigma_out=sigma_out, validate=validate, squeeze=True)  # fmt: skip
         for name, x, f in (("theta", theta, self.in_features), ("u", u, self.velocity_features),
                            ("tau", tau, self.out_features), ("v", v, self.velocity_features)):  # fmt: skip
             if isinstance(x, Tensor) and tuple(x.shape) != (f,):
@@ -917,9 +927,8 @@ class ExtendedKohonenMap(nn.Module):
                 raise ValueError(
                     f"{pname} of a single lattice must be a number; got a tensor of shape {tuple(p.shape)}"
                 )
-        skipped = self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
-                                       sigma_out=sigma_out, validate=validate)  # fmt: skip
-        return skipped[0]
+        return self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
+                                    sigma_out=sigma_out, validate=validate, squeeze=True)  # fmt: skip
 
     def learn_(self, theta: Tensor, u: Tensor, P: Tensor, *, eps, eps_out, sigma, sigma_out, validate: bool = True,
                out: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
