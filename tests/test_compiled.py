@@ -235,3 +235,43 @@ def test_without_numba_the_torch_path_runs():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "True"
+
+
+def test_a_lattice_first_used_with_the_kernels_off_uses_them_after():
+    lat, theta, u, P, params = problem("ballistic", (4, 5), 2, N=40)
+    ref = clone(lat)
+    with compiled.disabled():
+        lat(theta[0], u[0])  # the buffers' kernel views are looked at while the kernels are off
+    v, _ = lat.learn_(theta, u, P, **params)  # … and still work once they are back
+    v_ref, _ = ref.learn_(theta, u, P, **params)
+    assert torch.equal(v, v_ref) and torch.equal(lat.A, ref.A)
+
+
+def test_a_tiny_sigma_is_a_delta_neighbourhood():
+    """σ so small that σ² underflows acts as σ = 0 (h = δ_rs) on both executions."""
+    lat, theta, u, P, _ = problem("ballistic", (4, 5), 1, N=20)
+    ref = clone(lat)
+    par = dict(eps=0.5, eps_out=0.8, sigma=1e-160, sigma_out=1e-170)
+    lat.learn_(theta, u, P, **par)
+    with compiled.disabled():
+        ref.learn_(theta, u, P, **par)
+    assert float((lat.A - ref.A).abs().max()) < 1e-12 and float((lat.w - ref.w).abs().max()) < 1e-12
+    start = problem("ballistic", (4, 5), 1, N=1)[0]
+    assert not torch.equal(lat.w, start.w)  # the winners did move
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_lattices_of_other_dtypes_run_on_torch(dtype):
+    lat = ExtendedKohonenMap((3, 4), dtype=dtype)
+    lat.w.copy_(torch.rand(12, 3))
+    lat.A.copy_(torch.eye(3).expand(12, 3, 3))
+    theta, u = torch.rand(3, dtype=dtype), torch.rand(3, dtype=dtype)
+    tau = lat(theta, u)
+    assert tau.dtype == dtype
+    lat.update_(theta, u, tau, u, eps=0.5, eps_out=0.5, sigma=1.0, sigma_out=1.0)
+
+
+def test_buffers_that_require_grad_take_the_torch_path():
+    lat, theta, u, _, _ = problem("ballistic", (4, 5), 1, N=2)
+    lat.A.requires_grad_(True)
+    assert lat(theta[0], u[0]).shape == (1, 3)

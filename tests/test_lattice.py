@@ -505,9 +505,9 @@ def test_bad_initialize_arguments_leave_the_state(arm, kwargs, error, match):
 def test_bad_forward_inputs():
     lat = random_lattice((3, 4), ensemble=2, seed=23)
     u = torch.zeros(2, 3, dtype=F64)
-    with pytest.raises(ValueError, match=r"theta must have shape \(E, ..., 3\).*meaning 4 components"):
+    with pytest.raises(ValueError, match=r"theta must have shape \(\.\.\., 2, 3\) or \(3,\).*meaning 4 components"):
         lat(torch.zeros(2, 4, dtype=F64), u)
-    with pytest.raises(ValueError, match=r"u must have a leading ensemble dimension of size 2"):
+    with pytest.raises(ValueError, match=r"u must have shape \(\.\.\., 2, 3\): a member axis of size 2"):
         lat(torch.zeros(2, 3, dtype=F64), torch.zeros(3, 3, dtype=F64))
     with pytest.raises(TypeError, match=r"theta must be a floating tensor"):
         lat.winner(torch.zeros(2, 3, dtype=torch.int64))

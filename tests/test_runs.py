@@ -228,3 +228,52 @@ def test_safe_name_and_lock_api(tmp_path):
         lock.release()
         lock.release()  # idempotent
     assert not (tmp_path / LOCK_NAME).exists()
+
+
+def test_a_damaged_checkpoint_is_refused_and_the_lock_released(tmp_path, capsys):
+    assert run(tmp_path, "a") == 0
+    ckpt = tmp_path / "a" / "checkpoint.pt"
+    state = torch.load(ckpt, weights_only=True)
+    state["lattice"]["A"] = state["lattice"]["A"][:, :5]
+    torch.save(state, ckpt)
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["--resume", str(ckpt), "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    last = err.strip().splitlines()[-1]  # argparse's usage, then one line
+    assert last.startswith("train.py: error: --resume:") and "lattice does not fit" in last
+    assert "Traceback" not in err
+    assert not (tmp_path / "a" / LOCK_NAME).exists()
+
+
+def test_a_checkpoint_of_the_older_format_resumes_twice(tmp_path):
+    """A folder of an older version (no run.json, a checkpoint without run id) becomes its run's."""
+    assert run(tmp_path, "old", "--trials", "600", "--checkpoint-every", "200") == 0
+    folder = tmp_path / "old"
+    ckpt = folder / "checkpoint.pt"
+    state = torch.load(ckpt, weights_only=True)
+    state["format"] = "torch_ballistic.Trainer/1"
+    del state["run_id"]
+    state["trial"], state["config"]["trials"] = state["trial"], 600
+    torch.save(state, ckpt)
+    (folder / "run.json").unlink()
+    assert train.main(["--resume", str(ckpt), "--no-progress"]) == 0
+    assert train.main(["--resume", str(ckpt), "--no-progress"]) == 0  # and again
+
+
+def test_a_signal_during_set_up_still_checkpoints_and_releases(tmp_path, monkeypatch, capsys):
+    """SIGTERM while the kernels load (before the first trial): a checkpoint, status 143, no lock left."""
+    from torch_ballistic import cli
+
+    real = cli.compiled.warm_up
+
+    def warm_up_then_term(*args, **kwargs):
+        out = real(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(cli.compiled, "warm_up", warm_up_then_term)
+    assert run(tmp_path, "early") == 143
+    assert "interrupted (SIGTERM) at trial 0" in capsys.readouterr().out
+    assert (tmp_path / "early" / "checkpoint.pt").exists()
+    assert not (tmp_path / "early" / LOCK_NAME).exists()

@@ -345,3 +345,41 @@ def test_removed_names_say_what_replaces_them():
         training.lean_step  # noqa: B018
     with pytest.raises(AttributeError, match="no attribute 'nothing'"):
         training.nothing  # noqa: B018
+
+
+def test_an_interrupt_right_after_the_kernel_keeps_the_trainer_consistent(monkeypatch):
+    """KeyboardInterrupt arriving after the learning rule ran a stretch (no deferral asked):
+    the trainer counts the trials that ran, and carries on to the uninterrupted result."""
+    cfg = small(trials=900, eval_every=300, block=320)
+    full = Trainer(cfg).run()
+    tr = Trainer(cfg)
+    learn = ExtendedKohonenMap.learn_
+    calls = {"n": 0}
+
+    def learn_then_raise(self, *args, **kwargs):
+        out = learn(self, *args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return out
+
+    monkeypatch.setattr(ExtendedKohonenMap, "learn_", learn_then_raise)
+    with pytest.raises(KeyboardInterrupt):
+        tr.run()
+    assert tr.trial == 320  # the first two stretches (300 + 20 trials) ran and are counted
+    monkeypatch.undo()
+    tr.run()
+    _same_run(tr, full)
+
+
+def test_a_refused_state_changes_nothing(tmp_path):
+    tr = Trainer(small(trials=300)).run(until=140)
+    state = tr.state_dict()
+    other = Trainer(small(trials=300)).run(until=40)
+    w, A, trial, history = other.lattice.w.clone(), other.lattice.A.clone(), other.trial, list(other.history)
+    for key, bad in (("stream_now", [torch.zeros(3, dtype=torch.uint8)]), ("lattice", {"w": torch.zeros(2, 2)})):
+        broken = dict(state, **{key: bad})
+        with pytest.raises(ValueError):
+            other.load_state_dict(broken)
+        assert torch.equal(other.lattice.w, w) and torch.equal(other.lattice.A, A)
+        assert other.trial == trial and other.history == history

@@ -26,12 +26,12 @@ def axis_factors(sigma, s_a, n_a, out):
     """out[i] = exp(c (i − s_a)²), c = −1/(2σ²), for i < n_a, 0 where the exponent lies
     below the floor (σ = 0: out[i] = δ_{i s_a}); returns the box [lo, hi) of non-zero factors."""
     s2 = sigma * sigma
-    if s2 == 0.0:  # h = δ_rs
+    c = -0.5 / s2 if s2 != 0.0 else -np.inf
+    if not math.isfinite(c):  # σ = 0, or σ² below the smallest float: h = δ_rs
         for i in range(n_a):
             out[i] = 0.0
         out[s_a] = 1.0
         return s_a, s_a + 1
-    c = -0.5 / s2
     lo, hi = s_a, s_a + 1
     for i in range(n_a):
         d = i - s_a

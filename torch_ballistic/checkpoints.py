@@ -117,6 +117,6 @@ def load_checkpoint(path: str | os.PathLike, arm=None, table=None):
             table = Table(x=tuple(spec["x"]), y=tuple(spec["y"]), z=spec["z"])
         trainer = Trainer(config, arm=arm, table=table)
         trainer.load_state_dict(state)
-    except (KeyError, TypeError, IndexError, AttributeError) as exc:
+    except (KeyError, TypeError, IndexError, AttributeError, RuntimeError) as exc:
         raise ValueError(f"{path!r} is not a valid torch_ballistic checkpoint ({type(exc).__name__}: {exc})") from exc
     return trainer

@@ -16,7 +16,7 @@ from typing import Any
 from . import compiled
 from .checkpoints import load_checkpoint, read_checkpoint, save_checkpoint, write_json_atomic
 from .config import PRESETS, TrainConfig
-from .runs import RunFolderError, check_resume, new_run_folder, safe_name
+from .runs import MARKER_NAME, RunFolderError, check_resume, folder_run_id, new_run_folder, safe_name
 from .training import Trainer
 
 __all__ = ["main", "build_parser"]
@@ -172,49 +172,59 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
 
     from .dashboard import TensorBoardLogger
 
-    t_imported = time.perf_counter()
-    if args.resume:
-        run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every", "set")
-        given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
-        if not os.path.isfile(args.resume):
-            parser.error(f"--resume: no such checkpoint file {args.resume!r}")
-        if given:
-            parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
-        try:
-            state = read_checkpoint(args.resume)
-        except ValueError as exc:
-            parser.error(f"--resume: {exc}")
-        run_dir, lock = check_resume(args.resume, state.get("run_id"))
-        try:
-            trainer = load_checkpoint(args.resume)
-        except ValueError as exc:
-            lock.release()
-            parser.error(f"--resume: {exc}")
-    else:
-        fields = dict(
-            trials=args.trials,
-            seeds=args.seeds,
-            seed=args.seed,
-            device=args.device,
-            dtype=args.dtype,
-            eval_every=args.eval_every,
-        )
-        fields = {k: v for k, v in fields.items() if v is not None}
-        over = {**PRESETS[args.preset], "preset": args.preset, **fields, **_overrides(parser, args.set)}
-        try:
-            config = TrainConfig.from_dict(over).validate()
-        except (ValueError, TypeError) as exc:
-            parser.error(str(exc))
-        name = args.name or f"{args.preset}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
-        trainer = Trainer(config)
-        run_dir, lock = new_run_folder(args.logdir, name, trainer.run_id)
+    # SIGINT and SIGTERM are recorded from before a run folder is taken until after it is
+    # released: the run stops at the next stretch (or before its first), checkpoints, exits.
+    received: list[int] = []
+    old = {sig: signal.signal(sig, lambda signum, frame: received.append(signum)) for sig in _SIGNAL_STATUS}
+    lock = None
     try:
-        return _train(args, trainer, run_dir, t_main, t_imported, startup, started, tqdm, TensorBoardLogger)
+        t_imported = time.perf_counter()
+        if args.resume:
+            run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every",
+                           "set")  # fmt: skip
+            given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
+            if not os.path.isfile(args.resume):
+                parser.error(f"--resume: no such checkpoint file {args.resume!r}")
+            if given:
+                parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
+            try:
+                state = read_checkpoint(args.resume)
+            except ValueError as exc:
+                parser.error(f"--resume: {exc}")
+            run_dir, lock = check_resume(args.resume, state.get("run_id"))
+            try:
+                trainer = load_checkpoint(args.resume)
+            except ValueError as exc:
+                parser.error(f"--resume: {exc}")
+            if folder_run_id(run_dir) is None:  # a folder of an older version: it is this run's from now on
+                write_json_atomic(os.path.join(run_dir, MARKER_NAME), {"run_id": trainer.run_id})
+        else:
+            fields = dict(
+                trials=args.trials,
+                seeds=args.seeds,
+                seed=args.seed,
+                device=args.device,
+                dtype=args.dtype,
+                eval_every=args.eval_every,
+            )
+            fields = {k: v for k, v in fields.items() if v is not None}
+            over = {**PRESETS[args.preset], "preset": args.preset, **fields, **_overrides(parser, args.set)}
+            try:
+                config = TrainConfig.from_dict(over).validate()
+            except (ValueError, TypeError) as exc:
+                parser.error(str(exc))
+            name = args.name or f"{args.preset}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+            trainer = Trainer(config)
+            run_dir, lock = new_run_folder(args.logdir, name, trainer.run_id)
+        return _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger)
     finally:
-        lock.release()
+        if lock is not None:
+            lock.release()
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
-def _train(args, trainer, run_dir, t_main, t_imported, startup, started, tqdm, TensorBoardLogger) -> int:
+def _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger) -> int:
     t_ready = time.perf_counter()
     config = trainer.config
     kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1) if config.device == "cpu" else 0.0
@@ -232,12 +242,6 @@ def _train(args, trainer, run_dir, t_main, t_imported, startup, started, tqdm, T
         flush=True,
     )
 
-    received: list[int] = []
-
-    def on_signal(signum, frame):  # finish the current stretch, then checkpoint
-        received.append(signum)
-
-    old = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_STATUS}
     bar = tqdm(
         total=config.trials, initial=trainer.trial, unit="trial", disable=args.no_progress or None, dynamic_ncols=True
     )
@@ -266,8 +270,6 @@ def _train(args, trainer, run_dir, t_main, t_imported, startup, started, tqdm, T
         trainer.timing.logging += time.perf_counter() - t_fig
     finally:
         bar.close()
-        for sig, handler in old.items():
-            signal.signal(sig, handler)
         if not closed:
             logger.close(trainer)
 

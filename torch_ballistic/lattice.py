@@ -41,6 +41,8 @@ SKIP_THRESHOLD = 1e-12
 # compute the winner's row on the fly.
 _MAX_TABLE_SITES = 2048
 
+_KERNEL_DTYPES = (torch.float32, torch.float64)  # what the compiled kernels take; others run on torch
+
 
 def _is_real(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
@@ -305,9 +307,10 @@ class ExtendedKohonenMap(nn.Module):
         for name, x in arrays.items():
             bad = ~torch.isfinite(x)
             if bool(bad.any()):
+                first = tuple(int(i) for i in bad.nonzero()[0])
                 raise ValueError(
-                    f"{name} must be finite; got {int(bad.sum())} non-finite value(s) (nan or "
-                    f"inf) in {name} of shape {tuple(x.shape)}: {x.tolist()}"
+                    f"{name} must be finite; got {int(bad.sum())} non-finite value(s) (nan or inf) in {name} of "
+                    f"shape {tuple(x.shape)}, the first {float(x[first])} at index {first}"
                 )
         for name, (p, upper) in tensor_params.items():
             valid = f"[0, {upper:g}]" if upper is not None else "[0, inf)"
@@ -337,38 +340,42 @@ class ExtendedKohonenMap(nn.Module):
     # ------------------------------------------------------------ execution
 
     def _compiled_ok(self, *tensors: Tensor) -> bool:
-        """Whether the compiled CPU kernels run this call: CPU buffers, contiguous, numba present."""
-        if self._wE.device.type != "cpu" or not (self._wE.is_contiguous() and self._AE.is_contiguous()):
+        """Whether the compiled CPU kernels run this call: contiguous float32/float64 CPU
+        buffers that require no grad, CPU inputs, and the kernels available."""
+        if self._views() is None:
             return False
-        if any(t.device.type != "cpu" for t in tensors):
-            return False
-        return _compiled.available()
+        return all(t.device.type == "cpu" for t in tensors)
 
     def _A_flat(self):
         """A as the kernels take it: an (E, R, out·vel) numpy view of the buffer."""
-        return self._views()[1]
+        A = self._buffers["A"]
+        return A.numpy().reshape(self._E, self.n_sites, -1)
 
     def _views(self):
         """The kernels' view of the buffers, cached while the buffers stay: (w, A flattened
-        to (E, R, out·vel), padded shape, numpy dtype); None unless both buffers are
-        contiguous CPU tensors and the compiled kernels run."""
+        to (E, R, out·vel), padded shape, numpy dtype); None where the kernels cannot take
+        them (not contiguous float32/float64 CPU tensors, or requiring grad) or are off."""
         w, A = self._buffers["w"], self._buffers["A"]
+        key = (w.data_ptr(), A.data_ptr(), w.dtype, tuple(w.shape), w.stride(), tuple(A.shape), A.stride())
         cache = self.__dict__.get("_views_cache")
-        if cache is None or cache[0] is not w or cache[1] is not A or cache[2] != (w.data_ptr(), A.data_ptr()):
+        if cache is None or cache[0] is not w or cache[1] is not A or cache[2] != key:
             views = None
-            if w.is_cpu and A.is_cpu and w.is_contiguous() and A.is_contiguous() and _compiled.available():
+            ok = w.is_cpu and A.is_cpu and w.dtype in _KERNEL_DTYPES and A.dtype is w.dtype
+            ok = ok and w.is_contiguous() and A.is_contiguous() and not (w.requires_grad or A.requires_grad)
+            if ok:
                 E, R = self._E, self.n_sites
                 w_np = w.numpy().reshape(E, R, -1)
                 views = (w_np, A.numpy().reshape(E, R, -1), self._shape3(), w_np.dtype)
-            cache = (w, A, (w.data_ptr(), A.data_ptr()), views)
+            cache = (w, A, key, views)
             self.__dict__["_views_cache"] = cache
-        return cache[3] if _compiled.available() else None
+        return cache[3] if cache[3] is not None and _compiled.available() else None
 
     def _shape3(self):
         """The lattice shape padded to 3 axes, as the kernels take it."""
         shape3 = self.__dict__.get("_shape3_cache")
         if shape3 is None:
-            np = _compiled.kernels().np
+            import numpy as np
+
             shape3 = np.array([*([1] * (3 - len(self.shape))), *self.shape], dtype=np.int64)  # last axis contiguous
             self.__dict__["_shape3_cache"] = shape3
         return shape3
@@ -522,8 +529,8 @@ class ExtendedKohonenMap(nn.Module):
         its w is still updated. This is the reference of the rule; :meth:`learn_`
         runs many trials of it at once.
 
-        On the CPU the compiled kernel runs (see :mod:`torch_ballistic._compiled`:
-        separable neighbourhoods, weights below 1e−290 taken as 0); elsewhere torch
+        On the CPU the compiled kernel runs (see :mod:`torch_ballistic.compiled`:
+        separable neighbourhoods, weights below 1e−24 taken as 0); elsewhere torch
         operations. Both agree to rounding.
 
         Args:
@@ -856,12 +863,14 @@ class ExtendedKohonenMap(nn.Module):
             τ = A_s u [N·m·s]: (..., out_features) for a single lattice, (..., E,
             out_features) for an ensemble.
         """
-        if self.ensemble is None and theta.__class__ is Tensor and theta.ndim == 1 and u.__class__ is Tensor:
-            if u.ndim == 1:  # one trial of a single lattice: the lean path
-                return self._forward_members(theta, u, squeeze=True)
-        elif self.ensemble is not None and theta.__class__ is Tensor and theta.ndim <= 2 and u.__class__ is Tensor:
-            if u.ndim <= 2:  # one trial per member: the lean path
-                return self._forward_members(theta, u)
+        if theta.__class__ is Tensor and u.__class__ is Tensor:
+            n, k = self.in_features, self.velocity_features
+            if self.ensemble is None:
+                if theta.shape == (n,) and u.shape == (k,):  # one trial of a single lattice: the lean path
+                    return self._forward_members(theta, u, squeeze=True)
+            elif theta.ndim <= 2 and u.ndim <= 2 and theta.shape[-1] == n and u.shape[-1] == k:
+                if (theta.ndim == 1 or theta.shape[0] in (1, self._E)) and (u.ndim == 1 or u.shape[0] in (1, self._E)):
+                    return self._forward_members(theta, u)  # one trial per member: the lean path
         th = self._members_first(theta, "theta", self.in_features, "joint")
         uu = self._members_first(u, "u", self.velocity_features, "velocity")
         if self.ensemble is None:

@@ -71,15 +71,30 @@ class RunLock:
         self.folder = folder
         self.path = os.path.join(folder, LOCK_NAME)
         self.held = False
+        self.info: dict = {}
 
     def acquire(self) -> RunLock:
         info = {"pid": os.getpid(), "host": socket.gethostname(), "started": _dt.datetime.now().isoformat()}
+        # the content goes to a private file first and is then linked to .lock in one step, so
+        # that another run never reads a half-written lock
+        tmp = f"{self.path}.{os.getpid()}.{id(self)}.tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(info, f)
         try:
-            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            os.link(tmp, self.path)
         except FileExistsError:
             raise RunFolderError(self._taken_message()) from None
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            json.dump(info, f)
+        except OSError:  # a file system without hard links: create it exclusively, then write
+            try:
+                fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                raise RunFolderError(self._taken_message()) from None
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                json.dump(info, f)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        self.info = info
         self.held = True
         return self
 
@@ -103,10 +118,17 @@ class RunLock:
         return f"run folder {self.folder!r} is in use by process {pid}{where} (started {started}); wait for it"
 
     def release(self) -> None:
+        """Remove the lock if it is still this one's (not one another run took since)."""
         if self.held:
             self.held = False
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(self.path)
+            try:
+                with open(self.path, encoding="utf-8") as f:
+                    mine = json.load(f) == self.info
+            except (OSError, ValueError):
+                return
+            if mine:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(self.path)
 
     def __enter__(self) -> RunLock:
         return self.acquire() if not self.held else self
@@ -149,9 +171,10 @@ def folder_run_id(folder: str) -> str | None:
     """The run id recorded in a run folder, or None (no marker: a folder of an older version)."""
     try:
         with open(os.path.join(folder, MARKER_NAME), encoding="utf-8") as f:
-            return str(json.load(f)["run_id"])
+            run_id = json.load(f)["run_id"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
+    return None if run_id is None else str(run_id)
 
 
 def check_resume(checkpoint: str, run_id: str | None) -> tuple[str, RunLock]:
@@ -178,7 +201,7 @@ def check_resume(checkpoint: str, run_id: str | None) -> tuple[str, RunLock]:
                 f"--resume {checkpoint!r}: its folder {folder!r} holds a run of its own (checkpoint.pt) that may be "
                 f"another run; copy the checkpoint into an empty folder of its own and resume it there"
             )
-        if owner is None:
+        if owner is None and run_id is not None:
             write_json_atomic(os.path.join(folder, MARKER_NAME), {"run_id": run_id})
     except BaseException:
         lock.release()

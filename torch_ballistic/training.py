@@ -408,14 +408,23 @@ class Trainer:
                     name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
                     for name, sched in self.schedules.items()
                 }  # (trials, 1 or E) per schedule
-                lat.learn_(
-                    b["theta"][k0:k1],
-                    b["u"][k0:k1],
-                    b["P"][k0:k1],
-                    **par,
-                    validate=False,  # the block's physics and the schedules were checked
-                    out=(b["v"][k0:k1], b["skipped"][k0:k1]),
-                )
+                v = b["v"][k0:k1]
+                v.fill_(float("nan"))  # trials not run stay NaN: what an exception left is counted below
+                try:
+                    lat.learn_(
+                        b["theta"][k0:k1],
+                        b["u"][k0:k1],
+                        b["P"][k0:k1],
+                        **par,
+                        validate=False,  # the block's physics and the schedules were checked
+                        out=(v, b["skipped"][k0:k1]),
+                    )
+                except BaseException:
+                    # e.g. Ctrl-C right after the (uninterruptible) kernel returned: the trials
+                    # whose v was written ran; trials run in order, so count the leading ones
+                    ran = torch.isfinite(v).all(-1).all(-1)  # (trials,)
+                    done = int(ran.to(torch.int64).cumprod(0).sum())
+                    raise
                 done = stop - start
             else:
                 for t in range(start, stop):
@@ -514,6 +523,23 @@ class Trainer:
             x = state[key]
             if not isinstance(x, torch.Tensor) or tuple(x.shape) != (E,):
                 raise ValueError(f"the state's {key} must be a tensor of shape ({E},); got {x!r}")
+        if not isinstance(state["history"], list) or not all(isinstance(h, dict) for h in state["history"]):
+            raise ValueError("the state's history must be a list of dicts")
+        # everything that can refuse is tried on copies first, so that a refusal changes nothing
+        lat = self.lattice
+        probe = ExtendedKohonenMap(lat.shape, lat.in_features, lat.out_features,
+                                   velocity_features=lat.velocity_features, ensemble=lat.ensemble, dtype=self.dtype,
+                                   device=self.device)  # fmt: skip
+        try:
+            probe.load_state_dict(state["lattice"])
+        except (RuntimeError, TypeError, KeyError, AttributeError) as exc:
+            raise ValueError(f"the state's lattice does not fit this trainer's: {' '.join(str(exc).split())}") from exc
+        stream = TrialStream(self.config.member_seeds(), self.table, self.config.block, self.dtype)
+        try:
+            stream.set_state(state["stream_at_block_start"])
+            stream.set_state(state["stream_now"])
+        except (RuntimeError, TypeError, ValueError) as exc:
+            raise ValueError(f"the state's random stream is not one of this trainer's: {exc}") from exc
         self.lattice.load_state_dict(state["lattice"])
         self.trial = trial
         self.run_id = str(state.get("run_id") or self.run_id)
