@@ -126,7 +126,7 @@ def test_the_lock_is_released_after_a_run_and_after_a_failure(tmp_path, monkeypa
     monkeypatch.setattr(checkpoints.torch, "save", full_disk)
     assert run(tmp_path, "full") == 1  # a failed write: one line, status 1
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "could not write" in err and "No space left on device" in err
+    assert err.count("\n") == 1 and "could not read or write" in err and "No space left on device" in err
     assert "Traceback" not in err
     assert not (tmp_path / "full" / LOCK_NAME).exists()
     assert not [p for p in (tmp_path / "full").iterdir() if p.name.endswith(".tmp")]  # nothing half-written
@@ -166,7 +166,7 @@ def test_a_logdir_that_is_a_file_or_cannot_be_written(tmp_path, capsys):
     assert "is a file, not a folder" in capsys.readouterr().err
     assert train.main([*SMALL, "--logdir", "/proc/sys/kernel", "--name", "r"]) == 1  # read-only
     err = capsys.readouterr().err
-    assert "could not write" in err and "Traceback" not in err
+    assert "could not read or write" in err and "Traceback" not in err
 
 
 def test_a_hand_edited_checkpoint_is_refused_with_a_message(tmp_path, capsys):

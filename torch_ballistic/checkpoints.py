@@ -47,6 +47,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Any], None], binary: 
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+        _fsync_folder(folder)
     except BaseException:
         if fd >= 0:
             with contextlib.suppress(OSError):
@@ -54,6 +55,20 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Any], None], binary: 
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def _fsync_folder(folder: str) -> None:
+    """Flush the folder's entry of the renamed file to disk (where the platform allows)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def write_json_atomic(path: str | os.PathLike, data: Any) -> None:

@@ -162,7 +162,7 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         parser.error(str(exc))
     except OSError as exc:
         where = f" {exc.filename!r}" if getattr(exc, "filename", None) else ""
-        print(f"train.py: error: could not write{where}: {exc.strerror or exc}", file=sys.stderr)
+        print(f"train.py: error: could not read or write{where}: {exc.strerror or exc}", file=sys.stderr)
         return 1
     return 2  # not reached: parser.error exits
 
