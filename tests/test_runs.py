@@ -277,3 +277,15 @@ def test_a_signal_during_set_up_still_checkpoints_and_releases(tmp_path, monkeyp
     assert "interrupted (SIGTERM) at trial 0" in capsys.readouterr().out
     assert (tmp_path / "early" / "checkpoint.pt").exists()
     assert not (tmp_path / "early" / LOCK_NAME).exists()
+
+
+def test_a_lock_whose_pid_was_reused_is_stale(tmp_path, capsys):
+    """The lock records its process's start time: a live process that got the same pid later
+    does not keep the folder locked."""
+    folder = tmp_path / "reused"
+    folder.mkdir()
+    me = os.getpid()  # alive, but not the process that took the lock (other start time)
+    (folder / LOCK_NAME).write_text(f'{{"pid": {me}, "host": "{os.uname().nodename}", "started": "x", "pid_start": 1}}')
+    with pytest.raises(SystemExit):
+        run(tmp_path, "reused")
+    assert f"stale lock: process {me}" in capsys.readouterr().err

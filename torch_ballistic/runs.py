@@ -54,14 +54,26 @@ def safe_name(name: str) -> str:
     return name
 
 
-def _pid_alive(pid: int) -> bool:
+def _process_start(pid: int) -> int | None:
+    """The start time of process ``pid`` in clock ticks since boot (Linux /proc), or None."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _pid_alive(pid: int, start: int | None = None) -> bool:
+    """Whether process ``pid`` runs, and (where known) is the one that started at ``start``
+    rather than a later process that got the same pid."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:  # it exists, owned by someone else
-        return True
-    return True
+        pass
+    now = _process_start(pid) if start is not None else None
+    return now is None or now == start
 
 
 class RunLock:
@@ -74,7 +86,8 @@ class RunLock:
         self.info: dict = {}
 
     def acquire(self) -> RunLock:
-        info = {"pid": os.getpid(), "host": socket.gethostname(), "started": _dt.datetime.now().isoformat()}
+        info = {"pid": os.getpid(), "host": socket.gethostname(), "started": _dt.datetime.now().isoformat(),
+                "pid_start": _process_start(os.getpid())}  # fmt: skip
         # the content goes to a private file first and is then linked to .lock in one step, so
         # that another run never reads a half-written lock
         tmp = f"{self.path}.{os.getpid()}.{id(self)}.tmp"
@@ -103,13 +116,14 @@ class RunLock:
             with open(self.path, encoding="utf-8") as f:
                 owner = json.load(f)
             pid, host, started = int(owner["pid"]), str(owner["host"]), str(owner["started"])
+            pid_start = owner.get("pid_start")
         except (OSError, ValueError, KeyError, TypeError):
             return (
                 f"run folder {self.folder!r} is locked ({self.path} exists but is unreadable); if no run uses "
                 f"the folder, delete {self.path} and try again"
             )
         here = host == socket.gethostname()
-        if here and not _pid_alive(pid):
+        if here and not _pid_alive(pid, pid_start if isinstance(pid_start, int) else None):
             return (
                 f"run folder {self.folder!r} has a stale lock: process {pid} (started {started}) is no longer "
                 f"running; if no run uses the folder, delete {self.path} and try again"
