@@ -112,7 +112,9 @@ def test_a_folder_left_by_a_run_that_died_early_is_not_reused(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         run(tmp_path, "died")
     assert exit_info.value.code == 2
-    assert "already holds a run (events.out.tfevents.1.host)" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "already holds a run (events.out.tfevents.1.host)" in err and "no checkpoint to continue from" in err
+    assert err.count("\n") == 1  # one line
     assert sorted(p.name for p in folder.iterdir()) == ["events.out.tfevents.1.host"]
 
 
@@ -240,8 +242,8 @@ def test_a_damaged_checkpoint_is_refused_and_the_lock_released(tmp_path, capsys)
         train.main(["--resume", str(ckpt), "--no-progress"])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    last = err.strip().splitlines()[-1]  # argparse's usage, then one line
-    assert last.startswith("train.py: error: --resume:") and "lattice does not fit" in last
+    assert err.count("\n") == 1  # one line
+    assert err.startswith("train.py: error: --resume:") and "lattice does not fit" in err
     assert "Traceback" not in err
     assert not (tmp_path / "a" / LOCK_NAME).exists()
 

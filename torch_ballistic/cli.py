@@ -13,6 +13,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import torch
+
 from . import compiled
 from .checkpoints import load_checkpoint, read_checkpoint, save_checkpoint, write_json_atomic
 from .config import PRESETS, TrainConfig
@@ -20,6 +22,14 @@ from .runs import MARKER_NAME, RunFolderError, check_resume, folder_run_id, new_
 from .training import Trainer
 
 __all__ = ["main", "build_parser"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """Errors are one line on stderr (``train.py: error: …``) and exit 2; ``--help`` shows the usage."""
+
+    def error(self, message: str):  # type: ignore[override]
+        message = " ".join(str(message).split())
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
 class _Help(argparse.ArgumentDefaultsHelpFormatter):
@@ -32,7 +42,7 @@ class _Help(argparse.ArgumentDefaultsHelpFormatter):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="train.py",
         description=(
             "Learn ballistic movements of the three-link arm with an extended Kohonen map "
@@ -71,6 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", default=None, metavar="PATH", help="continue from a checkpoint.pt")
     p.add_argument("--save-png", action="store_true", help="also save the figures as PNG in the run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch's CPU threads for the run (default: 1 for runs of fewer than 16 lattices, whose tensor "
+        "operations are small: more threads only wait for each other, and spin when another process "
+        "loads the CPU; torch's own default for larger ensembles)",
+    )
     return p
 
 
@@ -141,6 +159,8 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
     t_main = time.perf_counter()
     age = _process_age()
     startup = None if age is None or started is None else max(0.0, age - (t_main - started))
+    if startup is not None and startup > 1.0:  # the process ran something else before Python (an exec)
+        startup = None
     parser = build_parser()
     args = parser.parse_args(argv)
     for name in ("trials", "seeds", "eval_every"):
@@ -151,6 +171,8 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.checkpoint_every < 0:
         parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
+    if args.threads is not None and args.threads <= 0:
+        parser.error(f"--threads must be > 0, got {args.threads}")
     if args.name is not None:
         try:
             safe_name(args.name)
@@ -227,6 +249,20 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
 def _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger) -> int:
     t_ready = time.perf_counter()
     config = trainer.config
+    threads = args.threads or (1 if config.ensemble < 16 else None)
+    threads_before = torch.get_num_threads()
+    if threads is not None and config.device == "cpu":
+        torch.set_num_threads(threads)
+    try:
+        return _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
+                          TensorBoardLogger)  # fmt: skip
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
+               TensorBoardLogger) -> int:  # fmt: skip
+    config = trainer.config
     kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1) if config.device == "cpu" else 0.0
     write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
     ckpt = os.path.join(run_dir, "checkpoint.pt")
@@ -302,7 +338,13 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
     parts = [(name, x) for name, x in parts if x is not None]
     total = (now - started if started is not None else now - t_main) + (startup or 0.0)
     parts.append(("other", max(0.0, total - sum(x for _, x in parts))))
-    scope = "whole process" if started is not None and startup is not None else "since main() started"
+    scope = (
+        "whole process"
+        if started is not None and startup is not None
+        else "since train.py started"
+        if started is not None
+        else "since main() started"
+    )
     print(f"wall time {total:.1f} s ({scope}): " + ", ".join(f"{name} {x:.2f} s" for name, x in parts))
     print(f"TensorBoard: tensorboard --logdir {args.logdir if not args.resume else os.path.dirname(run_dir)}")
     return 0

@@ -2,7 +2,10 @@
 
 - velocity error ⟨‖v − u‖⟩: mean over all sites r and a fixed, even set of unit
   directions u of the error of the movement that A_r produces (Fig. 13.10);
-- site error e_r = ‖A_r − A(w_r)‖_F (Figs 13.7–13.8).
+- site error e_r = ‖A_r − A(w_r)‖_F (Figs 13.7–13.8);
+- map quality, what every SOM user measures: the quantization error ⟨‖θ − w_s‖⟩ and the
+  topographic error (the fraction of points whose two best sites are not neighbours), on a
+  fixed evaluation set of table points (:func:`map_points`).
 
 Both are evaluated without gradients, per ensemble member.
 """
@@ -17,7 +20,17 @@ from torch import Tensor
 
 from .lattice import ExtendedKohonenMap
 
-__all__ = ["ARM_BATCH", "fibonacci_sphere", "impulse_matrices", "site_errors", "velocity_error"]
+__all__ = [
+    "ARM_BATCH",
+    "MAP_POINTS",
+    "fibonacci_sphere",
+    "impulse_matrices",
+    "map_points",
+    "quantization_error",
+    "site_errors",
+    "topographic_error",
+    "velocity_error",
+]
 
 _EVAL_ELEMENTS = 1 << 21  # velocity components evaluated at once
 ARM_BATCH = 16_384
@@ -183,3 +196,71 @@ def site_errors(lattice: ExtendedKohonenMap, arm, *, impulse: Tensor | None = No
         ]
     )  # (E, R) Frobenius norms of A_r − A(w_r)
     return _members_out(lattice, error.to(device=lattice.device, dtype=lattice.dtype))
+
+
+# ------------------------------------------------------------------ map quality
+
+MAP_POINTS = 4096
+"""Table points of the fixed evaluation set of the map-quality measures."""
+MAP_SEED = 13_131
+"""Seed of that set (one set for every run, so that runs compare)."""
+
+
+@torch.no_grad()
+def map_points(arm, table, n: int = MAP_POINTS, seed: int = MAP_SEED) -> Tensor:
+    """The fixed evaluation set of the map-quality measures: n table points drawn with
+    ``seed``, turned into joint configurations by ``arm.inverse_kinematics``: (n, n_joints)
+    [rad], in the arm's dtype and on its device."""
+    if not isinstance(n, numbers.Integral) or isinstance(n, bool) or n < 1:
+        raise ValueError(f"n must be a positive int (the number of evaluation points); got {n!r}")
+    dtype = getattr(arm, "dtype", torch.float64)
+    device = torch.device(getattr(arm, "device", "cpu"))
+    points = table.sample(int(n), generator=torch.Generator().manual_seed(int(seed)), dtype=dtype)
+    return arm.inverse_kinematics(points.to(device))
+
+
+def _best_two(lattice: ExtendedKohonenMap, theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """For points theta (B, n): the distance to the winner ‖θ − w_s‖ (E, B) and the best and
+    second-best sites (E, B) of every member, in chunks that bound the (c, B, R) distances."""
+    if not isinstance(theta, Tensor) or theta.ndim != 2 or theta.shape[1] != lattice.in_features:
+        got = tuple(theta.shape) if isinstance(theta, Tensor) else type(theta).__name__
+        raise ValueError(f"theta must have shape (B, {lattice.in_features}) (evaluation points); got {got}")
+    w = lattice.members_view()[0]  # (E, R, n)
+    theta = theta.to(device=w.device, dtype=w.dtype)
+    if not bool(torch.isfinite(theta).all()):
+        raise ValueError("theta must be finite")
+    E, R = w.shape[:2]
+    if R < 2:
+        raise ValueError("the map-quality measures need a lattice of at least 2 sites")
+    B = theta.shape[0]
+    per_member = B * R
+    chunk = max(1, _EVAL_ELEMENTS // per_member)
+    dists, firsts, seconds = [], [], []
+    for e0 in range(0, E, chunk):
+        d2 = (w[e0 : e0 + chunk, None] - theta[None, :, None]).square().sum(-1)  # (c, B, R)
+        best = d2.topk(2, dim=-1, largest=False)  # ties: topk's order
+        dists.append(best.values[..., 0].clamp_min(0).sqrt())
+        firsts.append(best.indices[..., 0])
+        seconds.append(best.indices[..., 1])
+    return torch.cat(dists), torch.cat(firsts), torch.cat(seconds)
+
+
+@torch.no_grad()
+def quantization_error(lattice: ExtendedKohonenMap, theta: Tensor) -> Tensor:
+    """The quantization error ⟨‖θ − w_s‖⟩ over evaluation points θ (B, n) [rad]: how far,
+    in joint space, a configuration lies from its winning site. (E,) per member (a 0-d
+    tensor for a single lattice)."""
+    dist, _, _ = _best_two(lattice, theta)
+    return _members_out(lattice, dist.mean(-1))
+
+
+@torch.no_grad()
+def topographic_error(lattice: ExtendedKohonenMap, theta: Tensor) -> Tensor:
+    """The topographic error: the fraction of evaluation points θ (B, n) whose best and
+    second-best sites are not lattice neighbours (their grid coordinates differ by more than
+    1 along some axis, Chebyshev distance > 1). 0 for a map that is ordered everywhere. (E,)
+    per member (a 0-d tensor for a single lattice)."""
+    _, first, second = _best_two(lattice, theta)
+    grid = lattice.grid.to(first.device)
+    apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (E, B)
+    return _members_out(lattice, apart.to(lattice.dtype).mean(-1))

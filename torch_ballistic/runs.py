@@ -170,10 +170,14 @@ def new_run_folder(logdir: str, name: str, run_id: str) -> tuple[str, RunLock]:
         others = sorted(e for e in os.listdir(folder) if e != LOCK_NAME)
         if others:
             shown = ", ".join(others[:4]) + (", …" if len(others) > 4 else "")
-            raise RunFolderError(
-                f"run folder {folder!r} already holds a run ({shown}); pick another --name, or continue it with "
-                f"--resume {os.path.join(folder, 'checkpoint.pt')}"
+            ckpt = os.path.join(folder, "checkpoint.pt")
+            then = (
+                f"pick another --name, or continue it with --resume {ckpt}"
+                if os.path.exists(ckpt)
+                else "it has no checkpoint to continue from (it stopped before its first): pick another --name, "
+                "or delete the folder"
             )
+            raise RunFolderError(f"run folder {folder!r} already holds a run ({shown}); {then}")
         write_json_atomic(os.path.join(folder, MARKER_NAME), {"run_id": run_id})
     except BaseException:
         lock.release()
