@@ -6,9 +6,18 @@ import pytest
 import torch
 from arms import FakeArm
 
+import torch_ballistic as tb
 from torch_ballistic.arm import Arm, Table
 from torch_ballistic.lattice import ExtendedKohonenMap
-from torch_ballistic.metrics import fibonacci_sphere, site_errors, velocity_error
+from torch_ballistic.metrics import (
+    fibonacci_sphere,
+    map_points,
+    map_quality,
+    quantization_error,
+    site_errors,
+    topographic_error,
+    velocity_error,
+)
 
 F64 = torch.float64
 
@@ -114,3 +123,81 @@ def test_metrics_with_the_real_arm():
     v = arm.pulse_response(lat.w[0, :, None, :].expand(12, 64, 3), (lat.A[0, :, None] @ u[:, :, None])[..., 0])
     literal = torch.linalg.vector_norm(v - u, dim=-1).mean()
     assert abs(float(errors[0] - literal)) < 1e-12
+
+
+# ------------------------------------------------------------------ map quality
+
+
+def chain_lattice(positions):
+    """A 1-D lattice whose sites sit at x = positions along the first joint axis."""
+    lat = ExtendedKohonenMap((len(positions),))
+    lat.w.zero_()
+    lat.w[:, 0] = torch.tensor(positions, dtype=torch.float64)
+    return lat
+
+
+def points(xs):
+    p = torch.zeros(len(xs), 3, dtype=torch.float64)
+    p[:, 0] = torch.tensor(xs, dtype=torch.float64)
+    return p
+
+
+def test_map_quality_of_an_ordered_chain():
+    lat = chain_lattice([0.0, 1.0, 2.0, 3.0])
+    q, t = map_quality(lat, points([0.25, 1.5 - 0.1, 2.9, 3.5]))
+    assert float(q) == pytest.approx((0.25 + 0.4 + 0.1 + 0.5) / 4, abs=1e-15)
+    assert float(t) == 0.0  # best and second best are neighbours everywhere
+    assert q.shape == () and t.shape == ()
+
+
+def test_map_quality_of_a_folded_chain():
+    """Sites 1 and 2 swapped (x = 0, 2, 1, 3): hand-counted, 3 of 4 points have their two
+    best sites two lattice steps apart."""
+    lat = chain_lattice([0.0, 2.0, 1.0, 3.0])
+    th = points([0.4, 0.6, 1.4, 2.6])
+    # best/second: 0.4 → r0/r2 (apart), 0.6 → r2/r0 (apart), 1.4 → r2/r1 (neighbours), 2.6 → r3/r1 (apart)
+    assert float(topographic_error(lat, th)) == 0.75
+    assert float(quantization_error(lat, th)) == pytest.approx(0.4, abs=1e-15)
+
+
+def test_map_quality_of_a_2d_grid_and_an_ensemble():
+    ens = ExtendedKohonenMap((3, 4), ensemble=2)
+    coords = ens.grid.to(torch.float64)  # (12, 2) grid coordinates as positions: ordered
+    ens.w.zero_()
+    ens.w[:, :, :2] = coords * 0.1
+    ens.w[1, [0, 11]] = ens.w[1, [11, 0]]  # member 1: two far corners swapped
+    th = torch.zeros(12, 3, dtype=torch.float64)
+    th[:, :2] = coords * 0.1 + 0.02  # near each site, towards the next along both axes
+    q, t = map_quality(ens, th)
+    assert q.shape == (2,) and float(t[0]) == 0.0 and float(t[1]) > 0.0
+    assert float(q[0]) == pytest.approx(0.02 * 2**0.5, abs=1e-12)
+
+
+def test_map_points_are_fixed_and_on_the_table():
+    arm = tb.Arm.default(dtype=torch.float64)
+    a, b = map_points(arm, tb.Table()), map_points(arm, tb.Table())
+    assert a.shape == (4096, 3) and torch.equal(a, b)
+    tips = arm.forward_kinematics(a)
+    assert float(tips[:, 0].min()) >= -0.25 - 1e-9 and float(tips[:, 1].max()) <= 0.9 + 1e-9
+
+
+def test_map_quality_checks_its_input():
+    lat = chain_lattice([0.0, 1.0])
+    with pytest.raises(ValueError, match=r"theta must have shape \(B, 3\)"):
+        map_quality(lat, torch.zeros(4, 2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="theta must be finite"):
+        map_quality(lat, torch.full((2, 3), float("nan"), dtype=torch.float64))
+
+
+def test_map_quality_is_the_same_on_both_executions():
+    from torch_ballistic import compiled
+
+    ens = ExtendedKohonenMap((5, 6), ensemble=3)
+    g = torch.Generator().manual_seed(7)
+    ens.w.copy_(torch.rand(ens.w.shape, generator=g, dtype=torch.float64))
+    th = torch.rand(500, 3, generator=g, dtype=torch.float64)
+    q, t = map_quality(ens, th)
+    with compiled.disabled():
+        q_ref, t_ref = map_quality(ens, th)
+    torch.testing.assert_close(q, q_ref, rtol=0, atol=1e-14)
+    assert torch.equal(t, t_ref) and float(t.min()) > 0  # a random map is folded

@@ -395,3 +395,27 @@ def winners(w, theta, out):
         for b in range(out.shape[1]):
             out[e, b] = winner(w[e], th_e[b])
     return True
+
+
+@jit
+def best_two(w, theta, dist, first, second):
+    """For points theta (B, n) and every member of w (E, R, n): the distance to the winner
+    into dist (E, B) and the best and second-best sites into first, second (E, B) (the same
+    squared distances as :func:`winner`; ties to the lower index)."""
+    E, R, n = w.shape
+    for e in range(E):
+        for b in range(theta.shape[0]):
+            d1, d2, s1, s2 = np.inf, np.inf, 0, 0
+            for r in range(R):
+                d = 0.0
+                for j in range(n):
+                    x = w[e, r, j] - theta[b, j]
+                    d += x * x
+                if d < d1:
+                    d2, s2 = d1, s1
+                    d1, s1 = d, r
+                elif d < d2:
+                    d2, s2 = d, r
+            dist[e, b] = math.sqrt(d1)
+            first[e, b] = s1
+            second[e, b] = s2

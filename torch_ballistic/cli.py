@@ -310,8 +310,10 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
             logger.close(trainer)
 
     first, last = trainer.history[0], trainer.history[-1]
-    rows = [("member", "velocity error: initial", "final", "site error mean", "max", "skipped")]
+    rows = [("member", "velocity error: initial", "final", "site error mean", "max", "quantization", "topographic",
+             "skipped")]  # fmt: skip
     for k, label in enumerate(config.member_labels()):
+        quant, topo = last.get("quantization_error"), last.get("topographic_error")
         rows.append(
             (
                 label,
@@ -319,6 +321,8 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
                 f"{last['velocity_error'][k]:.4f}",
                 f"{last['site_error_mean'][k]:.4f}",
                 f"{last['site_error_max'][k]:.4f}",
+                "-" if quant is None else f"{quant[k]:.4f}",
+                "-" if topo is None else f"{topo[k]:.4f}",
                 f"{last['skipped'][k]}",
             )
         )

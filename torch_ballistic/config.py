@@ -48,6 +48,7 @@ class TrainConfig:
     seeds: int = 1  # seeds per setting, run as one ensemble
     eval_every: int = 100  # trials between evaluations
     n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
+    map_every: int = 1000  # trials between map-quality measurements (also at figures_at and the end)
     physics: str = "impulse"  # "impulse": v = J M⁻¹ τ; "pulse": simulate a finite pulse
     pulse_duration: float = 1e-3  # Δt of the finite pulse [s] (physics="pulse")
     block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 16 keeps
@@ -91,7 +92,7 @@ class TrainConfig:
         def number(v: Any) -> bool:
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
-        for name in ("trials", "seeds", "eval_every", "n_directions", "block"):
+        for name in ("trials", "seeds", "eval_every", "n_directions", "block", "map_every"):
             pos_int(name)
         need(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", "an int >= 0")
         try:

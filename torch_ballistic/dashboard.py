@@ -11,6 +11,7 @@ overlays them.  Tags:
 ``train/velocity_error``                           running mean of ‖v − u‖ over training trials
 ``train/skipped``                                  trials skipped by the ‖v‖² ≤ 1e-12 rule
 ``schedule/eps`` … ``schedule/sigma_out``          scalars
+``map/quantization_error``, ``map/topographic_error``  scalars, every ``map_every`` trials
 ``figures/lattice_map``, ``figures/test_movements``, ``figures/error_surface``  images
 =================================================  ==========
 
@@ -115,6 +116,9 @@ class TensorBoardLogger:
             wr.add_scalar("train/skipped", int(ev.skipped[k]), t)
             for name, values in ev.schedule.items():
                 wr.add_scalar(f"schedule/{name}", float(values[k]), t)
+            if ev.quantization_error is not None:
+                wr.add_scalar("map/quantization_error", float(ev.quantization_error[k]), t)
+                wr.add_scalar("map/topographic_error", float(ev.topographic_error[k]), t)
         if t in self.figure_at:
             self.figures(trainer, t, ev.site_errors)
 
@@ -163,6 +167,9 @@ class TensorBoardLogger:
                     "eval/site_error_mean": last["site_error_mean"][k],
                     "eval/site_error_max": last["site_error_max"][k],
                 }
+                if last.get("quantization_error") is not None:
+                    metrics["map/quantization_error"] = last["quantization_error"][k]
+                    metrics["map/topographic_error"] = last["topographic_error"][k]
                 for summary in hparams(h, metrics):
                     wr.file_writer.add_summary(summary)
         if cfg.ensemble > 1 and trainer.history:

@@ -18,6 +18,7 @@ import numbers
 import torch
 from torch import Tensor
 
+from . import compiled as _compiled
 from .lattice import ExtendedKohonenMap
 
 __all__ = [
@@ -26,6 +27,7 @@ __all__ = [
     "fibonacci_sphere",
     "impulse_matrices",
     "map_points",
+    "map_quality",
     "quantization_error",
     "site_errors",
     "topographic_error",
@@ -219,48 +221,66 @@ def map_points(arm, table, n: int = MAP_POINTS, seed: int = MAP_SEED) -> Tensor:
     return arm.inverse_kinematics(points.to(device))
 
 
-def _best_two(lattice: ExtendedKohonenMap, theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """For points theta (B, n): the distance to the winner ‖θ − w_s‖ (E, B) and the best and
-    second-best sites (E, B) of every member, in chunks that bound the (c, B, R) distances."""
+@torch.no_grad()
+def map_quality(lattice: ExtendedKohonenMap, theta: Tensor) -> tuple[Tensor, Tensor]:
+    """Both map-quality measures in one pass over the evaluation points θ (B, n):
+
+    - quantization error ⟨‖θ − w_s‖⟩ [rad]: how far, in joint space, a configuration lies
+      from its winning site s;
+    - topographic error: the fraction of points whose best and second-best sites are not
+      lattice neighbours (grid coordinates that differ by more than 1 along some axis,
+      Chebyshev distance > 1); 0 for a map that is ordered everywhere.
+
+    Returns:
+        (quantization, topographic), each (E,) per member (0-d tensors for a single
+        lattice), in the lattice's dtype.
+    """
     if not isinstance(theta, Tensor) or theta.ndim != 2 or theta.shape[1] != lattice.in_features:
         got = tuple(theta.shape) if isinstance(theta, Tensor) else type(theta).__name__
         raise ValueError(f"theta must have shape (B, {lattice.in_features}) (evaluation points); got {got}")
     w = lattice.members_view()[0]  # (E, R, n)
-    theta = theta.to(device=w.device, dtype=w.dtype)
-    if not bool(torch.isfinite(theta).all()):
-        raise ValueError("theta must be finite")
-    E, R = w.shape[:2]
+    E, R, n = w.shape
     if R < 2:
         raise ValueError("the map-quality measures need a lattice of at least 2 sites")
-    B = theta.shape[0]
-    per_member = B * R
-    chunk = max(1, _EVAL_ELEMENTS // per_member)
-    dists, firsts, seconds = [], [], []
+    theta = theta.to(device=w.device, dtype=w.dtype)
+    if not bool(torch.isfinite(theta).all()):
+        raise ValueError("theta must be finite (evaluation points)")
+    grid = lattice.grid
+    if w.device.type == "cpu" and w.dtype in (torch.float32, torch.float64) and _compiled.available():
+        K = _compiled.kernels()
+        B = theta.shape[0]
+        dist = torch.empty(E, B, dtype=torch.float64)
+        first = torch.empty(E, B, dtype=torch.int64)
+        second = torch.empty(E, B, dtype=torch.int64)
+        K.best_two(w.detach().contiguous().numpy(), theta.contiguous().numpy(), dist.numpy(), first.numpy(),
+                   second.numpy())  # fmt: skip
+        apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (E, B)
+        quant, topo = dist.mean(-1).to(w.dtype), apart.to(w.dtype).mean(-1)
+        return _members_out(lattice, quant), _members_out(lattice, topo)
+    wT = w.transpose(1, 2)  # (E, n, R)
+    thT = theta.T  # (n, B)
+    chunk = max(1, _EVAL_ELEMENTS // (theta.shape[0] * R))
+    quant, topo = [], []
     for e0 in range(0, E, chunk):
-        d2 = (w[e0 : e0 + chunk, None] - theta[None, :, None]).square().sum(-1)  # (c, B, R)
-        best = d2.topk(2, dim=-1, largest=False)  # ties: topk's order
-        dists.append(best.values[..., 0].clamp_min(0).sqrt())
-        firsts.append(best.indices[..., 0])
-        seconds.append(best.indices[..., 1])
-    return torch.cat(dists), torch.cat(firsts), torch.cat(seconds)
+        wc = wT[e0 : e0 + chunk]
+        d2 = (wc[:, 0, None, :] - thT[0][None, :, None]).square()  # (c, B, R), the sum over joints in order
+        for j in range(1, n):
+            d2 += (wc[:, j, None, :] - thT[j][None, :, None]).square()
+        best = d2.topk(2, dim=-1, largest=False)
+        quant.append(best.values[..., 0].clamp_min(0).sqrt().mean(-1))
+        first, second = best.indices[..., 0], best.indices[..., 1]
+        apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (c, B)
+        topo.append(apart.to(w.dtype).mean(-1))
+    return _members_out(lattice, torch.cat(quant)), _members_out(lattice, torch.cat(topo))
 
 
-@torch.no_grad()
 def quantization_error(lattice: ExtendedKohonenMap, theta: Tensor) -> Tensor:
-    """The quantization error ⟨‖θ − w_s‖⟩ over evaluation points θ (B, n) [rad]: how far,
-    in joint space, a configuration lies from its winning site. (E,) per member (a 0-d
-    tensor for a single lattice)."""
-    dist, _, _ = _best_two(lattice, theta)
-    return _members_out(lattice, dist.mean(-1))
+    """The quantization error ⟨‖θ − w_s‖⟩ over evaluation points θ (B, n) [rad]; see
+    :func:`map_quality`."""
+    return map_quality(lattice, theta)[0]
 
 
-@torch.no_grad()
 def topographic_error(lattice: ExtendedKohonenMap, theta: Tensor) -> Tensor:
-    """The topographic error: the fraction of evaluation points θ (B, n) whose best and
-    second-best sites are not lattice neighbours (their grid coordinates differ by more than
-    1 along some axis, Chebyshev distance > 1). 0 for a map that is ordered everywhere. (E,)
-    per member (a 0-d tensor for a single lattice)."""
-    _, first, second = _best_two(lattice, theta)
-    grid = lattice.grid.to(first.device)
-    apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (E, B)
-    return _members_out(lattice, apart.to(lattice.dtype).mean(-1))
+    """The fraction of evaluation points θ (B, n) whose two best sites are not lattice
+    neighbours; see :func:`map_quality`."""
+    return map_quality(lattice, theta)[1]

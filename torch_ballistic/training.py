@@ -125,6 +125,8 @@ class Evaluation:
     train_velocity_error: torch.Tensor | None  # (E,) mean ‖v − u‖ of the trials since the last one
     skipped: torch.Tensor  # (E,) trials skipped so far by the ‖v‖² rule
     schedule: dict[str, torch.Tensor]  # eps, eps_out, sigma, sigma_out (E,) at this trial
+    quantization_error: torch.Tensor | None = None  # (E,) ⟨‖θ − w_s‖⟩ [rad] (every map_every trials)
+    topographic_error: torch.Tensor | None = None  # (E,) fraction of points whose two best sites are apart
 
 
 @dataclass
@@ -250,6 +252,7 @@ class Trainer:
             since_eval=torch.zeros(E, dtype=self.dtype, device=self.device),
         )
         self._pending_eval = False  # an evaluation is due at this trial
+        self._map_points: torch.Tensor | None = None  # the map-quality evaluation set, made when first needed
         self.timing.startup = time.perf_counter() - t0
 
     @property
@@ -311,7 +314,7 @@ class Trainer:
 
     def evaluate(self) -> Evaluation:
         """Measure the lattice now: velocity error and site errors (one physics pass)."""
-        from .metrics import impulse_matrices, site_errors, velocity_error
+        from .metrics import impulse_matrices, map_quality, site_errors, velocity_error
 
         t0 = time.perf_counter()
         lat = self.lattice
@@ -328,6 +331,13 @@ class Trainer:
                 name: torch.as_tensor(sched(t), dtype=torch.float64).expand(E) for name, sched in self.schedules.items()
             },
         )
+        cfg = self.config
+        if self.trial % cfg.map_every == 0 or self.trial in cfg.figures_at or self.trial == cfg.trials:
+            if self._map_points is None:
+                from .metrics import map_points
+
+                self._map_points = map_points(self.arm, self.table)  # the fixed evaluation set (4 096 points)
+            ev.quantization_error, ev.topographic_error = map_quality(lat, self._map_points)
         self.timing.evaluation += time.perf_counter() - t0
         return ev
 
@@ -475,6 +485,8 @@ class Trainer:
                 "site_error_max": ev.site_errors.amax(-1).tolist(),
                 "train_velocity_error": None if tve is None else tve.tolist(),
                 "skipped": ev.skipped.tolist(),
+                "quantization_error": None if ev.quantization_error is None else ev.quantization_error.tolist(),
+                "topographic_error": None if ev.topographic_error is None else ev.topographic_error.tolist(),
             }
         )
 
