@@ -75,6 +75,10 @@ def test_event_files_hold_every_tag(short_run):
     assert values[-1] < values[0]
     assert "config/text_summary" in tags["tensors"]  # the configuration as text
     assert "_hparams_/experiment" in acc.PluginTagToContent("hparams")  # and as hparams
+    # map quality at trial 0 (a figure trial) and the end (map_every = 1000 > 300 trials)
+    assert [e.step for e in acc.Scalars("map/topographic_error")] == [0, 300]
+    topo = [e.value for e in acc.Scalars("map/topographic_error")]
+    assert topo[-1] < topo[0]  # the map unfolded
 
 
 @pytest.mark.slow
