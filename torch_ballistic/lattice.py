@@ -48,10 +48,11 @@ def _is_real(x) -> bool:
     return isinstance(x, numbers.Real) and not isinstance(x, bool)
 
 
-def _one_trial(x, dtype, E: int, f: int):
+def _one_trial(x, dtype, E: int, f: int, single: bool = False):
     """A numpy (E|1, f) view of a one-trial-per-member input that the compiled kernels take
     as it is (a C-contiguous CPU tensor of the lattice's dtype, of shape (E, f), (1, f) or
-    (f,), not requiring grad: ``Tensor.numpy`` refuses the others), else None."""
+    (f,) — only (f,) for a ``single`` lattice — not requiring grad: ``Tensor.numpy``
+    refuses the others), else None."""
     try:
         a = x.numpy()
     except (AttributeError, TypeError, RuntimeError):
@@ -59,7 +60,7 @@ def _one_trial(x, dtype, E: int, f: int):
     if a.dtype is not dtype or not a.flags.c_contiguous:
         return None
     shape = a.shape
-    if len(shape) == 2:
+    if len(shape) == 2 and not single:
         return a if shape[1] == f and (shape[0] == E or shape[0] == 1) else None
     if len(shape) == 1 and shape[0] == f:
         return a.reshape(1, f)
@@ -356,9 +357,15 @@ class ExtendedKohonenMap(nn.Module):
         to (E, R, out·vel), padded shape, numpy dtype); None where the kernels cannot take
         them (not contiguous float32/float64 CPU tensors, or requiring grad) or are off."""
         w, A = self._buffers["w"], self._buffers["A"]
-        key = (w.data_ptr(), A.data_ptr(), w.dtype, tuple(w.shape), w.stride(), tuple(A.shape), A.stride())
         cache = self.__dict__.get("_views_cache")
-        if cache is None or cache[0] is not w or cache[1] is not A or cache[2] != key:
+        if (
+            cache is None
+            or cache[0] is not w
+            or cache[1] is not A
+            or cache[2] != w.data_ptr()  # the same tensors can get new storage (.data = …)
+            or cache[3] != A.data_ptr()
+            or cache[4] != w.shape
+        ):
             views = None
             ok = w.is_cpu and A.is_cpu and w.dtype in _KERNEL_DTYPES and A.dtype is w.dtype
             ok = ok and w.is_contiguous() and A.is_contiguous() and not (w.requires_grad or A.requires_grad)
@@ -366,9 +373,10 @@ class ExtendedKohonenMap(nn.Module):
                 E, R = self._E, self.n_sites
                 w_np = w.numpy().reshape(E, R, -1)
                 views = (w_np, A.numpy().reshape(E, R, -1), self._shape3(), w_np.dtype)
-            cache = (w, A, key, views)
+            cache = (w, A, w.data_ptr(), A.data_ptr(), w.shape, views)
             self.__dict__["_views_cache"] = cache
-        return cache[3] if cache[3] is not None and _compiled.available() else None
+        views = cache[5]
+        return views if views is not None and _compiled.available() else None
 
     def _shape3(self):
         """The lattice shape padded to 3 axes, as the kernels take it."""
@@ -863,14 +871,17 @@ class ExtendedKohonenMap(nn.Module):
             τ = A_s u [N·m·s]: (..., out_features) for a single lattice, (..., E,
             out_features) for an ensemble.
         """
-        if theta.__class__ is Tensor and u.__class__ is Tensor:
-            n, k = self.in_features, self.velocity_features
-            if self.ensemble is None:
-                if theta.shape == (n,) and u.shape == (k,):  # one trial of a single lattice: the lean path
-                    return self._forward_members(theta, u, squeeze=True)
-            elif theta.ndim <= 2 and u.ndim <= 2 and theta.shape[-1] == n and u.shape[-1] == k:
-                if (theta.ndim == 1 or theta.shape[0] in (1, self._E)) and (u.ndim == 1 or u.shape[0] in (1, self._E)):
-                    return self._forward_members(theta, u)  # one trial per member: the lean path
+        views = self._views()
+        if views is not None:  # one trial (per member) on the CPU: straight to the kernel
+            E, dtype, single = self._E, views[3], self.ensemble is None
+            th = _one_trial(theta, dtype, E, self.in_features, single)
+            uu = _one_trial(u, dtype, E, self.velocity_features, single) if th is not None else None
+            if uu is not None:
+                K = _compiled.kernels()
+                tau = K.np.empty((E, self.out_features), dtype=dtype)
+                if not K.forward_one(views[0], views[1], th, uu, tau):
+                    self._check_values({"theta": theta}, {})
+                return torch.from_numpy(tau[0] if single else tau)
         th = self._members_first(theta, "theta", self.in_features, "joint")
         uu = self._members_first(u, "u", self.velocity_features, "velocity")
         if self.ensemble is None:
@@ -918,6 +929,24 @@ class ExtendedKohonenMap(nn.Module):
 
         Nothing is written unless every check passes.
         """
+        views = None
+        if type(eps) is float and type(eps_out) is float and type(sigma) is float and type(sigma_out) is float:
+            views = self._views()
+        if views is not None:  # one trial (per member), python-number parameters: straight to the kernel
+            E, dtype, single, k = self._E, views[3], self.ensemble is None, self.velocity_features
+            th = _one_trial(theta, dtype, E, self.in_features, single)
+            uu = _one_trial(u, dtype, E, k, single)
+            ta = _one_trial(tau, dtype, E, self.out_features, single)
+            vv = _one_trial(v, dtype, E, k, single)
+            if th is not None and uu is not None and ta is not None and vv is not None:
+                K = _compiled.kernels()
+                skipped = K.np.empty(E, dtype=K.np.bool_)
+                # the kernel checks the parameters' ranges too; on a failed check the general path says why
+                status = K.update_scalars(
+                    views[0], views[1], th, uu, ta, vv, eps, eps_out, sigma, sigma_out, views[2], skipped, validate
+                )
+                if status == _compiled.OK:
+                    return torch.from_numpy(skipped.reshape(()) if single else skipped)
         if self.ensemble is not None:
             return self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
                                         sigma_out=sigma_out, validate=validate)  # fmt: skip
