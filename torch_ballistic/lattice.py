@@ -438,17 +438,6 @@ class ExtendedKohonenMap(nn.Module):
         Returns:
             (E, *broadcast(batch, batch_u), out_features) torques τ = A_s u [N·m·s].
         """
-        views = self._views()
-        if views is not None:  # one trial per member on the CPU: straight to the kernel
-            E, dtype = self._E, views[3]
-            th = _one_trial(theta, dtype, E, self.in_features)
-            uu = _one_trial(u, dtype, E, self.velocity_features)
-            if th is not None and uu is not None:
-                K = _compiled.kernels()
-                tau = K.np.empty((E, self.out_features), dtype=dtype)
-                if not K.forward_one(views[0], views[1], th, uu, tau):
-                    self._check_values({"theta": theta}, {})
-                return torch.from_numpy(tau[0] if squeeze else tau)
         theta = self._batched(theta, "theta", self.in_features, "joint")
         u = self._batched(u, "u", self.velocity_features, "velocity")
         batch, batch_u = theta.shape[1:-1], u.shape[1:-1]
@@ -565,25 +554,6 @@ class ExtendedKohonenMap(nn.Module):
 
         Nothing is written unless every check passes.
         """
-        views = None
-        if type(eps) is float and type(eps_out) is float and type(sigma) is float and type(sigma_out) is float:
-            views = self._views()
-        if views is not None:  # one trial per member, python-number parameters: straight to the kernel
-            E, dtype, k = self._E, views[3], self.velocity_features
-            th = _one_trial(theta, dtype, E, self.in_features)
-            uu = _one_trial(u, dtype, E, k)
-            ta = _one_trial(tau, dtype, E, self.out_features)
-            vv = _one_trial(v, dtype, E, k)
-            if th is not None and uu is not None and ta is not None and vv is not None:
-                K = _compiled.kernels()
-                skipped = K.np.empty(E, dtype=K.np.bool_)
-                w_np, A_np, shape3, _ = views
-                # the kernel checks the parameters' ranges too; on a failed check the general path says why
-                status = K.update_scalars(
-                    w_np, A_np, th, uu, ta, vv, eps, eps_out, sigma, sigma_out, shape3, skipped, validate
-                )
-                if status == _compiled.OK:
-                    return torch.from_numpy(skipped.reshape(()) if squeeze else skipped)
         with torch.no_grad():
             skipped = self._update_general(theta, u, tau, v, eps, eps_out, sigma, sigma_out, validate)
         return skipped[0] if squeeze else skipped
