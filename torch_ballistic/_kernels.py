@@ -75,41 +75,53 @@ def all_finite(x):
     return True
 
 
+inline = njit(cache=True, nogil=True, error_model="numpy", boundscheck=False, inline="always")
+
+
+@inline
+def lerp(x, t, wt):
+    """x + wt (t − x) with torch.lerp's two forms (each exact at its end)."""
+    small = x + wt * (t - x)
+    large = t - (t - x) * (1.0 - wt)
+    return small if wt < 0.5 else large
+
+
+@inline
+def row_weights(h01, f2, lo2, width, out):
+    """out[i] = h01 f2[lo2 + i] for one row of the box, 0 below the floor."""
+    for i in range(width):
+        wt = h01 * f2[lo2 + i]
+        out[i] = wt if wt >= _WEIGHT_FLOOR else 0.0
+
+
 @jit
-def blend_rows(X, f, target, box, fac, scale, shape, wexp, texp):
-    """x_r ← x_r + scale h_rs (target − x_r) for the sites r of the box, h_rs = Π_a fac[a, r_a];
-    torch.lerp's two forms (each exact at its end), weights below the floor taken as 0.
+def blend_rows(X, f, target, box, fac, scale, shape, weight, wexp, texp):
+    """x_r ← x_r + scale h_rs (target − x_r) for the sites r of the box, h_rs = Π_a fac[a, r_a]
+    (:func:`lerp`, weights below the floor taken as 0).
 
     X: (R·f,) the flat (R, f) array of one member, site after site. Along the last lattice
     axis the box's sites are one contiguous block of X, updated in one loop that the
-    compiler vectorizes, with the weights and targets laid out like it (wexp, texp: scratch
-    of n2·f)."""
+    compiler vectorizes, with the weights and targets laid out like it (weight: scratch of
+    n2; wexp, texp: scratch of n2·f)."""
     n1, n2 = shape[1], shape[2]
     lo0, hi0, lo1, hi1, lo2, hi2 = box
     f0, f1, f2 = fac[0], fac[1], fac[2]
-    width = (hi2 - lo2) * f
-    for i in range(hi2 - lo2):
+    sites = hi2 - lo2
+    width = sites * f
+    for i in range(sites):
         for j in range(f):
             texp[i * f + j] = target[j]
-    tv = texp[:width]
-    wv = wexp[:width]
+    tv, wv = texp[:width], wexp[:width]
     for i0 in range(lo0, hi0):
         for i1 in range(lo1, hi1):
-            h01 = scale * f0[i0] * f1[i1]
-            for i in range(hi2 - lo2):
-                wt = h01 * f2[lo2 + i]
-                wt = wt if wt >= _WEIGHT_FLOOR else 0.0
+            row_weights(scale * f0[i0] * f1[i1], f2, lo2, sites, weight)
+            for i in range(sites):
                 for j in range(f):
-                    wexp[i * f + j] = wt
+                    wexp[i * f + j] = weight[i]
             start = ((i0 * n1 + i1) * n2 + lo2) * f
             row = X[start : start + width]  # 0-based views: this loop vectorizes
             for i in range(width):
-                wt = wv[i]
-                t = tv[i]
-                x = row[i]
-                small = x + wt * (t - x)
-                large = t - (t - x) * (1.0 - wt)
-                row[i] = small if wt < 0.5 else large
+                row[i] = lerp(row[i], tv[i], wv[i])
 
 
 @jit
@@ -125,20 +137,13 @@ def blend_rows_soa(XT, target, box, fac, scale, shape, weight):
     wv = weight[:width]
     for i0 in range(lo0, hi0):
         for i1 in range(lo1, hi1):
-            h01 = scale * f0[i0] * f1[i1]
-            for i in range(width):
-                wt = h01 * f2[lo2 + i]
-                wv[i] = wt if wt >= _WEIGHT_FLOOR else 0.0
+            row_weights(scale * f0[i0] * f1[i1], f2, lo2, width, weight)
             start = (i0 * n1 + i1) * n2 + lo2
             for j in range(f):
                 t = target[j]
                 row = XT[j, start : start + width]  # 0-based views: this loop vectorizes
                 for i in range(width):
-                    wt = wv[i]
-                    x = row[i]
-                    small = x + wt * (t - x)
-                    large = t - (t - x) * (1.0 - wt)
-                    row[i] = small if wt < 0.5 else large
+                    row[i] = lerp(row[i], t, wv[i])
 
 
 @jit
@@ -187,25 +192,25 @@ def rule(w_e, A_e, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, sc
     """(13.5)–(13.7) for winner s of one member, in place; returns the skip flag.
 
     w_e: (R·n,) and A_e: (R·m·k,) the member's w (R, n) and A (R, m, k), flat."""
-    fac, fac_out, A_star, wexp, texp, _ = scratch
+    fac, fac_out, A_star, wexp, texp, _, weight = scratch
     n, mk = theta_t.shape[0], A_star.shape[0]
     skipped = a_star(A_e[s * mk : (s + 1) * mk], tau, v, eps_out, A_star)
     box, f, box_out, f_out = boxes(s, sigma, sigma_out, shape, fac, fac_out)
-    blend_rows(w_e, n, theta_t, box, f, eps, shape, wexp, texp)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
-    blend_rows(A_e, mk, A_star, box_out, f_out, 1.0, shape, wexp, texp)  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
+    blend_rows(w_e, n, theta_t, box, f, eps, shape, weight, wexp, texp)  # (13.6) w_r ← w_r + ε h_rs (θ − w_r)
+    blend_rows(A_e, mk, A_star, box_out, f_out, 1.0, shape, weight, wexp, texp)  # (13.7) A_r ← A_r + h′_rs (A* − A_r)
     return skipped
 
 
 @jit
 def rule_site_last(wT, AT, s, theta_t, tau, v, eps, eps_out, sigma, sigma_out, shape, scratch):
     """:func:`rule` on site-last copies wT (n, R), AT (m·k, R): the same bits."""
-    fac, fac_out, A_star, wexp, _, A_s = scratch
+    fac, fac_out, A_star, _, _, A_s, weight = scratch
     for c in range(A_s.shape[0]):
         A_s[c] = AT[c, s]
     skipped = a_star(A_s, tau, v, eps_out, A_star)
     box, f, box_out, f_out = boxes(s, sigma, sigma_out, shape, fac, fac_out)
-    blend_rows_soa(wT, theta_t, box, f, eps, shape, wexp)  # (13.6)
-    blend_rows_soa(AT, A_star, box_out, f_out, 1.0, shape, wexp)  # (13.7)
+    blend_rows_soa(wT, theta_t, box, f, eps, shape, weight)  # (13.6)
+    blend_rows_soa(AT, A_star, box_out, f_out, 1.0, shape, weight)  # (13.7)
     return skipped
 
 
@@ -220,6 +225,7 @@ def make_scratch(shape, n, m, k):
         np.empty(shape[2] * f),
         np.empty(shape[2] * f),
         np.empty(m * k),
+        np.empty(shape[2]),
     )
 
 
