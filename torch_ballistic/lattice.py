@@ -347,11 +347,6 @@ class ExtendedKohonenMap(nn.Module):
             return False
         return all(t.device.type == "cpu" for t in tensors)
 
-    def _A_flat(self):
-        """A as the kernels take it: an (E, R, out·vel) numpy view of the buffer."""
-        A = self._buffers["A"]
-        return A.numpy().reshape(self._E, self.n_sites, -1)
-
     def _views(self):
         """The kernels' view of the buffers, cached while the buffers stay: (w, A flattened
         to (E, R, out·vel), padded shape, numpy dtype); None where the kernels cannot take
@@ -410,7 +405,7 @@ class ExtendedKohonenMap(nn.Module):
             batch = theta.shape[1:-1]
             th = theta.reshape(theta.shape[0], -1, self.in_features).contiguous()
             out = torch.empty(self._E, th.shape[1], dtype=torch.int64)
-            if not _compiled.kernels().winners(self._wE.numpy(), th.numpy(), out.numpy()):
+            if not _compiled.kernels().winners(self._views()[0], th.numpy(), out.numpy()):
                 self._check_values({"theta": theta}, {})
             return out.reshape(self._E, *batch)
         self._check_values({"theta": theta}, {})
@@ -449,7 +444,8 @@ class ExtendedKohonenMap(nn.Module):
             th = theta.reshape(theta.shape[0], -1, self.in_features).contiguous()
             uu = u.reshape(u.shape[0], -1, self.velocity_features).contiguous()
             tau = torch.empty(self._E, th.shape[1], self.out_features, dtype=self.dtype)
-            if not _compiled.kernels().forward(self._wE.numpy(), self._A_flat(), th.numpy(), uu.numpy(), tau.numpy()):
+            w_np, A_np = self._views()[:2]
+            if not _compiled.kernels().forward(w_np, A_np, th.numpy(), uu.numpy(), tau.numpy()):
                 self._check_values({"theta": theta}, {})
             tau = tau.reshape(self._E, *batch, self.out_features)
             return tau[0] if squeeze else tau
@@ -576,8 +572,7 @@ class ExtendedKohonenMap(nn.Module):
             table = _param_table(K.np, (eps, eps_out, sigma, sigma_out))  # (E|1, 4)
             skipped = torch.empty(self._E, dtype=torch.bool)
             status = K.update(
-                w.numpy(),
-                self._A_flat(),
+                *self._views()[:2],
                 theta.contiguous().numpy(),
                 u.contiguous().numpy(),
                 tau.contiguous().numpy(),
@@ -725,8 +720,7 @@ class ExtendedKohonenMap(nn.Module):
             K = _compiled.kernels()
             kernel = K.learn_parallel if E > 1 and _compiled.threads() > 1 else K.learn_serial
             status = kernel(
-                w.numpy(),
-                self._A_flat(),
+                *self._views()[:2],
                 theta.contiguous().numpy(),
                 u.contiguous().numpy(),
                 P.contiguous().numpy(),
