@@ -161,3 +161,20 @@ class FakeTable:
         uv = torch.rand(n, 2, generator=generator, dtype=dtype, device=device)
         x, y = -0.25 + 0.5 * uv[:, 0], 0.1 + 0.8 * uv[:, 1]
         return torch.stack([x, y, torch.zeros_like(x)], dim=-1)
+
+
+def after_learn_calls(monkeypatch, action) -> None:
+    """Patch ``ExtendedKohonenMap.learn_`` so that ``action(n)`` runs after its n-th call
+    returns (n = 1, 2, …): a trial-count hook for interrupting a run at a known point."""
+    from torch_ballistic.lattice import ExtendedKohonenMap
+
+    learn = ExtendedKohonenMap.learn_
+    calls = {"n": 0}
+
+    def learn_then_act(self, *args, **kwargs):
+        out = learn(self, *args, **kwargs)
+        calls["n"] += 1
+        action(calls["n"])
+        return out
+
+    monkeypatch.setattr(ExtendedKohonenMap, "learn_", learn_then_act)

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from arms import after_learn_calls
 
 import train
 from torch_ballistic import checkpoints, dashboard
-from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.runs import LOCK_NAME, RunFolderError, RunLock, safe_name
 from torch_ballistic.training import load_checkpoint
 
@@ -202,17 +202,7 @@ def test_a_signal_during_the_last_evaluation_finishes_the_run(tmp_path, monkeypa
 def test_ctrl_c_stops_within_a_stretch_not_an_evaluation_interval(tmp_path, monkeypatch):
     """With one evaluation interval for the whole run, Ctrl-C still stops after the
     current stretch (at most one physics block of 1 024 trials)."""
-    learn = ExtendedKohonenMap.learn_
-    calls = {"n": 0}
-
-    def learn_then_interrupt(self, *args, **kwargs):
-        out = learn(self, *args, **kwargs)
-        calls["n"] += 1
-        if calls["n"] == 1:
-            os.kill(os.getpid(), signal.SIGINT)
-        return out
-
-    monkeypatch.setattr(ExtendedKohonenMap, "learn_", learn_then_interrupt)
+    after_learn_calls(monkeypatch, lambda n: n == 1 and os.kill(os.getpid(), signal.SIGINT))
     argv = ["--trials", "200000", "--eval-every", "200000", "--set", "figures_at=()", "--set", "shape=(4,4)",
             "--logdir", str(tmp_path), "--name", "c", "--no-progress"]  # fmt: skip
     assert train.main(argv) == 130

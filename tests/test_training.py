@@ -6,6 +6,7 @@ import os
 
 import pytest
 import torch
+from arms import after_learn_calls
 
 from torch_ballistic import compiled, training
 from torch_ballistic.arm import Arm, Table
@@ -249,17 +250,12 @@ def test_ctrl_c_waits_for_the_end_of_a_stretch(monkeypatch, at_calls):
     cfg = small(trials=3000, eval_every=100, block=320)
     full = Trainer(cfg).run()
     tr = Trainer(cfg)
-    learn = ExtendedKohonenMap.learn_
-    calls = {"n": 0}
 
-    def learn_then_interrupt(self, *args, **kwargs):
-        out = learn(self, *args, **kwargs)
-        calls["n"] += 1
-        if calls["n"] in at_calls:
+    def interrupt(n):
+        if n in at_calls:
             os.kill(os.getpid(), signal.SIGINT)  # arrives before the stretch's bookkeeping
-        return out
 
-    monkeypatch.setattr(ExtendedKohonenMap, "learn_", learn_then_interrupt)
+    after_learn_calls(monkeypatch, interrupt)
     interrupts = 0
     while tr.trial < cfg.trials:
         try:
@@ -353,17 +349,12 @@ def test_an_interrupt_right_after_the_kernel_keeps_the_trainer_consistent(monkey
     cfg = small(trials=900, eval_every=300, block=320)
     full = Trainer(cfg).run()
     tr = Trainer(cfg)
-    learn = ExtendedKohonenMap.learn_
-    calls = {"n": 0}
 
-    def learn_then_raise(self, *args, **kwargs):
-        out = learn(self, *args, **kwargs)
-        calls["n"] += 1
-        if calls["n"] == 2:
+    def interrupt(n):
+        if n == 2:
             raise KeyboardInterrupt
-        return out
 
-    monkeypatch.setattr(ExtendedKohonenMap, "learn_", learn_then_raise)
+    after_learn_calls(monkeypatch, interrupt)
     with pytest.raises(KeyboardInterrupt):
         tr.run()
     assert tr.trial == 320  # the first two stretches (300 + 20 trials) ran and are counted
