@@ -518,11 +518,16 @@ def test_bad_forward_inputs():
 
 def test_state_dict_round_trip_and_shape_mismatch():
     lat = random_lattice((3, 5), ensemble=2, seed=24)
+    lat.g.normal_(generator=torch.Generator().manual_seed(3))
     state = lat.state_dict()
-    assert set(state) == {"w", "A", "grid"}
+    assert set(state) == {"w", "A", "g", "grid"}
     other = ExtendedKohonenMap((3, 5), ensemble=2)
     other.load_state_dict(state)
-    assert torch.equal(other.w, lat.w) and torch.equal(other.A, lat.A)
+    assert torch.equal(other.w, lat.w) and torch.equal(other.A, lat.A) and torch.equal(other.g, lat.g)
+    # a state saved before the lattice held g loads with no compensation learned
+    old = {k: v for k, v in state.items() if k != "g"}
+    other.load_state_dict(old)
+    assert torch.equal(other.w, lat.w) and not other.g.any()
     theta = torch.randn(2, 3, dtype=F64)
     assert torch.equal(other(theta, theta), lat(theta, theta))
     with pytest.raises(RuntimeError, match=r"lattice grid mismatch"):

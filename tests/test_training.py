@@ -170,9 +170,9 @@ def test_skip_rule_is_counted():
 
 
 @pytest.mark.slow
-def test_pulse_physics_runs_and_learns():
-    cfg = small(trials=60, eval_every=30, physics="pulse", pulse_duration=1e-3)
-    tr = Trainer(cfg).run()
+def test_pulse_plant_without_gravity_runs_and_learns_like_the_impulse_model():
+    cfg = small(trials=60, eval_every=30, plant="pulse", pulse_duration=1e-3)
+    tr = Trainer(cfg, arm=Arm.default(dtype=torch.float64, gravity=(0.0, 0.0, 0.0))).run()
     ref = Trainer(small(trials=60, eval_every=30)).run()
     # a finite pulse is close to the impulse model: the lattices stay close on the whole
     assert float((tr.lattice.A - ref.lattice.A).abs().mean()) < 0.02
@@ -187,7 +187,12 @@ def test_pulse_physics_runs_and_learns():
     [
         ("trials", 0, "trials must be an int > 0"),
         ("eps_i", 1.5, r"eps_i must be a number in \[0, 1\]"),
-        ("physics", "euler", "physics must be 'impulse' or 'pulse'"),
+        ("plant", "euler", "plant must be one of 'impulse', 'pulse', 'mujoco'"),
+        ("pulse_duration", 0.0, r"pulse_duration must be a finite number > 0 \[s\]"),
+        ("hold_time", -0.02, r"hold_time must be a finite number > 0 \[s\]"),
+        ("sensor_noise", -0.1, r"sensor_noise must be a finite number >= 0 \[m/s\]"),
+        ("learn_gravity", "yes", "learn_gravity must be True or False"),
+        ("physics", "impulse", "its 'physics' field was replaced by 'plant'"),
         ("sigma_out_i", (0.5, -1.0), "sigma_out_i must be a number >= 0 or a tuple of them"),
         ("shape", (0, 3), "shape must be 1 to 3 positive ints"),
         ("shape", 10, "shape must be 1 to 3 positive ints"),

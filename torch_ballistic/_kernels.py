@@ -425,3 +425,50 @@ def best_two(w, theta, dist, first, second):
             dist[e, b] = math.sqrt(d1)
             first[e, b] = s1
             second[e, b] = s2
+
+
+@jit
+def update_gravity(w, A, g, theta, drift, params, inv_hold, shape, validate):
+    """The gravity-compensation rule (docs/science.md §7) for one trial per member, in place:
+    s the winner of θ, g* = g_s − ε′ A_s v_h / T_h, g_r ← g_r + h′_rs (g* − g_r).
+
+    w (E, R, n), A (E, R, m·k), g (E, R, m); theta (E|1, n), drift (E|1, k) the drift v_h;
+    params (E|1, 2) ε′, σ′; inv_hold = 1 / T_h. Returns a status (nothing written unless OK)."""
+    E, m = g.shape[0], g.shape[2]
+    k = drift.shape[1]
+    for e in range(params.shape[0]):
+        eo, so = params[e, 0], params[e, 1]
+        if not (math.isfinite(eo) and math.isfinite(so) and eo >= 0.0 and so >= 0.0):
+            return BAD_PARAMETER
+    if validate and not (all_finite(theta) and all_finite(drift)):
+        return BAD_INPUT
+    scratch = make_scratch(shape, w.shape[2], m, 1)
+    fac, weight, wexp, texp = scratch[0], scratch[6], scratch[3], scratch[4]
+    g_star = np.empty(m)
+    for e in range(E):
+        th = theta[e if theta.shape[0] > 1 else 0]
+        v_h = drift[e if drift.shape[0] > 1 else 0]
+        p = params[e if params.shape[0] > 1 else 0]
+        s = winner(w[e], th)
+        gain = p[0] * inv_hold  # ε′ / T_h
+        for i in range(m):
+            x = 0.0
+            for j in range(k):
+                x += A[e, s, i * k + j] * v_h[j]
+            g_star[i] = g[e, s, i] - gain * x
+        box = factors(p[1], s, shape, fac)
+        blend_rows(g[e].reshape(-1), m, g_star, box, fac, 1.0, shape, weight, wexp, texp)
+    return OK
+
+
+@jit
+def hold_one(w, g, theta, out):
+    """out[e] = g[e, s] for the winner s of member e at theta (E|1, n); False (nothing
+    written) if θ is not finite."""
+    if not all_finite(theta):
+        return False
+    for e in range(out.shape[0]):
+        s = winner(w[e], theta[e if theta.shape[0] > 1 else 0])
+        for i in range(out.shape[1]):
+            out[e, i] = g[e, s, i]
+    return True

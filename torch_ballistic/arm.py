@@ -434,11 +434,13 @@ class Arm:
         t_end: float | None = None,
         steps_per_pulse: int = 16,
         dt: float | None = None,
+        hold: torch.Tensor | Callable[[torch.Tensor], torch.Tensor] | None = None,
     ) -> dynamics.Trajectory:
         """Integrate the full equations of motion (13.1) through a finite pulse.
 
         A constant torque τ/Δt acts for t ∈ [0, Δt] (so its impulse is τ), then the
-        arm moves freely under gravity until ``t_end``.  Classical Runge–Kutta.
+        arm moves freely under gravity until ``t_end``; a holding torque τ_hold acts
+        throughout if given.  Classical Runge–Kutta.
 
         Args:
             theta: (..., n) start configuration; tau: (..., n) pulse [N·m·s].
@@ -447,6 +449,8 @@ class Arm:
             t_end: end time [s], ≥ Δt (default Δt: stop when the pulse ends).
             steps_per_pulse: RK4 steps during the pulse.
             dt: step of the free phase (default Δt / steps_per_pulse).
+            hold: τ_hold [N·m]: a (..., n) tensor, or a function of the configuration
+                (B, n) → (B, n) (B the flattened batch) evaluated at every stage.
         Returns:
             :class:`~torch_ballistic.dynamics.Trajectory` with t (T,), theta and
             dtheta (T, ..., n), tip and tip_velocity (T, ..., 3).
@@ -454,7 +458,12 @@ class Arm:
         n = self.n_joints
         if dtheta is None:
             dtheta = torch.zeros_like(theta) if isinstance(theta, torch.Tensor) else theta
-        batch, (th, ta, dth) = self._broadcast((theta, "theta", n), (tau, "tau", n), (dtheta, "dtheta", n))
+        named = [(theta, "theta", n), (tau, "tau", n), (dtheta, "dtheta", n)]
+        if isinstance(hold, torch.Tensor):
+            named.append((hold, "hold", n))
+        elif hold is not None and not callable(hold):
+            raise TypeError(f"hold must be a tensor of torques, a function of θ, or None; got {type(hold).__name__}")
+        batch, (th, ta, dth, *rest) = self._broadcast(*named)
         return dynamics.simulate(
             self.chain,
             self.frames,
@@ -467,7 +476,15 @@ class Arm:
             t_end=t_end,
             steps_per_pulse=steps_per_pulse,
             dt=dt,
+            hold=rest[0] if rest else hold,
         )
+
+    def gravity_torque(self, theta: torch.Tensor) -> torch.Tensor:
+        """g(θ): the joint torques that hold the arm at rest at θ against gravity [N·m].
+
+        Args: theta: (..., n).  Returns: (..., n).
+        """
+        return self.bias_forces(theta, torch.zeros_like(theta) if isinstance(theta, torch.Tensor) else theta)
 
     # ------------------------------------------------------ inverse kinematics
     def inverse_kinematics(

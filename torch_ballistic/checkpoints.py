@@ -20,10 +20,14 @@ import torch
 
 __all__ = ["write_atomic", "write_json_atomic", "save_checkpoint", "load_checkpoint", "CHECKPOINT_FORMAT"]
 
-CHECKPOINT_FORMAT = "torch_ballistic.Trainer/2"
-"""The ``format`` field of checkpoints written now (/2 adds the run id)."""
+CHECKPOINT_FORMAT = "torch_ballistic.Trainer/3"
+"""The ``format`` field of checkpoints written now (/2 added the run id, /3 the plant fields and g)."""
 
-_READABLE_FORMATS = ("torch_ballistic.Trainer/1", CHECKPOINT_FORMAT)
+_READABLE_FORMATS = (
+    "torch_ballistic.Trainer/1",
+    "torch_ballistic.Trainer/2",
+    CHECKPOINT_FORMAT,
+)  # older: refused by name
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[Any], None], binary: bool = True) -> None:

@@ -55,7 +55,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=sorted(PRESETS),
         default="ballistic",
         help="ballistic: Figs 13.1-13.8; no-lateral: Fig 13.9 (sigma'=0); "
-        "lateral-range: Fig 13.10 (alpha=2, sigma'_i in {0.5, 1, 2})",
+        "lateral-range: Fig 13.10 (alpha=2, sigma'_i in {0.5, 1, 2}); beyond the chapter, on the MuJoCo arm "
+        "with 20 ms pulses under gravity: pulse (no compensation), gravity (learned compensation)",
+    )
+    p.add_argument(
+        "--plant",
+        default=None,
+        help="what executes the trials: impulse (the chapter's ideal pulse), pulse (equations of motion in "
+        "torch), mujoco (MuJoCo) (default: the preset's)",
     )
     p.add_argument("--trials", type=int, default=None, help="number of trial movements t_max (default: 10000)")
     p.add_argument("--seeds", type=int, default=1, help="seeds per setting, run together as one ensemble")
@@ -228,6 +235,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
                 device=args.device,
                 dtype=args.dtype,
                 eval_every=args.eval_every,
+                plant=args.plant,
             )
             fields = {k: v for k, v in fields.items() if v is not None}
             over = {**PRESETS[args.preset], "preset": args.preset, **fields, **_overrides(parser, args.set)}
@@ -312,20 +320,29 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
     first, last = trainer.history[0], trainer.history[-1]
     rows = [("member", "velocity error: initial", "final", "site error mean", "max", "quantization", "topographic",
              "skipped")]  # fmt: skip
+    on_plant = last.get("plant_velocity_error") is not None and first.get("plant_velocity_error") is not None
+    if on_plant:
+        rows[0] += ("plant velocity error: initial", "final", "gravity error [N·m]", "drift [m/s]")
     for k, label in enumerate(config.member_labels()):
         quant, topo = last.get("quantization_error"), last.get("topographic_error")
-        rows.append(
-            (
-                label,
-                f"{first['velocity_error'][k]:.4f}",
-                f"{last['velocity_error'][k]:.4f}",
-                f"{last['site_error_mean'][k]:.4f}",
-                f"{last['site_error_max'][k]:.4f}",
-                "-" if quant is None else f"{quant[k]:.4f}",
-                "-" if topo is None else f"{topo[k]:.4f}",
-                f"{last['skipped'][k]}",
-            )
+        row = (
+            label,
+            f"{first['velocity_error'][k]:.4f}",
+            f"{last['velocity_error'][k]:.4f}",
+            f"{last['site_error_mean'][k]:.4f}",
+            f"{last['site_error_max'][k]:.4f}",
+            "-" if quant is None else f"{quant[k]:.4f}",
+            "-" if topo is None else f"{topo[k]:.4f}",
+            f"{last['skipped'][k]}",
         )
+        if on_plant:
+            row += (
+                f"{first['plant_velocity_error'][k]:.4f}",
+                f"{last['plant_velocity_error'][k]:.4f}",
+                f"{last['gravity_error'][k]:.4f}",
+                f"{last['drift'][k]:.4f}",
+            )
+        rows.append(row)
     print(_table(rows))
     tm = trainer.timing
     now = time.perf_counter()
@@ -336,7 +353,8 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         ("compiled kernels", kernels_s),
         ("learning loop", tm.loop),
         ("physics", tm.physics),
-        ("evaluation", tm.evaluation),
+        ("evaluation", tm.evaluation - tm.plant_evaluation),
+        ("evaluation on the plant", tm.plant_evaluation if config.plant != "impulse" else None),
         ("logging and figures", tm.logging),
     ]
     parts = [(name, x) for name, x in parts if x is not None]

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from .lattice import lattice_shape
+from .plants import PLANTS
 from .schedules import ExponentialSchedule
 
 __all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES"]
@@ -49,8 +50,13 @@ class TrainConfig:
     eval_every: int = 100  # trials between evaluations
     n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
     map_every: int = 1000  # trials between map-quality measurements (also at figures_at and the end)
-    physics: str = "impulse"  # "impulse": v = J M⁻¹ τ; "pulse": simulate a finite pulse
-    pulse_duration: float = 1e-3  # Δt of the finite pulse [s] (physics="pulse")
+    plant: str = "impulse"  # what executes a trial: "impulse" (v = J M⁻¹ τ), "pulse" (torch), "mujoco"
+    pulse_duration: float = 0.02  # Δt of the finite pulse [s] (the simulated plants)
+    hold_time: float = 0.02  # T_h: how long the holding torque is read for the drift [s]
+    learn_gravity: bool = False  # learn the holding torques g_r (docs/science.md §7)
+    sensor_noise: float = 0.0  # std of Gaussian noise on every velocity reading [m/s]
+    plant_every: int = 1000  # trials between measurements on the plant (also at the end): 9 360 readings each
+    plant_directions: int = 26  # unit directions u in the plant's velocity error
     block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 16 keeps
     # ensemble members bit-identical to single runs: vectorized math has no tails inside a member)
     dtype: str = "float64"
@@ -92,7 +98,8 @@ class TrainConfig:
         def number(v: Any) -> bool:
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
-        for name in ("trials", "seeds", "eval_every", "n_directions", "block", "map_every"):
+        for name in ("trials", "seeds", "eval_every", "n_directions", "block", "map_every", "plant_every",
+                     "plant_directions"):  # fmt: skip
             pos_int(name)
         need(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", "an int >= 0")
         try:
@@ -100,7 +107,7 @@ class TrainConfig:
         except ValueError:
             ok = False
         need(ok, "shape", "1 to 3 positive ints, e.g. (15, 24)")
-        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f", "pulse_duration"):
+        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f"):
             v = getattr(self, name)
             need(number(v) and v >= 0, name, "a finite number >= 0")
         for name in ("eps_i", "eps_f"):
@@ -113,8 +120,12 @@ class TrainConfig:
             "sigma_out_i",
             "a number >= 0 or a tuple of them",
         )
-        need(self.physics in ("impulse", "pulse"), "physics", "'impulse' or 'pulse'")
-        need(self.physics != "pulse" or self.pulse_duration > 0, "pulse_duration", "> 0 for physics='pulse'")
+        need(self.plant in PLANTS, "plant", "one of " + ", ".join(repr(p) for p in PLANTS))
+        for name in ("pulse_duration", "hold_time"):
+            v = getattr(self, name)
+            need(number(v) and v > 0, name, "a finite number > 0 [s]")
+        need(number(self.sensor_noise) and self.sensor_noise >= 0, "sensor_noise", "a finite number >= 0 [m/s]")
+        need(isinstance(self.learn_gravity, bool), "learn_gravity", "True or False")
         need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
         need(
             isinstance(self.figures_at, tuple) and all(isinstance(t, int) and t >= 0 for t in self.figures_at),
@@ -148,6 +159,12 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
+        if "physics" in d:
+            raise ValueError(
+                "this configuration is of an older form: its 'physics' field was replaced by 'plant' "
+                "(with 'pulse_duration', 'hold_time', 'learn_gravity' and 'sensor_noise'), so a run "
+                "saved with it cannot be continued; start a new run"
+            )
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown configuration keys {unknown}; valid keys are {sorted(names)}")
@@ -167,6 +184,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "no-lateral": {"sigma_out_i": 0.0, "sigma_out_f": 0.0},
     # Fig 13.10: three initial ranges σ′_i from a badly disordered start (α = 2)
     "lateral-range": {"alpha": 2.0, "sigma_out_i": (0.5, 1.0, 2.0)},
+    # beyond the chapter (docs/science.md §7): the `ballistic` schedules on the MuJoCo arm
+    # with 20 ms pulses under gravity; without compensation the map cannot learn …
+    "pulse": {"plant": "mujoco", "pulse_duration": 0.02, "hold_time": 0.02, "learn_gravity": False},
+    # … and with the learned holding torques g_r it does
+    "gravity": {"plant": "mujoco", "pulse_duration": 0.02, "hold_time": 0.02, "learn_gravity": True},
 }
 """Named configurations, after the figures they reproduce (docs/science.md §3)."""
 

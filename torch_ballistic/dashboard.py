@@ -12,7 +12,10 @@ overlays them.  Tags:
 ``train/skipped``                                  trials skipped by the ‖v‖² ≤ 1e-12 rule
 ``schedule/eps`` … ``schedule/sigma_out``          scalars
 ``map/quantization_error``, ``map/topographic_error``  scalars, every ``map_every`` trials
+``eval/gravity_error``, ``eval/drift``,            scalars on a simulated plant, every
+``eval/plant_velocity_error``                      ``plant_every`` trials (docs/science.md §7)
 ``figures/lattice_map``, ``figures/test_movements``, ``figures/error_surface``  images
+``figures/gravity_error_surface``, ``figures/free_flight``  images on a simulated plant (free flight: at the end)
 =================================================  ==========
 
 plus the configuration as hparams and as text.
@@ -58,6 +61,72 @@ def figure_data(trainer: Trainer, member: int, errors: torch.Tensor | None = Non
     if errors is None:
         errors = site_errors(lat, arm)[member]
     return {"tips": tips.cpu(), "v_x": v_x.cpu(), "v_y": v_y.cpu(), "errors": errors.cpu()}
+
+
+FLIGHT_TIME = 0.3  # [s] of free flight in figures/free_flight
+FLIGHT_SPEED = 0.5  # [m/s] desired tip speed of its pulses
+FLIGHT_SITES = (4, 6)  # the grid of sites whose paths it draws (every n-th along each lattice axis)
+
+
+def member_lattice(trainer: Trainer, member: int):
+    """A single-lattice copy of one member (w, A, g)."""
+    from .lattice import ExtendedKohonenMap
+
+    lat = trainer.lattice
+    one = ExtendedKohonenMap(lat.shape, lat.in_features, lat.out_features, velocity_features=lat.velocity_features,
+                             dtype=lat.dtype, device=lat.device)  # fmt: skip
+    for name in ("w", "A", "g"):
+        getattr(one, name).copy_(getattr(lat, name)[member])
+    return one
+
+
+@torch.no_grad()
+def free_flight_paths(trainer: Trainer, member: int) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """figures/free_flight's data: for desired +y and +z velocities of FLIGHT_SPEED at a
+    grid of sites, tip paths (S, T, 3) with the learned compensation and without."""
+    from .plants import free_flight
+
+    lat = member_lattice(trainer, member)
+    d = len(lat.shape)
+    wanted = (*(1,) * max(0, d - 2), *FLIGHT_SITES)[-d:]  # sites per axis
+    keep = torch.ones(lat.n_sites, dtype=torch.bool, device=lat.grid.device)
+    for axis, (n, k) in enumerate(zip(lat.shape, wanted, strict=True)):
+        step = max(1, -(-n // k))
+        keep &= lat.grid[:, axis] % step == step // 2
+    theta = lat.w[keep.nonzero().reshape(-1).to(lat.w.device)]
+    S = theta.shape[0]
+    # one batch: (+y, compensated), (+y, none), (+z, compensated), (+z, none)
+    u = torch.zeros(4, S, 3, dtype=theta.dtype, device=theta.device)
+    u[:2, :, 1] = FLIGHT_SPEED
+    u[2:, :, 2] = FLIGHT_SPEED
+    compensate = torch.tensor([True, False, True, False], device=theta.device).repeat_interleave(S)
+    tips = free_flight(lat, trainer.arm, theta.repeat(4, 1), u.reshape(-1, 3), flight_time=FLIGHT_TIME,
+                       pulse_duration=trainer.config.pulse_duration, compensate=compensate)  # fmt: skip
+    paths = tips.transpose(0, 1).reshape(4, S, -1, 3).cpu()  # (4, S, T, 3)
+    return {"+y": (paths[0], paths[1]), "+z": (paths[2], paths[3])}
+
+
+def gravity_figures(
+    trainer: Trainer, member: int, tips: torch.Tensor, what: str, flight: bool = True
+) -> dict[str, Any]:
+    """figures/gravity_error_surface and (with ``flight``; the logger draws it at the end of
+    the run) figures/free_flight of one member."""
+    cfg, lat = trainer.config, trainer.lattice
+    figs: dict[str, Any] = {}
+    if len(cfg.shape) <= 2:
+        w = lat.w[member]
+        errors = (lat.g[member] - trainer.arm.gravity_torque(w)).norm(dim=-1).cpu()
+        figs["gravity_error_surface"] = plots.error_surface(
+            tips, errors, cfg.shape, trainer.table, title=f"Gravity error {what}",
+            label=r"$\|g_r - g(w_r)\|$ [N·m]",
+        )  # fmt: skip
+    if not flight:
+        return figs
+    figs["free_flight"] = plots.free_flight(
+        free_flight_paths(trainer, member), trainer.table,
+        title=f"Free flight ({FLIGHT_TIME:g} s) {what}",
+    )  # fmt: skip
+    return figs
 
 
 class TensorBoardLogger:
@@ -119,6 +188,10 @@ class TensorBoardLogger:
             if ev.quantization_error is not None:
                 wr.add_scalar("map/quantization_error", float(ev.quantization_error[k]), t)
                 wr.add_scalar("map/topographic_error", float(ev.topographic_error[k]), t)
+            if ev.plant_velocity_error is not None:
+                wr.add_scalar("eval/gravity_error", float(ev.gravity_error[k]), t)
+                wr.add_scalar("eval/drift", float(ev.drift[k]), t)
+                wr.add_scalar("eval/plant_velocity_error", float(ev.plant_velocity_error[k]), t)
         if t in self.figure_at:
             self.figures(trainer, t, ev.site_errors)
 
@@ -142,6 +215,8 @@ class TensorBoardLogger:
                 figs["error_surface"] = plots.error_surface(
                     d["tips"], d["errors"], cfg.shape, trainer.table, title=f"Error surface {what}"
                 )
+            if cfg.plant != "impulse":
+                figs.update(gravity_figures(trainer, k, d["tips"], what, flight=t == cfg.trials))
             for name, fig in figs.items():
                 self.writers[k].add_image(f"figures/{name}", plots.figure_to_array(fig), t, dataformats="HWC")
                 if self.png_dir:
@@ -170,6 +245,10 @@ class TensorBoardLogger:
                 if last.get("quantization_error") is not None:
                     metrics["map/quantization_error"] = last["quantization_error"][k]
                     metrics["map/topographic_error"] = last["topographic_error"][k]
+                if last.get("plant_velocity_error") is not None:
+                    metrics["eval/gravity_error"] = last["gravity_error"][k]
+                    metrics["eval/drift"] = last["drift"][k]
+                    metrics["eval/plant_velocity_error"] = last["plant_velocity_error"][k]
                 for summary in hparams(h, metrics):
                     wr.file_writer.add_summary(summary)
         if cfg.ensemble > 1 and trainer.history:

@@ -209,11 +209,19 @@ class Trajectory:
 
 
 def _rk4_step(
-    chain: Chain, frames: Frames, gravity: torch.Tensor, th: torch.Tensor, dth: torch.Tensor, torque, h: float
+    chain: Chain,
+    frames: Frames,
+    gravity: torch.Tensor,
+    th: torch.Tensor,
+    dth: torch.Tensor,
+    torque,
+    h: float,
+    hold=None,
 ):
     def f(q, qd):
         R, o = frames(q)
-        return qd, forward_dynamics(chain, R, o, qd, torque, gravity)
+        total = torque if hold is None else torque + (hold(q) if callable(hold) else hold)
+        return qd, forward_dynamics(chain, R, o, qd, total, gravity)
 
     k1q, k1v = f(th, dth)
     k2q, k2v = f(th + 0.5 * h * k1q, dth + 0.5 * h * k1v)
@@ -237,12 +245,15 @@ def simulate(
     t_end: float | None = None,
     steps_per_pulse: int = 16,
     dt: float | None = None,
+    hold: torch.Tensor | Callable[[torch.Tensor], torch.Tensor] | None = None,
 ) -> Trajectory:
-    """Integrate (13.1) with torque τ/Δt on [0, Δt], then zero torque to ``t_end``.
+    """Integrate (13.1) with torque τ/Δt + τ_hold on [0, Δt], then τ_hold alone to ``t_end``.
 
     Classical Runge–Kutta: ``steps_per_pulse`` steps during the pulse, then
     steps of ``dt`` (default Δt / steps_per_pulse), the last one shortened to
-    end at ``t_end``.
+    end at ``t_end``. The holding torque τ_hold is a constant (B, n) tensor, or a
+    function of the configuration (B, n) → (B, n) evaluated at every Runge–Kutta
+    stage (e.g. a learned gravity compensation looked up at the current θ).
 
     Args:
         chain: the arm's chain.
@@ -254,6 +265,7 @@ def simulate(
         t_end: end time [s], >= Δt (default Δt).
         steps_per_pulse: RK4 steps during the pulse.
         dt: step of the free phase [s].
+        hold: τ_hold [N·m], constant or a function of θ; default none.
     Returns:
         :class:`Trajectory`.
     """
@@ -274,7 +286,7 @@ def simulate(
     th, dth = theta, dtheta
     torque = tau / pulse_duration
     for i in range(steps_per_pulse):
-        th, dth = _rk4_step(chain, frames, gravity, th, dth, torque, h_pulse)
+        th, dth = _rk4_step(chain, frames, gravity, th, dth, torque, h_pulse, hold)
         times.append((i + 1) * h_pulse)
         ths.append(th)
         dths.append(dth)
@@ -282,7 +294,7 @@ def simulate(
     t = float(pulse_duration)
     for _ in range(n_free):
         h = min(h_free, t_end - t)
-        th, dth = _rk4_step(chain, frames, gravity, th, dth, zero, h)
+        th, dth = _rk4_step(chain, frames, gravity, th, dth, zero, h, hold)
         t += h
         times.append(t)
         ths.append(th)

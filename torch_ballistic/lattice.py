@@ -115,6 +115,8 @@ class ExtendedKohonenMap(nn.Module):
         w: (E, R, in_features) joint configurations w_r [rad].
         A: (E, R, out_features, velocity_features) matrices A_r [kg·m for the
             chapter's arm: torque pulse per velocity].
+        g: (E, R, out_features) holding torques g_r [N·m], the learned gravity
+            compensation (:meth:`update_gravity_`, docs/science.md §7); 0 initially.
         grid: (R, d) int64 lattice coordinates r, row-major over ``shape``.
         grid_dist2: (R, R) ‖r − r′‖² in the floating dtype (not saved; absent,
             i.e. ``None``, for lattices of more than 2048 sites).
@@ -122,7 +124,7 @@ class ExtendedKohonenMap(nn.Module):
     Inputs carry a leading ensemble dimension of size E, or of size 1 that
     broadcasts to every member; a 1-D input (features,) means the same for every
     member. Floating inputs of another dtype or device are cast to the lattice's.
-    Both buffers start at zero: call :meth:`initialize_` (13.8) or fill them.
+    The buffers start at zero: call :meth:`initialize_` (13.8) or fill them.
     """
 
     def __init__(
@@ -162,6 +164,7 @@ class ExtendedKohonenMap(nn.Module):
         factory = {"dtype": dtype, "device": device}
         self.register_buffer("w", torch.zeros(*lead, R, self.in_features, **factory))
         self.register_buffer("A", torch.zeros(*lead, R, self.out_features, self.velocity_features, **factory))
+        self.register_buffer("g", torch.zeros(*lead, R, self.out_features, **factory))
         grid = _grid(self.shape).to(device)
         self.register_buffer("grid", grid)
         dist2 = None
@@ -192,6 +195,12 @@ class ExtendedKohonenMap(nn.Module):
         A = self._buffers["A"]
         return A if self.ensemble is not None else A.unsqueeze(0)
 
+    @property
+    def _gE(self) -> Tensor:
+        """g with a member axis, (E', R, out)."""
+        g = self._buffers["g"]
+        return g if self.ensemble is not None else g.unsqueeze(0)
+
     def members_view(self) -> tuple[Tensor, Tensor]:
         """(w, A) with a member axis whatever the lattice: (E, R, in) and (E, R, out, vel) for
         an ensemble, (1, R, in) and (1, R, out, vel) views of a single lattice's buffers."""
@@ -216,6 +225,9 @@ class ExtendedKohonenMap(nn.Module):
                 f"the grid of this lattice of shape {self.shape} (grid {tuple(self.grid.shape)})"
             )
             return
+        if prefix + "w" in state_dict and prefix + "g" not in state_dict:
+            # a lattice saved before it held g: no compensation learned yet
+            state_dict[prefix + "g"] = torch.zeros_like(self._buffers["g"])
         super()._load_from_state_dict(
             state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         )
@@ -349,26 +361,27 @@ class ExtendedKohonenMap(nn.Module):
 
     def _views(self):
         """The kernels' view of the buffers, cached while the buffers stay: (w, A flattened
-        to (E, R, out·vel), padded shape, numpy dtype); None where the kernels cannot take
+        to (E, R, out·vel), padded shape, numpy dtype, g); None where the kernels cannot take
         them (not contiguous float32/float64 CPU tensors, or requiring grad) or are off."""
-        w, A = self._buffers["w"], self._buffers["A"]
+        w, A, g = self._buffers["w"], self._buffers["A"], self._buffers["g"]
         cache = self.__dict__.get("_views_cache")
         if (
             cache is None
             or cache[0] is not w
             or cache[1] is not A
-            or cache[2] != w.data_ptr()  # the same tensors can get new storage (.data = …)
-            or cache[3] != A.data_ptr()
+            or cache[2] is not g
+            or cache[3] != (w.data_ptr(), A.data_ptr(), g.data_ptr())  # the same tensors can get new storage
             or cache[4] != w.shape
         ):
             views = None
-            ok = w.is_cpu and A.is_cpu and w.dtype in _KERNEL_DTYPES and A.dtype is w.dtype
-            ok = ok and w.is_contiguous() and A.is_contiguous() and not (w.requires_grad or A.requires_grad)
+            ok = w.is_cpu and A.is_cpu and g.is_cpu and w.dtype in _KERNEL_DTYPES and A.dtype is w.dtype
+            ok = ok and g.dtype is w.dtype and w.is_contiguous() and A.is_contiguous() and g.is_contiguous()
+            ok = ok and not (w.requires_grad or A.requires_grad or g.requires_grad)
             if ok:
                 E, R = self._E, self.n_sites
                 w_np = w.numpy().reshape(E, R, -1)
-                views = (w_np, A.numpy().reshape(E, R, -1), self._shape3(), w_np.dtype)
-            cache = (w, A, w.data_ptr(), A.data_ptr(), w.shape, views)
+                views = (w_np, A.numpy().reshape(E, R, -1), self._shape3(), w_np.dtype, g.numpy().reshape(E, R, -1))
+            cache = (w, A, g, (w.data_ptr(), A.data_ptr(), g.data_ptr()), w.shape, views)
             self.__dict__["_views_cache"] = cache
         views = cache[5]
         return views if views is not None and _compiled.available() else None
@@ -932,6 +945,131 @@ class ExtendedKohonenMap(nn.Module):
         return self._update_members(theta, u, tau, v, eps=eps, eps_out=eps_out, sigma=sigma,
                                     sigma_out=sigma_out, validate=validate, squeeze=True)  # fmt: skip
 
+    @torch.no_grad()
+    def hold_torque(self, theta: Tensor) -> Tensor:
+        """The learned holding torque g_s of the winning site [N·m] (docs/science.md §7).
+
+        Args:
+            theta: joint configurations θ [rad], as for :meth:`winner`.
+
+        Returns:
+            g_s: (..., out_features) for a single lattice, (..., E, out_features) for an
+            ensemble.
+        """
+        views = self._views()
+        if views is not None:  # one trial (per member) on the CPU: straight to the kernel
+            E, single = self._E, self.ensemble is None
+            th = _one_trial(theta, views[3], E, self.in_features, single)
+            if th is not None:
+                K = _compiled.kernels()
+                out = K.np.empty((E, self.out_features), dtype=views[3])
+                if not K.hold_one(views[0], views[4], th, out):
+                    self._check_values({"theta": theta}, {})
+                return torch.from_numpy(out[0] if single else out)
+        s = self.winner(theta)
+        if self.ensemble is None:
+            return self._buffers["g"][s]
+        return self._buffers["g"][self._members, s]
+
+    def update_gravity_(self, theta: Tensor, drift: Tensor, *, hold_time: float, eps_out, sigma_out,
+                        validate: bool = True) -> None:  # fmt: skip
+        """One step of the learned gravity compensation, in place (docs/science.md §7).
+
+        The arm rests at θ holding g_s, the winner's torque, for T_h and drifts to the
+        tip velocity v_h. Then
+
+            g* = g_s − ε′ A_s v_h / T_h
+            g_r ← g_r + h′_rs (g* − g_r),    h′_rs = exp(−‖r − s‖² / (2σ′²)),
+
+        i.e. the ballistic map A_s serves as the estimate of M J⁻¹ that turns the drift
+        into the torque missing (at rest v_h ≈ J M⁻¹ (g_s − g(θ)) T_h), spread over the
+        neighbourhood of (13.7). This rule is this project's, not the chapter's; the
+        chapter only proposes learning such torques. w and A are not changed.
+
+        Args:
+            theta: the trial's configuration θ [rad]: (in_features,) for a single
+                lattice; (E, in_features), (1, in_features) or (in_features,) for an
+                ensemble.
+            drift: the drift v_h [m/s], likewise with velocity_features.
+            hold_time: T_h > 0 [s], a python number.
+            eps_out: ε′ ≥ 0, a python number (or, for an ensemble, a tensor of shape (E,)).
+            sigma_out: σ′ ≥ 0 [lattice spacings], likewise.
+            validate: check θ and v_h for non-finite values (and tensor parameters
+                for their ranges); shapes and python numbers are always checked.
+
+        Nothing is written unless every check passes.
+        """
+        if not _is_real(hold_time) or not (math.isfinite(hold_time) and hold_time > 0):
+            raise ValueError(f"hold_time must be a finite number > 0 [s]; got {hold_time!r}")
+        views = self._views() if type(eps_out) is float and type(sigma_out) is float else None
+        if views is not None:  # one trial (per member), python-number parameters: straight to the kernel
+            E, single = self._E, self.ensemble is None
+            th = _one_trial(theta, views[3], E, self.in_features, single)
+            dr = _one_trial(drift, views[3], E, self.velocity_features, single) if th is not None else None
+            if dr is not None:
+                K = _compiled.kernels()
+                table = K.np.array([[eps_out, sigma_out]])
+                status = K.update_gravity(views[0], views[1], views[4], th, dr, table, 1.0 / hold_time, views[2],
+                                          validate)  # fmt: skip
+                if status == _compiled.OK:
+                    return  # on a failed check the general path below says why
+        if self.ensemble is None:
+            for name, x, f in (("theta", theta, self.in_features), ("drift", drift, self.velocity_features)):
+                if isinstance(x, Tensor) and tuple(x.shape) != (f,):
+                    raise ValueError(
+                        f"{name} must have shape ({f},) (one trial of a single lattice); got shape {tuple(x.shape)}"
+                    )
+            for p, pname in ((eps_out, "eps_out"), (sigma_out, "sigma_out")):
+                if isinstance(p, Tensor) and p.numel() != 1:
+                    raise ValueError(
+                        f"{pname} of a single lattice must be a number; got a tensor of shape {tuple(p.shape)}"
+                    )
+        with torch.no_grad():
+            self._update_gravity(theta, drift, float(hold_time), eps_out, sigma_out, validate)
+
+    def _update_gravity(self, theta, drift, hold_time: float, eps_out, sigma_out, validate: bool) -> None:
+        w = self._wE
+        theta = self._trial(theta, "theta", self.in_features, "joint", w)
+        drift = self._trial(drift, "drift", self.velocity_features, "velocity", w)
+        eps_out = self._param(eps_out, "eps_out", None)
+        sigma_out = self._param(sigma_out, "sigma_out", None)
+        arrays = {"theta": theta, "drift": drift}
+        params = {"eps_out": (eps_out, None), "sigma_out": (sigma_out, None)}
+        if self._compiled_ok(theta, drift):
+            K = _compiled.kernels()
+            views = self._views()
+            status = K.update_gravity(
+                views[0],
+                views[1],
+                views[4],
+                theta.contiguous().numpy(),
+                drift.contiguous().numpy(),
+                _param_table(K.np, (eps_out, sigma_out)),
+                1.0 / hold_time,
+                views[2],
+                validate,
+            )
+            if status != _compiled.OK:
+                self._check_values(arrays, params)
+                raise ValueError("update_gravity_: inputs or parameters out of range")  # pragma: no cover
+            return
+        if validate:
+            self._check_values(arrays, params)
+        s = self._winner(theta[:, None, :]).view(self._E)  # (E,)
+        self._gravity_rule(s, drift, hold_time, eps_out, sigma_out)
+
+    def _gravity_rule(self, s: Tensor, drift: Tensor, hold_time: float, eps_out, sigma_out) -> None:
+        """The rule of :meth:`update_gravity_` for winners s (E,), in torch operations."""
+        g, A, dist2 = self._gE, self._AE, self.grid_dist2
+        E, R = self._E, self.n_sites
+        A_s = A[self._members, s]  # (E, out, vel)
+        g_s = g[self._members, s]  # (E, out)
+        gain = eps_out * (1.0 / hold_time)  # ε′ / T_h, a float or (E|1, 1)
+        g_star = g_s - gain * torch.linalg.vecdot(A_s, drift[:, None, :])  # (E, out)
+        d2 = dist2[s] if dist2 is not None else self._dist2_row(s)  # (E, R)
+        h_out = torch.mul(d2, self._neighbourhood_coefficient(sigma_out)).exp_()
+        g.lerp_(g_star[:, None], h_out.view(E, R, 1))
+
     def learn_(self, theta: Tensor, u: Tensor, P: Tensor, *, eps, eps_out, sigma, sigma_out, validate: bool = True,
                out: tuple[Tensor, Tensor] | None = None) -> tuple[Tensor, Tensor]:  # fmt: skip
         """N trials with a linear plant, in place: the rule of :meth:`update_` applied trial
@@ -1009,7 +1147,7 @@ class ExtendedKohonenMap(nn.Module):
         """The random initial state of Section 13.2, in place (equation 13.8).
 
         For every member and site, w_r = IK(p_r) of a point p_r uniform on the
-        table, and
+        table, g_r = 0, and
 
             (A_r)_ij = A(w_r)_ij + α ‖A(w_r)‖_F η_ij,    η_ij uniform in [−1, 1],   (13.8)
 
@@ -1087,4 +1225,5 @@ class ExtendedKohonenMap(nn.Module):
             As.append(A_k)
         self._wE.copy_(torch.stack(ws))
         self._AE.copy_(torch.stack(As))
+        self._gE.zero_()
         return self

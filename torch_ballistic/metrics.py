@@ -26,6 +26,10 @@ __all__ = [
     "MAP_POINTS",
     "fibonacci_sphere",
     "impulse_matrices",
+    "gravity_error",
+    "drift",
+    "plant_velocity_error",
+    "plant_measures",
     "map_points",
     "map_quality",
     "quantization_error",
@@ -284,3 +288,74 @@ def topographic_error(lattice: ExtendedKohonenMap, theta: Tensor) -> Tensor:
     """The fraction of evaluation points θ (B, n) whose two best sites are not lattice
     neighbours; see :func:`map_quality`."""
     return map_quality(lattice, theta)[1]
+
+
+# ------------------------------------------------ on a plant (docs/science.md §7)
+
+
+def _plant_members(lattice: ExtendedKohonenMap, plant, what: str):
+    arm = getattr(plant, "arm", None)
+    dtype, device = _check(lattice, arm, what)
+    w_m, A_m = lattice.members_view()
+    g_m = lattice._gE
+    cast = {"device": device, "dtype": dtype}
+    return w_m.to(**cast), A_m.to(**cast), g_m.to(**cast), dtype, device
+
+
+def _noise_free(plant, reading, *args) -> Tensor:
+    """A plant reading without sensor noise (measures judge the learner, not the sensor)."""
+    noise = None
+    if getattr(plant, "sensor_noise", 0.0):
+        noise = torch.zeros((*torch.broadcast_shapes(*(a.shape[:-1] for a in args if a is not None)), 3),
+                            dtype=args[0].dtype, device=args[0].device)  # fmt: skip
+    return reading(*args, noise=noise)
+
+
+@torch.no_grad()
+def gravity_error(lattice: ExtendedKohonenMap, arm) -> Tensor:
+    """⟨‖g_r − g(w_r)‖⟩ over the sites [N·m]: how far the learned holding torques are from
+    the arm's gravity torques ``arm.gravity_torque(w_r)``. (E,), or 0-d for a single lattice."""
+    dtype, device = _check(lattice, arm, "gravity_error")
+    w = lattice.members_view()[0].to(device=device, dtype=dtype)
+    g = lattice._gE.to(device=device, dtype=dtype)
+    err = (g - arm.gravity_torque(w)).norm(dim=-1).mean(-1)
+    return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
+
+
+@torch.no_grad()
+def drift(lattice: ExtendedKohonenMap, plant) -> Tensor:
+    """⟨‖v_h‖⟩ over the sites [m/s]: the tip velocity after holding g_r at w_r for the
+    plant's hold time (no sensor noise). (E,), or 0-d for a single lattice."""
+    w, _, g, _, _ = _plant_members(lattice, plant, "drift")
+    v_h = _noise_free(plant, plant.hold, w.reshape(-1, w.shape[-1]), g.reshape(-1, g.shape[-1]))
+    err = v_h.reshape(*w.shape[:2], 3).norm(dim=-1).mean(-1)
+    return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
+
+
+@torch.no_grad()
+def plant_velocity_error(lattice: ExtendedKohonenMap, plant, n_directions: int = 26) -> Tensor:
+    """⟨‖v − u‖⟩ with v read from the plant (no sensor noise): for every site r and each of
+    ``n_directions`` unit vectors u of :func:`fibonacci_sphere`, the pulse τ = A_r u on
+    top of the holding torque g_r at w_r. On the ``impulse`` plant this is
+    :func:`velocity_error`. (E,), or 0-d for a single lattice.
+
+    Costs R · n_directions plant readings per member (9 360 for the chapter's lattice
+    and 26 directions)."""
+    if not isinstance(n_directions, numbers.Integral) or isinstance(n_directions, bool) or n_directions < 1:
+        raise ValueError(f"n_directions must be a positive int; got {n_directions!r}")
+    w, A, g, dtype, device = _plant_members(lattice, plant, "plant_velocity_error")
+    u = fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (D, 3)
+    E, R, n = w.shape
+    tau = torch.einsum("erij,dj->erdi", A, u)  # (E, R, D, n) A_r u
+    th = w[:, :, None, :].expand(E, R, n_directions, n).reshape(-1, n)
+    hold = g[:, :, None, :].expand(E, R, n_directions, n).reshape(-1, n)
+    tau = tau.reshape(-1, n)
+    v = torch.cat([_noise_free(plant, plant.pulse, th[i : i + ARM_BATCH], tau[i : i + ARM_BATCH],
+                               hold[i : i + ARM_BATCH]) for i in range(0, th.shape[0], ARM_BATCH)])  # fmt: skip
+    err = (v.reshape(E, R, n_directions, 3) - u).norm(dim=-1).mean(dim=(1, 2))
+    return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
+
+
+def plant_measures(lattice: ExtendedKohonenMap, arm, plant, n_directions: int = 26) -> tuple[Tensor, Tensor, Tensor]:
+    """(:func:`gravity_error`, :func:`drift`, :func:`plant_velocity_error`) in one call."""
+    return gravity_error(lattice, arm), drift(lattice, plant), plant_velocity_error(lattice, plant, n_directions)

@@ -41,6 +41,7 @@ from mpl_toolkits.mplot3d import art3d
 
 __all__ = [
     "error_surface",
+    "free_flight",
     "figure_to_array",
     "lattice_links",
     "lattice_map",
@@ -340,6 +341,7 @@ def error_surface(
     shape: Sequence[int],
     table: Any = None,
     title: str | None = None,
+    label: str = ERROR_LABEL,
 ) -> Figure:
     """Site errors as a surface above the working surface (Figs 13.7/13.8).
 
@@ -354,6 +356,7 @@ def error_surface(
         shape: lattice shape (n, m) or (R,) (a chain: drawn as a 3-D polyline).
         table: working area, as in :func:`lattice_map`.
         title: axes title.
+        label: the quantity's axis label (default e_r; e.g. the gravity error).
 
     Returns:
         A Figure with one 3-D axes (z from 0 to above max e_r) and a colour bar of e_r.
@@ -416,10 +419,71 @@ def error_surface(
     ax.view_init(elev=30, azim=-60)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_zlabel(ERROR_LABEL, labelpad=6)
+    ax.set_zlabel(label, labelpad=6)
     fig.colorbar(mappable, cax=fig.add_axes((0.07, 0.22, 0.025, 0.5)), location="left")
     if title is not None:
         ax.set_title(title)
+    return fig
+
+
+def free_flight(
+    paths: Mapping[str, tuple[Any, Any]],
+    table: Any = None,
+    title: str | None = None,
+) -> Figure:
+    """Tip paths in free flight after pulses, side view of the table (y horizontal, z up).
+
+    Args:
+        paths: ``{label: (compensated (S, T, 3), uncompensated (S, T, 3))}``: per
+            desired direction (e.g. "+y", "+z"), the tip positions [m] of S paths over
+            T times, with the learned holding torque and without one.
+        table: working area, as in :func:`lattice_map` (drawn as the line z = its z).
+        title: the figure's title.
+
+    Returns:
+        A Figure with one axes per entry of ``paths``: solid lines with compensation,
+        dashed without, a dot at each start.
+    """
+    if not isinstance(paths, Mapping) or not paths:
+        raise ValueError("paths must map a label to (compensated, uncompensated) tip paths; got none")
+    area = _check_table(table)
+    z_table = float(getattr(table, "z", 0.0)) if table is not None else 0.0
+    panels = []
+    for label, pair in paths.items():
+        if not (isinstance(pair, Sequence) and len(pair) == 2):
+            raise ValueError(f"paths[{label!r}] must be a pair (compensated, uncompensated); got {pair!r:.80}")
+        a, b = (_as_array(x, f"paths[{label!r}]") for x in pair)
+        if a.ndim != 3 or a.shape[-1] != 3 or b.shape != a.shape:
+            raise ValueError(
+                f"paths[{label!r}] must be two arrays of one shape (S, T, 3); got {tuple(a.shape)}, {tuple(b.shape)}"
+            )
+        panels.append((str(label), a, b))
+    fig = _new_figure((4.2 * len(panels), 4.2), left=0.09, right=0.98, bottom=0.12, top=0.86, wspace=0.25)
+    (_, _), (y0, y1) = area
+    everything = np.concatenate([np.concatenate([a, b]).reshape(-1, 3) for _, a, b in panels])
+    lo = min(float(everything[:, 2].min()), z_table) - 0.05
+    hi = max(float(everything[:, 2].max()), 0.5) + 0.05
+    for k, (label, a, b) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), k + 1)
+        ax.plot([y0, y1], [z_table, z_table], color=COLOR_TABLE, linewidth=3, solid_capstyle="butt", label="table")
+        ax.plot([0.0], [z_table], marker="^", markersize=9, color=COLOR_BASE, linestyle="")
+        for path in b:
+            ax.plot(path[:, 1], path[:, 2], color=COLOR_X, linestyle="--", linewidth=0.9)
+        for path in a:
+            ax.plot(path[:, 1], path[:, 2], color=COLOR_Y, linewidth=1.2)
+        ax.plot(a[:, 0, 1], a[:, 0, 2], "k.", markersize=4)
+        ax.plot([], [], color=COLOR_Y, label="learned compensation")
+        ax.plot([], [], color=COLOR_X, linestyle="--", label="none")
+        ax.set_xlim(min(-0.05, float(everything[:, 1].min()) - 0.05), max(y1, float(everything[:, 1].max())) + 0.05)
+        ax.set_ylim(lo, hi)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("y [m]")
+        ax.set_ylabel("z [m]")
+        ax.set_title(f"desired velocity {label}", fontsize=10)
+        if k == 0:
+            ax.legend(loc="upper left", fontsize=8, frameon=False)
+    if title is not None:
+        fig.suptitle(title, fontsize=11)
     return fig
 
 

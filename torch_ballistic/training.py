@@ -44,6 +44,7 @@ from .checkpoints import load_checkpoint, save_checkpoint, write_json_atomic
 from .config import PRESETS, TrainConfig, config_for
 from .lattice import ExtendedKohonenMap
 from .metrics import ARM_BATCH
+from .plants import make_plant
 from .schedules import ExponentialSchedule
 
 __all__ = [
@@ -66,14 +67,18 @@ class TrialStream:
     Member k draws from its own generator, seeded with its seed, in blocks of
     ``block`` trials: the block's table points (block × 2 uniforms), then the
     directions of u (block × 3 normals), then the lengths |u| (block uniforms
-    in [0, 1]).  The stream is the same whatever else the loop does, so the
-    fast path and :func:`plain_loop` see identical trials.
+    in [0, 1]), then, with ``noise``, the sensor noise of the block's two
+    readings (block × 2 × 3 normals: the pulse's, then the hold's).  The stream
+    is the same whatever else the loop does, so the fast path and
+    :func:`plain_loop` see identical trials.
     """
 
-    def __init__(self, seeds: Sequence[int], table: Table, block: int, dtype: torch.dtype) -> None:
+    def __init__(self, seeds: Sequence[int], table: Table, block: int, dtype: torch.dtype,
+                 noise: bool = False) -> None:  # fmt: skip
         self.table = table
         self.block = block
         self.dtype = dtype
+        self.noise = noise
         self.generators = [torch.Generator().manual_seed(int(s) + 1_000_003) for s in seeds]
 
     def state(self) -> list[torch.Tensor]:
@@ -83,16 +88,19 @@ class TrialStream:
         for g, s in zip(self.generators, states, strict=True):
             g.set_state(s)
 
-    def next_block(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Returns points (E, block, 3) on the table and u (E, block, 3)."""
-        pts, us = [], []
+    def next_block(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Returns points (E, block, 3) on the table, u (E, block, 3) and the noise
+        (E, block, 2, 3) (None without ``noise``)."""
+        pts, us, noise = [], [], []
         for g in self.generators:
             p = self.table.sample(self.block, generator=g, dtype=self.dtype)
             d = torch.randn(self.block, 3, generator=g, dtype=self.dtype)
             n = torch.rand(self.block, generator=g, dtype=self.dtype)
             pts.append(p)
             us.append(d / d.norm(dim=-1, keepdim=True) * n[:, None])
-        return torch.stack(pts), torch.stack(us)
+            if self.noise:
+                noise.append(torch.randn(self.block, 2, 3, generator=g, dtype=self.dtype))
+        return torch.stack(pts), torch.stack(us), torch.stack(noise) if noise else None
 
 
 def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
@@ -127,6 +135,10 @@ class Evaluation:
     schedule: dict[str, torch.Tensor]  # eps, eps_out, sigma, sigma_out (E,) at this trial
     quantization_error: torch.Tensor | None = None  # (E,) ⟨‖θ − w_s‖⟩ [rad] (every map_every trials)
     topographic_error: torch.Tensor | None = None  # (E,) fraction of points whose two best sites are apart
+    # on a simulated plant, every plant_every trials (docs/science.md §7):
+    gravity_error: torch.Tensor | None = None  # (E,) ⟨‖g_r − g(w_r)‖⟩ [N·m]
+    drift: torch.Tensor | None = None  # (E,) ⟨‖v_h‖⟩ holding g_r at w_r [m/s]
+    plant_velocity_error: torch.Tensor | None = None  # (E,) ⟨‖v − u‖⟩ with v from the plant
 
 
 @dataclass
@@ -134,7 +146,8 @@ class Timing:
     startup: float = 0.0
     loop: float = 0.0
     physics: float = 0.0
-    evaluation: float = 0.0
+    evaluation: float = 0.0  # includes plant_evaluation
+    plant_evaluation: float = 0.0
     logging: float = 0.0
 
 
@@ -182,7 +195,7 @@ class _Block:
 
     start: int  # first trial of the block
     stream_state: list[torch.Tensor]  # the trial stream's state before the block was drawn
-    data: dict[str, torch.Tensor] | None = None  # theta, u, P (impulse physics), v, skipped; trial-first
+    data: dict[str, torch.Tensor] | None = None  # theta, u, P (linear plant), noise, v, skipped; trial-first
 
 
 @dataclass
@@ -206,8 +219,10 @@ class Trainer:
     Attributes:
         lattice: the :class:`~torch_ballistic.lattice.ExtendedKohonenMap` being trained.
         trial: trials done so far.
+        plant: the plant that executes the trials (:mod:`torch_ballistic.plants`).
         history: one dict per evaluation (trial, velocity_error, site_error_mean,
-            site_error_max, train_velocity_error, skipped; lists over members).
+            site_error_max, train_velocity_error, skipped, the map and plant
+            measures where taken; lists over members).
         timing: seconds spent in start-up, the learning loop, physics, evaluation, logging.
         run_id: a random id of this run, kept by checkpoints (a continued run keeps it).
 
@@ -233,6 +248,9 @@ class Trainer:
                 f"{config.dtype} on {config.device}; use arm.to(dtype=..., device=...)"
             )
         self.table = table if table is not None else Table()
+        self.plant = make_plant(config.plant, self.arm, pulse_duration=config.pulse_duration,
+                                hold_time=config.hold_time, sensor_noise=config.sensor_noise)  # fmt: skip
+        self.linear = config.plant == "impulse" and config.sensor_noise == 0  # v = P τ: trials in compiled stretches
         E = config.ensemble
         self.lattice = ExtendedKohonenMap(
             config.shape, self.arm.n_joints, self.arm.n_joints, ensemble=E, dtype=self.dtype, device=self.device
@@ -240,7 +258,8 @@ class Trainer:
         self.lattice.initialize_(
             self.arm, self.table, alpha=config.alpha, generator=initial_generators(config.member_seeds())
         )
-        self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype)
+        self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype,
+                                  noise=config.sensor_noise > 0)  # fmt: skip
         self.schedules = schedules(config)
         self.run_id = uuid.uuid4().hex
         self.trial = 0
@@ -278,12 +297,12 @@ class Trainer:
         self.timing.physics += time.perf_counter() - t0
 
     def _compute_block(self) -> dict[str, torch.Tensor]:
-        pts, u = self.stream.next_block()  # (E, N, 3) each
+        pts, u, noise = self.stream.next_block()  # (E, N, 3) each; (E, N, 2, 3) or None
         E, N = pts.shape[:2]
         pts, u = pts.to(self.device), u.to(self.device)
         n = self.arm.n_joints
         theta = torch.empty(N, E, n, dtype=self.dtype, device=self.device)
-        P = torch.empty(N, E, 3, n, dtype=self.dtype, device=self.device) if self.config.physics == "impulse" else None
+        P = torch.empty(N, E, 3, n, dtype=self.dtype, device=self.device) if self.linear else None
         group = max(1, ARM_BATCH // N)  # members per batched call, bounding memory
         for e0 in range(0, E, group):
             e1 = min(E, e0 + group)
@@ -294,6 +313,8 @@ class Trainer:
         data = {"theta": theta, "u": u.transpose(0, 1).contiguous()}
         if P is not None:
             data["P"] = P  # (N, E, 3, n) J M⁻¹ at each trial's θ
+        if noise is not None:
+            data["noise"] = noise.transpose(0, 1).contiguous().to(self.device)  # (N, E, 2, 3)
         data["v"] = torch.zeros(N, E, 3, dtype=self.dtype, device=self.device)
         data["skipped"] = torch.zeros(N, E, dtype=torch.bool, device=self.device)
         return data
@@ -338,6 +359,14 @@ class Trainer:
 
                 self._map_points = map_points(self.arm, self.table)  # the fixed evaluation set (4 096 points)
             ev.quantization_error, ev.topographic_error = map_quality(lat, self._map_points)
+        if cfg.plant != "impulse" and (self.trial % cfg.plant_every == 0 or self.trial == cfg.trials):
+            from .metrics import plant_measures
+
+            t1 = time.perf_counter()
+            ev.gravity_error, ev.drift, ev.plant_velocity_error = plant_measures(
+                lat, self.arm, self.plant, n_directions=cfg.plant_directions
+            )
+            self.timing.plant_evaluation += time.perf_counter() - t1
         self.timing.evaluation += time.perf_counter() - t0
         return ev
 
@@ -408,11 +437,11 @@ class Trainer:
 
     def _stretch(self, stop: int, progress: Any) -> None:
         """Trials [trial, stop) of the current block, then the bookkeeping."""
-        cfg, lat, b, start = self.config, self.lattice, self._block.data, self.trial
+        lat, b, start = self.lattice, self._block.data, self.trial
         t0 = time.perf_counter()
         done = 0
         try:
-            if cfg.physics == "impulse":
+            if self.linear:
                 k0, k1 = start - self._block.start, stop - self._block.start
                 par = {
                     name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
@@ -437,9 +466,13 @@ class Trainer:
                     raise
                 done = stop - start
             else:
+                noise = b.get("noise")
+                par = self._stretch_parameters(start, stop)
                 for t in range(start, stop):
                     k = t - self._block.start
-                    b["v"][k], b["skipped"][k] = self._pulse_step(b["theta"][k], b["u"][k], t)
+                    b["v"][k], b["skipped"][k] = self._plant_step(
+                        b["theta"][k], b["u"][k], None if noise is None else noise[k], par[t - start]
+                    )
                     done += 1
         finally:
             self.trial = start + done
@@ -462,17 +495,37 @@ class Trainer:
             callback(self, ev)
             self.timing.logging += time.perf_counter() - t0
 
-    def _pulse_step(self, theta: torch.Tensor, u: torch.Tensor, t: int):
-        """Trial t with the finite-pulse simulation as the arm (physics="pulse")."""
-        lat = self.lattice
+    def _stretch_parameters(self, start: int, stop: int) -> list[dict[str, Any]]:
+        """The schedules for trials [start, stop), one dict per trial: python numbers where
+        every member shares the value, else (E,) tensors."""
+        columns = {}
+        for name, sched in self.schedules.items():
+            x = sched.values(start, stop).reshape(stop - start, -1)  # (trials, 1 or E) float64
+            if x.shape[1] == 1 or bool((x == x[:, :1]).all()):
+                columns[name] = x[:, 0].tolist()
+            else:
+                columns[name] = list(x.to(self.dtype))
+        return [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)]
+
+    def _plant_step(self, theta: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None, par: dict[str, Any]):
+        """Trial t on a plant read one command at a time (members together):
+
+        1. with ``learn_gravity``: hold g_s for T_h, read the drift v_h, and update g
+           (docs/science.md §7);
+        2. the pulse τ = A_s u (13.4) on top of the holding torque g_s (0 without
+           ``learn_gravity``), read v;
+        3. (13.5)–(13.7) on the reading.
+        """
+        lat, plant, cfg = self.lattice, self.plant, self.config
+        tau_hold = None
+        if cfg.learn_gravity:
+            tau_hold = lat.hold_torque(theta)
+            v_h = plant.hold(theta, tau_hold, noise=None if noise is None else noise[:, 1])
+            lat.update_gravity_(theta, v_h, hold_time=plant.hold_time, eps_out=par["eps_out"],
+                                sigma_out=par["sigma_out"])  # fmt: skip
         tau = lat(theta, u)
-        traj = self.arm.simulate(theta, tau, self.config.pulse_duration)
-        v = traj.tip_velocity[traj.pulse_index]
-        E = self.config.ensemble
-        par = {
-            k: torch.as_tensor(s(t), dtype=self.dtype, device=self.device).expand(E) for k, s in self.schedules.items()
-        }
-        skipped = lat.update_(theta, u, tau, v, **par, validate=False)
+        v = plant.pulse(theta, tau, tau_hold, noise=None if noise is None else noise[:, 0])
+        skipped = lat.update_(theta, u, tau, v, **par)  # validates the reading
         return v, skipped
 
     def _record(self, ev: Evaluation) -> None:
@@ -487,6 +540,9 @@ class Trainer:
                 "skipped": ev.skipped.tolist(),
                 "quantization_error": None if ev.quantization_error is None else ev.quantization_error.tolist(),
                 "topographic_error": None if ev.topographic_error is None else ev.topographic_error.tolist(),
+                "gravity_error": None if ev.gravity_error is None else ev.gravity_error.tolist(),
+                "drift": None if ev.drift is None else ev.drift.tolist(),
+                "plant_velocity_error": None if ev.plant_velocity_error is None else ev.plant_velocity_error.tolist(),
             }
         )
 
@@ -546,7 +602,8 @@ class Trainer:
             probe.load_state_dict(state["lattice"])
         except (RuntimeError, TypeError, KeyError, AttributeError) as exc:
             raise ValueError(f"the state's lattice does not fit this trainer's: {' '.join(str(exc).split())}") from exc
-        stream = TrialStream(self.config.member_seeds(), self.table, self.config.block, self.dtype)
+        stream = TrialStream(self.config.member_seeds(), self.table, self.config.block, self.dtype,
+                             noise=self.stream.noise)  # fmt: skip
         try:
             stream.set_state(state["stream_at_block_start"])
             stream.set_state(state["stream_now"])
@@ -605,7 +662,7 @@ def plain_loop(
     pts = u = None
     for t in range(until):
         if t % config.block == 0:
-            pts, u = stream.next_block()
+            pts, u, _ = stream.next_block()
         k = t % config.block
         theta = arm.inverse_kinematics(pts[:, k])  # (E, n)
         tau = lat(theta, u[:, k])  # (E, n)

@@ -1,0 +1,455 @@
+"""Plants: what executes a trial and what a sensor reads (docs/science.md §6).
+
+A plant takes the arm at rest at θ and a command, and reports the tip velocity a
+sensor measures. The learner never sees the plant's model, only its readings.
+Every plant has the same two readings, batched over any leading dimensions:
+
+- ``pulse(theta, tau, tau_hold) -> v`` [m/s]: a torque pulse τ [N·m·s] (impulse
+  τ, i.e. torque τ/Δt for Δt) on top of a holding torque τ_hold [N·m];
+- ``hold(theta, tau_hold) -> v_h`` [m/s]: the holding torque alone, for the hold
+  time T_h: the drift that gravity leaves uncompensated.
+
+============  ==============================================================
+``impulse``   the chapter's ideal model: v = J M⁻¹ τ (an instantaneous pulse, no
+              gravity); the arm never drifts (v_h = 0)
+``pulse``     the full equations of motion (13.1) with gravity, integrated in
+              torch (any URDF arm, batched, differentiable): torque τ/Δt + τ_hold
+              on [0, Δt] from rest, tip velocity at Δt; τ_hold alone for T_h
+``mujoco``    the same commands run by MuJoCo on a model that MuJoCo builds from
+              the same URDF; velocities read by a MuJoCo velocity sensor at the
+              tip, not by this project's kinematics (an independent check)
+============  ==============================================================
+
+Both simulated plants use classical Runge–Kutta with 16 steps per phase (step
+Δt/16 during the pulse, T_h/16 while holding), so with the same arm they agree to
+rounding (about 1e-8 relative at Δt = 20 ms; tested to 1e-6).
+
+Optional sensor noise: Gaussian, standard deviation ``sensor_noise`` [m/s], on
+every reading. Pass ``noise`` (standard normal numbers of the reading's shape) to
+choose the draws, as :class:`~torch_ballistic.training.Trainer` does so that runs
+are reproducible and resumable; otherwise they come from ``generator``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .arm import Arm
+
+__all__ = [
+    "Plant",
+    "ImpulsePlant",
+    "PulsePlant",
+    "MujocoPlant",
+    "PLANTS",
+    "make_plant",
+    "STEPS_PER_PHASE",
+    "free_flight",
+    "mujoco_model",
+]
+
+PLANTS = ("impulse", "pulse", "mujoco")
+"""The plants :func:`make_plant` builds."""
+
+STEPS_PER_PHASE = 16
+"""Runge–Kutta steps of the pulse and of the hold (both simulated plants)."""
+
+NEGLIGIBLE = 1e-9
+"""Mass [kg] and principal moments of inertia [kg·m²] given to MuJoCo bodies that have
+none (point masses, massless links): MuJoCo needs them positive. Their effect on the
+readings is of this relative order."""
+
+
+@runtime_checkable
+class Plant(Protocol):
+    """What the trainer needs of a plant (see the module docstring)."""
+
+    name: str
+    pulse_duration: float  # Δt [s]
+    hold_time: float  # T_h [s]
+    sensor_noise: float  # [m/s]
+
+    def pulse(
+        self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *, noise: Tensor | None = None
+    ) -> Tensor: ...
+
+    def hold(self, theta: Tensor, tau_hold: Tensor | None, *, noise: Tensor | None = None) -> Tensor: ...
+
+
+def _positive(value, name: str) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0 [s], got {value!r}")
+    return float(value)
+
+
+class _Base:
+    name = "plant"
+
+    def __init__(
+        self, arm: Arm, pulse_duration: float, hold_time: float | None, sensor_noise: float, generator
+    ) -> None:
+        if not isinstance(arm, Arm):
+            raise TypeError(f"arm must be a torch_ballistic.Arm, got {type(arm).__name__}")
+        if arm.n_joints != 3:
+            raise ValueError(f"a plant needs an arm of 3 joints (τ = A v with A 3 × 3); this one has {arm.n_joints}")
+        self.arm = arm
+        self.pulse_duration = _positive(pulse_duration, "pulse_duration")
+        self.hold_time = self.pulse_duration if hold_time is None else _positive(hold_time, "hold_time")
+        if (
+            not isinstance(sensor_noise, (int, float))
+            or isinstance(sensor_noise, bool)
+            or not (math.isfinite(sensor_noise) and sensor_noise >= 0)
+        ):
+            raise ValueError(f"sensor_noise must be a finite number >= 0 [m/s], got {sensor_noise!r}")
+        self.sensor_noise = float(sensor_noise)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        self.generator = generator
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(Δt={self.pulse_duration:g} s, T_h={self.hold_time:g} s, "
+            f"sensor_noise={self.sensor_noise:g} m/s)"
+        )
+
+    def _inputs(self, theta, tau, tau_hold):
+        arm = self.arm
+        named = [(theta, "theta", 3), (tau, "tau", 3)]
+        if tau_hold is not None:
+            named.append((tau_hold, "tau_hold", 3))
+        batch, flat = arm._broadcast(*named)
+        th, ta = flat[0], flat[1]
+        hold = flat[2] if tau_hold is not None else torch.zeros_like(th)
+        return batch, th, ta, hold
+
+    def _read(self, v: Tensor, noise: Tensor | None) -> Tensor:
+        """v plus the sensor's noise."""
+        if self.sensor_noise == 0.0:
+            return v
+        if noise is None:
+            noise = torch.randn(v.shape, generator=self.generator, dtype=v.dtype, device=v.device)
+        elif not isinstance(noise, Tensor) or noise.shape != v.shape:
+            got = tuple(noise.shape) if isinstance(noise, Tensor) else type(noise).__name__
+            raise ValueError(
+                f"noise must be standard normal numbers of the reading's shape {tuple(v.shape)}; got {got}"
+            )
+        return v + self.sensor_noise * noise.to(dtype=v.dtype, device=v.device)
+
+    def pulse(
+        self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *, noise: Tensor | None = None
+    ) -> Tensor:
+        """The tip velocity [m/s] read after a torque pulse.
+
+        Args:
+            theta: (..., 3) the configuration the arm rests at [rad].
+            tau: (..., 3) the pulse [N·m·s] (its impulse; torque τ/Δt for Δt).
+            tau_hold: (..., 3) the holding torque during the pulse [N·m] (default 0).
+            noise: standard normal numbers of the reading's shape (see the module).
+        Returns:
+            (..., 3) the reading; batch shapes broadcast.
+        """
+        batch, th, ta, hold = self._inputs(theta, tau, tau_hold)
+        return self._read(self._pulse(th, ta, hold).reshape(*batch, 3), noise)
+
+    def hold(self, theta: Tensor, tau_hold: Tensor | None, *, noise: Tensor | None = None) -> Tensor:
+        """The tip velocity [m/s] read after holding τ_hold for T_h from rest.
+
+        Args:
+            theta: (..., 3) [rad]; tau_hold: (..., 3) [N·m] (None: no torque).
+        Returns:
+            (..., 3) the drift reading v_h.
+        """
+        batch, th, _, hold = self._inputs(theta, torch.zeros_like(theta), tau_hold)
+        return self._read(self._hold(th, hold).reshape(*batch, 3), noise)
+
+
+class ImpulsePlant(_Base):
+    """The chapter's ideal arm: v = J M⁻¹ τ, no gravity, no drift.
+
+    Its reading is linear, v = P(θ) τ with :meth:`pulse_matrix`, which lets the
+    trainer run many trials in one compiled call. Δt and T_h only label it.
+    """
+
+    name = "impulse"
+
+    def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
+                 sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:  # fmt: skip
+        super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
+
+    def pulse_matrix(self, theta: Tensor) -> Tensor:
+        """(..., 3, 3) P(θ) = J M⁻¹: v = P τ."""
+        return self.arm.pulse_matrix(theta)
+
+    def _pulse(self, th, ta, hold):
+        return self.arm.pulse_response(th, ta)
+
+    def _hold(self, th, hold):
+        return torch.zeros_like(th)
+
+
+class PulsePlant(_Base):
+    """The full equations of motion (13.1) with gravity, integrated in torch.
+
+    Differentiable and batched; any URDF arm of 3 joints. See the module docstring.
+    """
+
+    name = "pulse"
+
+    def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
+                 sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:  # fmt: skip
+        super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
+
+    def _pulse(self, th, ta, hold):
+        traj = self.arm.simulate(th, ta, self.pulse_duration, steps_per_pulse=STEPS_PER_PHASE, hold=hold)
+        return traj.tip_velocity[traj.pulse_index]
+
+    def _hold(self, th, hold):
+        traj = self.arm.simulate(th, torch.zeros_like(th), self.hold_time, steps_per_pulse=STEPS_PER_PHASE, hold=hold)
+        return traj.tip_velocity[traj.pulse_index]
+
+
+def mujoco_model(arm: Arm, timestep: float):
+    """A MuJoCo model of the arm, built by MuJoCo from the arm's URDF.
+
+    Bodies without mass or inertia get :data:`NEGLIGIBLE` ones; geoms are dropped
+    and contacts and joint limits disabled (the arm moves freely through the air);
+    gravity is the arm's; RK4 with the given step; a site at the end link's origin
+    carries a velocity sensor (``framelinvel``, world frame). Returns
+    (model, qpos addresses, dof addresses) with the addresses in the arm's joint order.
+    """
+    import mujoco
+
+    spec = mujoco.MjSpec.from_string(arm.urdf)
+    for geom in list(spec.geoms):
+        spec.delete(geom)
+    for mesh in list(spec.meshes):
+        spec.delete(mesh)
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    end = None
+    for body in spec.bodies[1:]:  # [0] is the world
+        body.explicitinertial = True
+        body.mass = max(float(body.mass), NEGLIGIBLE)
+        if np.isnan(body.fullinertia[0]):
+            body.inertia = np.maximum(np.asarray(body.inertia, dtype=float), NEGLIGIBLE)
+        else:
+            full = np.array(body.fullinertia, dtype=float)
+            full[:3] += NEGLIGIBLE
+            body.fullinertia = full
+        if body.name == arm.end_link:
+            end = body
+    if end is None:
+        raise ValueError(f"MuJoCo found no body {arm.end_link!r} (the arm's end link) in the URDF")
+    end.add_site(name="torch_ballistic_tip")
+    spec.add_sensor(
+        name="torch_ballistic_tip_velocity",
+        type=mujoco.mjtSensor.mjSENS_FRAMELINVEL,
+        objtype=mujoco.mjtObj.mjOBJ_SITE,
+        objname="torch_ballistic_tip",
+    )
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    spec.option.timestep = timestep
+    spec.option.gravity = [float(x) for x in arm.gravity.tolist()]
+    for flag in ("mjDSBL_CONTACT", "mjDSBL_LIMIT", "mjDSBL_CONSTRAINT", "mjDSBL_ACTUATION", "mjDSBL_WARMSTART"):
+        spec.option.disableflags |= int(getattr(mujoco.mjtDisableBit, flag))
+    model = spec.compile()
+    names = [model.joint(j).name for j in range(model.njnt)]
+    extra = sorted(set(names) - set(arm.joint_names))
+    if extra:
+        raise ValueError(
+            f"the URDF has movable joints {extra} outside the arm's chain {arm.joint_names}; "
+            "the MuJoCo plant simulates the whole URDF, so it needs a URDF of the chain alone"
+        )
+    ids = [names.index(j) for j in arm.joint_names]
+    return model, np.array([model.jnt_qposadr[i] for i in ids]), np.array([model.jnt_dofadr[i] for i in ids])
+
+
+class MujocoPlant(_Base):
+    """The arm run by MuJoCo (an independent simulator): see the module docstring.
+
+    Readings of one command run in this thread; batches of ``batch_threshold`` or
+    more run in MuJoCo's own threads (``mujoco.rollout``, ``threads`` of them,
+    default the CPU count up to 8). Results do not depend on the thread count.
+    Computes in float64 and returns the arm's dtype, on the arm's device.
+    """
+
+    name = "mujoco"
+    batch_threshold = 64
+
+    def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
+                 sensor_noise: float = 0.0, generator: torch.Generator | None = None,
+                 threads: int | None = None) -> None:  # fmt: skip
+        super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
+        try:
+            import mujoco
+        except ImportError as exc:  # pragma: no cover - mujoco is a dependency
+            raise ImportError("the 'mujoco' plant needs the mujoco package: pip install mujoco") from exc
+        self._mj = mujoco
+        self.model, self._qadr, self._dadr = mujoco_model(arm, self.pulse_duration / STEPS_PER_PHASE)
+        self._data = mujoco.MjData(self.model)
+        if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
+            raise ValueError(f"threads must be an int >= 1 or None, got {threads!r}")
+        self.threads = threads or max(1, min(8, os.cpu_count() or 1))
+        self._lock = threading.Lock()
+        self._pool: list | None = None
+
+    def _run(self, th: Tensor, torque: Tensor, duration: float) -> Tensor:
+        """Tip velocity after ``duration`` of constant torque from rest: (B, n) → (B, 3)."""
+        mj, m = self._mj, self.model
+        q = th.detach().to("cpu", torch.float64).numpy()
+        f = torque.detach().to("cpu", torch.float64).numpy()
+        out = np.empty((q.shape[0], 3))
+        with self._lock:
+            m.opt.timestep = duration / STEPS_PER_PHASE
+            if q.shape[0] < self.batch_threshold:
+                d = self._data
+                for b in range(q.shape[0]):
+                    d.time = 0.0
+                    d.qpos[:] = 0.0
+                    d.qpos[self._qadr] = q[b]
+                    d.qvel[:] = 0.0
+                    d.qfrc_applied[:] = 0.0
+                    d.qfrc_applied[self._dadr] = f[b]
+                    mj.mj_step(m, d, STEPS_PER_PHASE)
+                    mj.mj_forward(m, d)  # the sensor at the state reached
+                    out[b] = d.sensordata[:3]
+            else:
+                out[:] = self._rollout(q, f)
+        return torch.from_numpy(out).to(dtype=self.arm.dtype, device=self.arm.device)
+
+    def _rollout(self, q: np.ndarray, f: np.ndarray) -> np.ndarray:
+        from mujoco import rollout
+
+        mj, m = self._mj, self.model
+        if self._pool is None:
+            self._pool = [mj.MjData(m) for _ in range(self.threads)]
+        B = q.shape[0]
+        state = np.zeros((B, mj.mj_stateSize(m, mj.mjtState.mjSTATE_FULLPHYSICS)))
+        state[:, 1 + self._qadr] = q  # FULLPHYSICS: time, qpos, qvel, …
+        control = np.zeros((B, 1, m.nv))
+        control[:, 0, self._dadr] = f
+        # one more step: its sensor reading is taken at the state the first 16 reached
+        _, sensors = rollout.rollout(m, self._pool, state, control, control_spec=int(mj.mjtState.mjSTATE_QFRC_APPLIED),
+                                     nstep=STEPS_PER_PHASE + 1)  # fmt: skip
+        return sensors[:, STEPS_PER_PHASE, :3]
+
+    def _pulse(self, th, ta, hold):
+        return self._run(th, ta / self.pulse_duration + hold, self.pulse_duration)
+
+    def _hold(self, th, hold):
+        return self._run(th, hold, self.hold_time)
+
+    def _direct(self, theta, torques, duration: float, noise) -> Tensor | None:
+        """One command per row of (B, 3) float64 CPU tensors, straight to MuJoCo (the
+        trainer's per-trial readings); None where the general path must run."""
+        arrays = []
+        for x in (theta, *torques):
+            if x.__class__ is not Tensor or x.dtype is not torch.float64 or x.device.type != "cpu" or x.requires_grad:
+                return None
+            arrays.append(x.numpy())
+        shape = arrays[0].shape
+        if len(shape) != 2 or shape[1] != 3 or shape[0] >= self.batch_threshold or self.arm.dtype is not torch.float64:
+            return None
+        if any(a.shape != shape for a in arrays) or not all(np.isfinite(a).all() for a in arrays):
+            return None  # the general path broadcasts, or says what is wrong
+        mj, m, d = self._mj, self.model, self._data
+        f = arrays[1] / self.pulse_duration + arrays[2] if len(arrays) == 3 else arrays[1]
+        out = np.empty(shape)
+        with self._lock:
+            m.opt.timestep = duration / STEPS_PER_PHASE
+            for b in range(shape[0]):
+                d.time = 0.0
+                d.qpos[self._qadr] = arrays[0][b]
+                d.qvel[:] = 0.0
+                d.qfrc_applied[self._dadr] = f[b]
+                mj.mj_step(m, d, STEPS_PER_PHASE)
+                mj.mj_forward(m, d)
+                out[b] = d.sensordata[:3]
+        return self._read(torch.from_numpy(out), noise)
+
+    def pulse(
+        self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *, noise: Tensor | None = None
+    ) -> Tensor:
+        if self.arm.device.type == "cpu" and isinstance(tau, Tensor):
+            hold = tau_hold if tau_hold is not None else torch.zeros_like(tau)
+            v = self._direct(theta, (tau, hold), self.pulse_duration, noise)
+            if v is not None:
+                return v
+        return super().pulse(theta, tau, tau_hold, noise=noise)
+
+    pulse.__doc__ = _Base.pulse.__doc__
+
+    def hold(self, theta: Tensor, tau_hold: Tensor | None, *, noise: Tensor | None = None) -> Tensor:
+        if tau_hold is not None and self.arm.device.type == "cpu":
+            v = self._direct(theta, (tau_hold,), self.hold_time, noise)
+            if v is not None:
+                return v
+        return super().hold(theta, tau_hold, noise=noise)
+
+    hold.__doc__ = _Base.hold.__doc__
+
+
+def make_plant(
+    name: str,
+    arm: Arm,
+    *,
+    pulse_duration: float = 0.02,
+    hold_time: float | None = None,
+    sensor_noise: float = 0.0,
+    generator: torch.Generator | None = None,
+):
+    """The plant called ``name`` (one of :data:`PLANTS`) for the arm."""
+    classes = {"impulse": ImpulsePlant, "pulse": PulsePlant, "mujoco": MujocoPlant}
+    if name not in classes:
+        raise ValueError(f"plant must be one of {', '.join(PLANTS)}; got {name!r}")
+    return classes[name](arm, pulse_duration=pulse_duration, hold_time=hold_time, sensor_noise=sensor_noise,
+                         generator=generator)  # fmt: skip
+
+
+@torch.no_grad()
+def free_flight(
+    lattice,
+    arm: Arm,
+    theta: Tensor,
+    u: Tensor,
+    *,
+    pulse_duration: float,
+    flight_time: float = 0.3,
+    dt: float = 0.01,
+    compensate: bool | Tensor = True,
+) -> Tensor:
+    """Tip paths of the arm coasting after the lattice's pulses (docs/science.md §7).
+
+    From rest at θ the pulse τ = A_s u (13.4) acts for Δt, then the arm flies freely
+    for ``flight_time``; with ``compensate`` the holding torque g of the current
+    winner (``lattice.hold_torque`` at the current θ) acts throughout, without it
+    none. Simulated with the torch equations of motion (the ``pulse`` plant's).
+
+    Args:
+        lattice: a single lattice (``ensemble=None``) whose w, A, g are used.
+        arm: the arm (3 joints).
+        theta: (B, 3) start configurations [rad]; u: (B, 3) desired velocities [m/s].
+        pulse_duration: Δt [s]; flight_time: [s] after the pulse; dt: step of the flight.
+        compensate: hold the learned torques (True) or none (False); or a (B,) bool
+            tensor that chooses per path.
+    Returns:
+        (T, B, 3) tip positions [m] from t = 0 to Δt + flight_time.
+    """
+    if getattr(lattice, "ensemble", "") is not None:
+        raise ValueError("free_flight takes a single lattice (ensemble=None); copy one member's w, A, g into one")
+    tau = lattice(theta, u)
+    if isinstance(compensate, Tensor):
+        mask = compensate.to(device=theta.device, dtype=theta.dtype).reshape(-1, 1)
+        hold = lambda q: lattice.hold_torque(q).to(q.dtype) * mask  # noqa: E731
+    else:
+        hold = (lambda q: lattice.hold_torque(q).to(q.dtype)) if compensate else None
+    T = _positive(pulse_duration, "pulse_duration")
+    traj = arm.simulate(theta, tau, T, t_end=T + _positive(flight_time, "flight_time"), dt=dt,
+                        steps_per_pulse=STEPS_PER_PHASE, hold=hold)  # fmt: skip
+    return traj.tip
