@@ -69,6 +69,7 @@ def test_event_files_hold_every_tag(short_run):
     assert SCALAR_TAGS <= set(tags["scalars"])
     assert "eval/site_error" in tags["histograms"]
     assert IMAGE_TAGS <= set(tags["images"])
+    assert not {"eval/gravity_error", "eval/plant_velocity_error"} & set(tags["scalars"])  # the impulse plant
     steps = [e.step for e in acc.Scalars("eval/velocity_error")]
     assert steps == [0, 100, 200, 300]
     values = [e.value for e in acc.Scalars("eval/velocity_error")]
@@ -112,6 +113,10 @@ def test_lateral_range_writes_one_run_per_member(tmp_path):
         (["--resume", "/nonexistent/checkpoint.pt"], "no such checkpoint file"),
         (["--dtype", "float16"], "invalid choice: 'float16'"),
         (["--set", "preset=no-lateral"], "choose the experiment with --preset"),
+        (["--plant", "euler"], "plant must be one of 'impulse', 'pulse', 'mujoco', got 'euler'"),
+        (["--preset", "gravity", "--set", "pulse_duration=0"], r"pulse_duration must be a finite number > 0 \[s\]"),
+        (["--preset", "pulse", "--set", "hold_time=-0.01"], r"hold_time must be a finite number > 0 \[s\]"),
+        (["--set", "sensor_noise=-1"], r"sensor_noise must be a finite number >= 0 \[m/s\]"),
     ],
 )
 def test_bad_options_exit_with_status_2(argv, message, capsys, tmp_path):
@@ -280,3 +285,24 @@ def test_checkpoint_every_is_honoured(tmp_path, monkeypatch):
             "--set", "figures_at=()", "--logdir", str(tmp_path), "--name", "ck", "--no-progress"]  # fmt: skip
     assert train.main(argv) == 0
     assert written == [150, 300, 450, 600, 700]
+
+
+PLANT_SCALARS = {"eval/gravity_error", "eval/drift", "eval/plant_velocity_error"}
+PLANT_IMAGES = {"figures/gravity_error_surface", "figures/free_flight"}
+
+
+def test_gravity_run_logs_the_plant_measures_and_figures(tmp_path, capsys):
+    argv = ["--preset", "gravity", *SMALL, "--set", "plant_every=200", "--save-png", "--logdir", str(tmp_path),
+            "--name", "g"]  # fmt: skip
+    assert train.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "plant velocity error: initial" in out and "evaluation on the plant" in out
+    acc = _events(tmp_path / "g")
+    tags = acc.Tags()
+    assert PLANT_SCALARS <= set(tags["scalars"]) and PLANT_IMAGES <= set(tags["images"])
+    assert [e.step for e in acc.Scalars("eval/plant_velocity_error")] == [0, 200, 300]
+    gravity = [e.value for e in acc.Scalars("eval/gravity_error")]
+    assert gravity[-1] < 0.5 * gravity[0]
+    assert [e.step for e in acc.Images("figures/free_flight")] == [300]  # drawn at the end
+    pngs = {p.name for p in (tmp_path / "g" / "figures").glob("*.png")}
+    assert {"free_flight_00300.png", "gravity_error_surface_00000.png", "gravity_error_surface_00300.png"} <= pngs

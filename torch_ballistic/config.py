@@ -55,7 +55,7 @@ class TrainConfig:
     hold_time: float = 0.02  # T_h: how long the holding torque is read for the drift [s]
     learn_gravity: bool = False  # learn the holding torques g_r (docs/science.md §7)
     sensor_noise: float = 0.0  # std of Gaussian noise on every velocity reading [m/s]
-    plant_every: int = 1000  # trials between measurements on the plant (also at the end): 9 360 readings each
+    plant_every: int = 1000  # measure on the plant at evaluations at multiples of this and at the end (9 360 readings)
     plant_directions: int = 26  # unit directions u in the plant's velocity error
     block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 16 keeps
     # ensemble members bit-identical to single runs: vectorized math has no tails inside a member)
