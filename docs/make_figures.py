@@ -7,7 +7,10 @@ Runs the three presets with their default seed and writes PNGs to
   and 10 000 trials (Figs 13.1–13.8);
 - ``no-lateral``: the test movements after 10 000 trials (Fig. 13.9);
 - ``lateral-range``: the velocity error of σ′_i = 0.5, 1, 2 against trials
-  (Fig. 13.10), three seeds each.
+  (Fig. 13.10), three seeds each;
+- beyond the chapter, ``pulse`` and ``gravity`` (the MuJoCo arm, 20 ms pulses under
+  gravity, without and with learned compensation): their velocity errors on the
+  plant against trials in one plot, and the free flight after the ``gravity`` run.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import argparse
 import os
 
 from torch_ballistic import plots
-from torch_ballistic.dashboard import figure_data
+from torch_ballistic.dashboard import FLIGHT_TIME, figure_data, free_flight_paths
 from torch_ballistic.training import Trainer, config_for
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -66,6 +69,24 @@ def main(argv=None) -> int:
     }
     fig = plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)")
     path = os.path.join(args.out, "lateral-range_velocity_error.png")
+    plots.save_figure(fig, path)
+    print("wrote", os.path.relpath(path))
+
+    runs = {name: Trainer(config_for(name, figures_at=())).run() for name in ("pulse", "gravity")}
+    labels = {"pulse": "pulse: no compensation", "gravity": "gravity: learned compensation"}
+    curves = {}
+    for name, run in runs.items():
+        hist = [h for h in run.history if h["plant_velocity_error"] is not None]
+        curves[labels[name]] = ([h["trial"] for h in hist], [h["plant_velocity_error"][0] for h in hist])
+    fig = plots.velocity_error_curves(curves, title="Velocity error on the MuJoCo arm (20 ms pulses, gravity)")
+    path = os.path.join(args.out, "plants_velocity_error.png")
+    plots.save_figure(fig, path)
+    print("wrote", os.path.relpath(path))
+    gravity = runs["gravity"]
+    fig = plots.free_flight(
+        free_flight_paths(gravity, 0), gravity.table, title=f"Free flight ({FLIGHT_TIME:g} s) after 10000 trials"
+    )
+    path = os.path.join(args.out, "gravity_free_flight.png")
     plots.save_figure(fig, path)
     print("wrote", os.path.relpath(path))
     return 0

@@ -19,7 +19,7 @@ from torch_ballistic import compiled, plots
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.metrics import drift, gravity_error, plant_velocity_error
 from torch_ballistic.plants import MujocoPlant, PulsePlant, free_flight, make_plant
-from torch_ballistic.training import Trainer, config_for, load_checkpoint, save_checkpoint
+from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
 
 F64 = torch.float64
 
@@ -265,35 +265,18 @@ def _plant_config(**overrides):
     return config_for("gravity", **{**base, **overrides})
 
 
-def test_trainer_on_a_plant_equals_a_plain_loop_of_public_calls():
+def test_trainer_on_a_plant_equals_the_plain_loop():
     """The Trainer's plant loop against the algorithm written out with the public API
-    (the torch execution of the rules), trial by trial."""
+    (plain_loop, on the torch execution of the rules), trial by trial, with sensor noise."""
     cfg = _plant_config(trials=200, sensor_noise=0.01)
     tr = Trainer(cfg).run()
-    arm = tb.Arm.default(dtype=F64)
-    lat = ExtendedKohonenMap(cfg.shape, ensemble=1)
-    lat.initialize_(arm, tb.Table(), alpha=cfg.alpha, generator=[torch.Generator().manual_seed(cfg.seed)])
-    stream = tb.training.TrialStream([cfg.seed], tb.Table(), cfg.block, F64, noise=True)
-    plant = make_plant("mujoco", arm)
-    sched = tb.training.schedules(cfg)
-    noise_std = cfg.sensor_noise
-    for t in range(cfg.trials):
-        if t % cfg.block == 0:
-            pts, us, noise = stream.next_block()
-        k = t % cfg.block
-        theta, u = arm.inverse_kinematics(pts[:, k]), us[:, k]
-        par = {name: float(s(t)) if not isinstance(s(t), torch.Tensor) else float(s(t)[0]) for name, s in sched.items()}
-        with compiled.disabled():
-            g_s = lat.hold_torque(theta)
-            v_h = plant.hold(theta, g_s) + noise_std * noise[:, k, 1]
-            lat.update_gravity_(theta, v_h, hold_time=cfg.hold_time, eps_out=par["eps_out"],
-                                sigma_out=par["sigma_out"])  # fmt: skip
-            tau = lat(theta, u)
-            v = plant.pulse(theta, tau, g_s) + noise_std * noise[:, k, 0]
-            lat.update_(theta, u, tau, v, **par)
+    with compiled.disabled():
+        lat = plain_loop(cfg)
     for name in ("w", "A", "g"):
         torch.testing.assert_close(getattr(tr.lattice, name), getattr(lat, name), rtol=0, atol=1e-10)
     assert float(lat.g.abs().max()) > 1.0  # it learned some compensation
+    quiet = Trainer(_plant_config(trials=200)).run()
+    assert not torch.equal(quiet.lattice.A, tr.lattice.A)  # the noise reached the readings
 
 
 def test_per_trial_plant_loop_equals_the_compiled_block_loop_on_the_impulse_plant():

@@ -31,3 +31,15 @@ def test_two_setup_commands():
     assert commands[1].endswith("python -m pytest")
     ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
     assert "pip install --quiet torch==2.13.0" in ci and "python -m pytest" in ci
+
+
+def test_plant_example_runs(capsys):
+    blocks = re.findall(r"```python\n(.*?)```", README, re.S)
+    code = next(b for b in blocks if "make_plant" in b)
+    namespace: dict = {}
+    exec(compile(code, "README plant example", "exec"), namespace)
+    lat = namespace["lat"]
+    assert float(lat.g.abs().max()) > 1.0  # four trials taught the lattice some compensation
+    assert namespace["v"].shape == (3,)
+    out = capsys.readouterr().out
+    assert "tensor(" in out

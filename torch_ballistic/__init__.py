@@ -11,10 +11,17 @@ from .chain import Chain as Chain
 from .dynamics import Trajectory as Trajectory
 from .lattice import SKIP_THRESHOLD as SKIP_THRESHOLD
 from .lattice import ExtendedKohonenMap as ExtendedKohonenMap
+from .metrics import drift as drift
 from .metrics import fibonacci_sphere as fibonacci_sphere
+from .metrics import gravity_error as gravity_error
 from .metrics import impulse_matrices as impulse_matrices
+from .metrics import plant_velocity_error as plant_velocity_error
 from .metrics import site_errors as site_errors
 from .metrics import velocity_error as velocity_error
+from .plants import ImpulsePlant as ImpulsePlant
+from .plants import MujocoPlant as MujocoPlant
+from .plants import PulsePlant as PulsePlant
+from .plants import make_plant as make_plant
 from .schedules import ExponentialSchedule as ExponentialSchedule
 from .training import PRESETS as PRESETS
 from .training import TrainConfig as TrainConfig

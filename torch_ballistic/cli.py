@@ -271,7 +271,11 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
 def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
                TensorBoardLogger) -> int:  # fmt: skip
     config = trainer.config
-    kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1) if config.device == "cpu" else 0.0
+    kernels_s = (
+        compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)
+        if config.device == "cpu"
+        else 0.0
+    )
     write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
     ckpt = os.path.join(run_dir, "checkpoint.pt")
     logger = TensorBoardLogger(

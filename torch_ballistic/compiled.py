@@ -144,13 +144,15 @@ def threads() -> int:
     return numba.get_num_threads()
 
 
-def warm_up(dtype: str = "float64", ensemble: bool = False) -> float:
+def warm_up(dtype: str = "float64", ensemble: bool = False, per_trial: bool = False) -> float:
     """Load the multi-trial kernel for lattices of ``dtype`` (from numba's disk cache, or
     compile it on a machine's first run) before it is needed; returns the seconds taken.
 
     The first :meth:`~torch_ballistic.lattice.ExtendedKohonenMap.learn_` call would do
     the same; calling this first only moves the cost where it can be reported apart
-    (``train.py`` does). ``ensemble``: the parallel kernel for E > 1 too.
+    (``train.py`` does). ``ensemble``: the parallel kernel for E > 1 too; ``per_trial``:
+    the one-trial kernels a run on a simulated plant calls (forward, update, holding
+    torque, gravity rule) instead.
     """
     import time
 
@@ -159,6 +161,17 @@ def warm_up(dtype: str = "float64", ensemble: bool = False) -> float:
     if K is None or not available():
         return time.perf_counter() - t0
     args = _probe_args(dtype)
+    if per_trial:
+        import numpy as np
+
+        w, A, theta, u, _, params, shape = args[:7]
+        one = theta[0]  # (1, 3)
+        tau = np.zeros((1, 3), one.dtype)
+        K.forward_one(w, A, one, one, tau)
+        K.update_scalars(w, A, one, one, one, one, 0.0, 0.0, 0.0, 0.0, shape, np.zeros(1, np.bool_), True)
+        K.hold_one(w, w, one, tau)
+        K.update_gravity(w, A, w.copy(), one, one, np.zeros((1, 2)), 1.0, shape, True)
+        return time.perf_counter() - t0
     K.learn_serial(*args)
     if ensemble:
         K.learn_parallel(*args)

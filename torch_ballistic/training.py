@@ -643,40 +643,42 @@ def plain_loop(
 ) -> ExtendedKohonenMap:
     """The reference: the algorithm done the obvious way, one trial at a time.
 
-    Per trial: θ by inverse kinematics of the trial's point, τ = A_s u by
-    ``lattice(θ, u)``, v by ``arm.pulse_response(θ, τ)`` (impulse physics),
-    and ``lattice.update_`` with the schedules evaluated at t.  Same seeds and
-    trial stream as :class:`Trainer`; no blocks, no fused step.
+    Per trial: θ by inverse kinematics of the trial's point; with ``learn_gravity``,
+    g_s = ``lattice.hold_torque(θ)``, the drift v_h = ``plant.hold(θ, g_s)`` and
+    ``lattice.update_gravity_``; τ = A_s u by ``lattice(θ, u)``; v =
+    ``plant.pulse(θ, τ, g_s)`` (on the impulse plant ``arm.pulse_response(θ, τ)``); and
+    ``lattice.update_`` with the schedules evaluated at t. Same seeds, trial stream and
+    sensor noise as :class:`Trainer`; no blocks, no fused step.
     """
     config = config.validate()
     dtype = getattr(torch, config.dtype)
     arm = arm if arm is not None else Arm.default(dtype=dtype, device=config.device)
     table = table if table is not None else Table()
+    plant = make_plant(config.plant, arm, pulse_duration=config.pulse_duration, hold_time=config.hold_time,
+                       sensor_noise=config.sensor_noise)  # fmt: skip
     E = config.ensemble
     lat = ExtendedKohonenMap(config.shape, arm.n_joints, arm.n_joints, ensemble=E, dtype=dtype, device=config.device)
     lat.initialize_(arm, table, alpha=config.alpha, generator=initial_generators(config.member_seeds()))
-    stream = TrialStream(config.member_seeds(), table, config.block, dtype)
+    stream = TrialStream(config.member_seeds(), table, config.block, dtype, noise=config.sensor_noise > 0)
     t_max = config.trials
     sched = schedules(config)
     until = t_max if until is None else min(until, t_max)
-    pts = u = None
+    pts = u = noise = None
     for t in range(until):
         if t % config.block == 0:
-            pts, u, _ = stream.next_block()
+            pts, u, noise = stream.next_block()
         k = t % config.block
         theta = arm.inverse_kinematics(pts[:, k])  # (E, n)
+        eps_out, sigma_out = float(sched["eps_out"](t)), sched["sigma_out"](t).to(dtype)
+        g_s = None
+        if config.learn_gravity:
+            g_s = lat.hold_torque(theta)  # (E, n)
+            v_h = plant.hold(theta, g_s, noise=None if noise is None else noise[:, k, 1])
+            lat.update_gravity_(theta, v_h, hold_time=config.hold_time, eps_out=eps_out, sigma_out=sigma_out)
         tau = lat(theta, u[:, k])  # (E, n)
-        v = arm.pulse_response(theta, tau)  # (E, 3)
-        lat.update_(
-            theta,
-            u[:, k],
-            tau,
-            v,
-            eps=float(sched["eps"](t)),
-            eps_out=float(sched["eps_out"](t)),
-            sigma=float(sched["sigma"](t)),
-            sigma_out=sched["sigma_out"](t).to(dtype),
-        )
+        v = plant.pulse(theta, tau, g_s, noise=None if noise is None else noise[:, k, 0])  # (E, 3)
+        lat.update_(theta, u[:, k], tau, v, eps=float(sched["eps"](t)), eps_out=eps_out,
+                    sigma=float(sched["sigma"](t)), sigma_out=sigma_out)  # fmt: skip
     return lat
 
 
