@@ -113,10 +113,10 @@ def test_lateral_range_writes_one_run_per_member(tmp_path):
         (["--resume", "/nonexistent/checkpoint.pt"], "no such checkpoint file"),
         (["--dtype", "float16"], "invalid choice: 'float16'"),
         (["--set", "preset=no-lateral"], "choose the experiment with --preset"),
-        (["--plant", "euler"], "plant must be one of 'impulse', 'pulse', 'mujoco', got 'euler'"),
+        (["--plant", "euler"], "plant must be one of 'impulse', 'pulse', 'mujoco', 'contact', got 'euler'"),
         (["--preset", "gravity", "--set", "pulse_duration=0"], r"pulse_duration must be a finite number > 0 \[s\]"),
         (["--preset", "pulse", "--set", "hold_time=-0.01"], r"hold_time must be a finite number > 0 \[s\]"),
-        (["--set", "sensor_noise=-1"], r"sensor_noise must be a finite number >= 0 \[m/s\]"),
+        (["--set", "sensor_noise=-1"], r"sensor_noise must be a finite number >= 0 \[m/s, or N\]"),
     ],
 )
 def test_bad_options_exit_with_status_2(argv, message, capsys, tmp_path):

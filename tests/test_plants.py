@@ -135,7 +135,7 @@ def test_sensor_noise_is_gaussian_with_the_given_deviation():
 @pytest.mark.parametrize(
     "make, message",
     [
-        (lambda arm: make_plant("euler", arm), "plant must be one of impulse, pulse, mujoco; got 'euler'"),
+        (lambda arm: make_plant("euler", arm), "plant must be one of impulse, pulse, mujoco, contact; got 'euler'"),
         (lambda arm: make_plant("pulse", arm, pulse_duration=0.0), r"pulse_duration must be a finite number > 0"),
         (lambda arm: make_plant("mujoco", arm, hold_time=-1.0), r"hold_time must be a finite number > 0"),
         (lambda arm: make_plant("pulse", arm, sensor_noise=-0.1), r"sensor_noise must be a finite number >= 0"),

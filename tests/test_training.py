@@ -190,7 +190,7 @@ def test_pulse_plant_without_gravity_runs_and_learns_like_the_impulse_model():
         ("plant", "euler", "plant must be one of 'impulse', 'pulse', 'mujoco'"),
         ("pulse_duration", 0.0, r"pulse_duration must be a finite number > 0 \[s\]"),
         ("hold_time", -0.02, r"hold_time must be a finite number > 0 \[s\]"),
-        ("sensor_noise", -0.1, r"sensor_noise must be a finite number >= 0 \[m/s\]"),
+        ("sensor_noise", -0.1, r"sensor_noise must be a finite number >= 0 \[m/s, or N\]"),
         ("learn_gravity", "yes", "learn_gravity must be True or False"),
         ("physics", "impulse", "its 'physics' field was replaced by 'plant'"),
         ("sigma_out_i", (0.5, -1.0), "sigma_out_i must be a number >= 0 or a tuple of them"),

@@ -56,13 +56,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="ballistic",
         help="ballistic: Figs 13.1-13.8; no-lateral: Fig 13.9 (sigma'=0); "
         "lateral-range: Fig 13.10 (alpha=2, sigma'_i in {0.5, 1, 2}); beyond the chapter, on the MuJoCo arm "
-        "with 20 ms pulses under gravity: pulse (no compensation), gravity (learned compensation)",
+        "with 20 ms pulses under gravity: pulse (no compensation), gravity (learned compensation); compliant: "
+        "the torques that press the tip on a handle with a desired force",
     )
     p.add_argument(
         "--plant",
         default=None,
         help="what executes the trials: impulse (the chapter's ideal pulse), pulse (equations of motion in "
-        "torch), mujoco (MuJoCo) (default: the preset's)",
+        "torch), mujoco (MuJoCo), contact (forces on a handle: compliant motion) (default: the preset's)",
     )
     p.add_argument("--trials", type=int, default=None, help="number of trial movements t_max (default: 10000)")
     p.add_argument("--seeds", type=int, default=1, help="seeds per setting, run together as one ensemble")
@@ -324,6 +325,9 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
     first, last = trainer.history[0], trainer.history[-1]
     rows = [("member", "velocity error: initial", "final", "site error mean", "max", "quantization", "topographic",
              "skipped")]  # fmt: skip
+    key = trainer.error_key
+    if trainer.contact:
+        rows[0] = ("member", "force error: initial", "final", *rows[0][3:], "zero force [N]: initial", "final")
     on_plant = last.get("plant_velocity_error") is not None and first.get("plant_velocity_error") is not None
     if on_plant:
         rows[0] += ("plant velocity error: initial", "final", "gravity error [N·m]", "drift [m/s]")
@@ -331,14 +335,16 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         quant, topo = last.get("quantization_error"), last.get("topographic_error")
         row = (
             label,
-            f"{first['velocity_error'][k]:.4f}",
-            f"{last['velocity_error'][k]:.4f}",
+            f"{first[key][k]:.4f}",
+            f"{last[key][k]:.4f}",
             f"{last['site_error_mean'][k]:.4f}",
             f"{last['site_error_max'][k]:.4f}",
             "-" if quant is None else f"{quant[k]:.4f}",
             "-" if topo is None else f"{topo[k]:.4f}",
             f"{last['skipped'][k]}",
         )
+        if trainer.contact:
+            row += (f"{first['zero_force_error'][k]:.4f}", f"{last['zero_force_error'][k]:.4f}")
         if on_plant:
             row += (
                 f"{first['plant_velocity_error'][k]:.4f}",
@@ -358,7 +364,7 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         ("learning loop", tm.loop),
         ("physics", tm.physics),
         ("evaluation", tm.evaluation - tm.plant_evaluation),
-        ("evaluation on the plant", tm.plant_evaluation if config.plant != "impulse" else None),
+        ("evaluation on the plant", tm.plant_evaluation if config.plant in ("pulse", "mujoco") else None),
         ("logging and figures", tm.logging),
     ]
     parts = [(name, x) for name, x in parts if x is not None]

@@ -50,7 +50,9 @@ class TrainConfig:
     eval_every: int = 100  # trials between evaluations
     n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
     map_every: int = 1000  # trials between map-quality measurements (also at figures_at and the end)
-    plant: str = "impulse"  # what executes a trial: "impulse" (v = J M⁻¹ τ), "pulse" (torch), "mujoco"
+    plant: str = "impulse"  # what executes a trial: "impulse" (v = J M⁻¹ τ), "pulse" (torch), "mujoco";
+    # "contact": the tip presses on a handle through a force sensor (compliant motion, docs/science.md §8)
+    force_max: float = 10.0  # F_max: desired contact forces have magnitudes uniform in [0, F_max] [N]
     pulse_duration: float = 0.02  # Δt of the finite pulse [s] (the simulated plants)
     hold_time: float = 0.02  # T_h: how long the holding torque is read for the drift [s]
     learn_gravity: bool = False  # learn the holding torques g_r (docs/science.md §7)
@@ -124,7 +126,8 @@ class TrainConfig:
         for name in ("pulse_duration", "hold_time"):
             v = getattr(self, name)
             need(number(v) and v > 0, name, "a finite number > 0 [s]")
-        need(number(self.sensor_noise) and self.sensor_noise >= 0, "sensor_noise", "a finite number >= 0 [m/s]")
+        need(number(self.sensor_noise) and self.sensor_noise >= 0, "sensor_noise", "a finite number >= 0 [m/s, or N]")
+        need(number(self.force_max) and self.force_max > 0, "force_max", "a finite number > 0 [N]")
         need(isinstance(self.learn_gravity, bool), "learn_gravity", "True or False")
         need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
         need(
@@ -189,6 +192,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "pulse": {"plant": "mujoco", "pulse_duration": 0.02, "hold_time": 0.02, "learn_gravity": False},
     # … and with the learned holding torques g_r it does
     "gravity": {"plant": "mujoco", "pulse_duration": 0.02, "hold_time": 0.02, "learn_gravity": True},
+    # beyond the chapter (docs/science.md §8): torques ↔ contact force, B_r ≈ Jᵀ and g_r
+    "compliant": {"plant": "contact", "learn_gravity": True, "force_max": 10.0},
 }
 """Named configurations, after the figures they reproduce (docs/science.md §3)."""
 

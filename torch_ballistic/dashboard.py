@@ -16,6 +16,8 @@ overlays them.  Tags:
 ``eval/plant_velocity_error``                      ``plant_every`` trials (docs/science.md §7)
 ``figures/lattice_map``, ``figures/test_movements``, ``figures/error_surface``  images
 ``figures/gravity_error_surface``, ``figures/free_flight``  images on a simulated plant (free flight: at the end)
+compliant task (contact plant): ``eval/force_error`` (for ``eval/velocity_error``), ``eval/zero_force_error``,
+``eval/gravity_error``, ``train/force_error``, ``figures/test_forces``, ``figures/compliant_path``
 =================================================  ==========
 
 plus the configuration as hparams and as text.
@@ -175,23 +177,25 @@ class TensorBoardLogger:
         t = ev.trial
         se_mean = ev.site_errors.mean(-1)
         se_max = ev.site_errors.amax(-1)
+        key = trainer.error_key  # velocity_error, or force_error on the contact plant
+        main = ev.velocity_error if ev.velocity_error is not None else ev.force_error
         for k, wr in enumerate(self.writers):
-            wr.add_scalar("eval/velocity_error", float(ev.velocity_error[k]), t)
+            wr.add_scalar(f"eval/{key}", float(main[k]), t)
             wr.add_scalar("eval/site_error_mean", float(se_mean[k]), t)
             wr.add_scalar("eval/site_error_max", float(se_max[k]), t)
             wr.add_histogram("eval/site_error", ev.site_errors[k].cpu(), t)
             if ev.train_velocity_error is not None:
-                wr.add_scalar("train/velocity_error", float(ev.train_velocity_error[k]), t)
+                wr.add_scalar(f"train/{key}", float(ev.train_velocity_error[k]), t)
             wr.add_scalar("train/skipped", int(ev.skipped[k]), t)
             for name, values in ev.schedule.items():
                 wr.add_scalar(f"schedule/{name}", float(values[k]), t)
             if ev.quantization_error is not None:
                 wr.add_scalar("map/quantization_error", float(ev.quantization_error[k]), t)
                 wr.add_scalar("map/topographic_error", float(ev.topographic_error[k]), t)
-            if ev.plant_velocity_error is not None:
-                wr.add_scalar("eval/gravity_error", float(ev.gravity_error[k]), t)
-                wr.add_scalar("eval/drift", float(ev.drift[k]), t)
-                wr.add_scalar("eval/plant_velocity_error", float(ev.plant_velocity_error[k]), t)
+            for name in ("gravity_error", "drift", "plant_velocity_error", "zero_force_error"):
+                value = getattr(ev, name)
+                if value is not None:
+                    wr.add_scalar(f"eval/{name}", float(value[k]), t)
         if t in self.figure_at:
             self.figures(trainer, t, ev.site_errors)
 
@@ -199,6 +203,9 @@ class TensorBoardLogger:
         """Lattice map, test movements and error surface of the figure members at trial t
         (the lattice map and error surface only for 1- and 2-dimensional lattices)."""
         cfg = trainer.config
+        if trainer.contact:
+            self._contact_figures(trainer, t, site_errors)
+            return
         for k in self.figure_members:
             d = figure_data(trainer, k, None if site_errors is None else site_errors[k])
             label = self.labels[k]
@@ -217,17 +224,64 @@ class TensorBoardLogger:
                 )
             if cfg.plant != "impulse":
                 figs.update(gravity_figures(trainer, k, d["tips"], what, flight=t == cfg.trials))
-            for name, fig in figs.items():
-                self.writers[k].add_image(f"figures/{name}", plots.figure_to_array(fig), t, dataformats="HWC")
-                if self.png_dir:
-                    suffix = "" if cfg.ensemble == 1 else f"_{member_folder(label)}"
-                    plots.save_figure(fig, os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png"))
+            self._write_figures(figs, k, t)
+
+    def _contact_figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None) -> None:
+        """The compliant-motion task's figures: lattice map, error surface of ‖B_r − Jᵀ(w_r)‖_F,
+        test forces and the forces along the compliant path."""
+        from .metrics import COMPLIANT_FORCE, COMPLIANT_PATH, COMPLIANT_POINTS
+
+        cfg, lat, arm = trainer.config, trainer.lattice, trainer.arm
+        if site_errors is None:
+            site_errors = trainer.evaluate().site_errors
+        paths = [h for h in trainer.history if h.get("path_forces") is not None and h["trial"] <= t]
+        (x0, y0), (x1, y1) = COMPLIANT_PATH
+        positions = torch.linspace(0.0, ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5, COMPLIANT_POINTS)
+        force = 0.5 * cfg.force_max
+        for k in self.figure_members:
+            w, B, g = lat.w[k], lat.A[k], lat.g[k]
+            tips = arm.forward_kinematics(w)
+            fd = torch.zeros(2, 3, dtype=w.dtype, device=w.device)
+            fd[0, 0], fd[1, 2] = force, -force
+            f = trainer.plant.contact(w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd),
+                                      noise=torch.zeros(w.shape[0], 2, 3, dtype=w.dtype, device=w.device))  # fmt: skip
+            label = self.labels[k]
+            what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
+            figs = {
+                "test_forces": plots.test_forces(
+                    tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, trainer.table, title=f"Test forces {what}"
+                ),  # fmt: skip
+                "compliant_path": plots.compliant_path(
+                    positions,
+                    COMPLIANT_FORCE,
+                    {f"after {h['trial']} trials": h["path_forces"][k] for h in paths},
+                    title=f"Pressing f_d = {COMPLIANT_FORCE} N along a line across the table",
+                ),  # fmt: skip
+            }
+            if len(cfg.shape) <= 2:
+                figs["lattice_map"] = plots.lattice_map(
+                    tips.cpu(), cfg.shape, trainer.table, title=f"Lattice map {what}"
+                )
+                figs["error_surface"] = plots.error_surface(
+                    tips.cpu(), site_errors[k].cpu(), cfg.shape, trainer.table, title=f"Error surface {what}",
+                    label=r"$\|B_r - J^T(w_r)\|_F$",
+                )  # fmt: skip
+            self._write_figures(figs, k, t)
+
+    def _write_figures(self, figs: dict[str, Any], k: int, t: int) -> None:
+        for name, fig in figs.items():
+            self.writers[k].add_image(f"figures/{name}", plots.figure_to_array(fig), t, dataformats="HWC")
+            if self.png_dir:
+                suffix = "" if len(self.labels) == 1 else f"_{member_folder(self.labels[k])}"
+                plots.save_figure(fig, os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png"))
 
     def curves_figure(self, trainer: Trainer):
         """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member (the whole run's history)."""
         steps = [h["trial"] for h in trainer.history]
-        curves = {lab: (steps, [h["velocity_error"][k] for h in trainer.history]) for k, lab in enumerate(self.labels)}
-        return plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)")
+        key = trainer.error_key
+        curves = {lab: (steps, [h[key][k] for h in trainer.history]) for k, lab in enumerate(self.labels)}
+        title = "Force error ⟨‖f − f_d‖⟩ / F_max" if trainer.contact else "Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)"
+        return plots.velocity_error_curves(curves, title=title)
 
     def close(self, trainer: Trainer) -> None:
         """hparams with the final metrics, the Fig. 13.10 curves, then flush and close."""
@@ -238,17 +292,16 @@ class TensorBoardLogger:
             for k, wr in enumerate(self.writers):
                 h = dict(flat, member=self.labels[k], member_sigma_out_i=cfg.settings()[k // cfg.seeds])
                 metrics = {
-                    "eval/velocity_error": last["velocity_error"][k],
+                    f"eval/{trainer.error_key}": last[trainer.error_key][k],
                     "eval/site_error_mean": last["site_error_mean"][k],
                     "eval/site_error_max": last["site_error_max"][k],
                 }
                 if last.get("quantization_error") is not None:
                     metrics["map/quantization_error"] = last["quantization_error"][k]
                     metrics["map/topographic_error"] = last["topographic_error"][k]
-                if last.get("plant_velocity_error") is not None:
-                    metrics["eval/gravity_error"] = last["gravity_error"][k]
-                    metrics["eval/drift"] = last["drift"][k]
-                    metrics["eval/plant_velocity_error"] = last["plant_velocity_error"][k]
+                for name in ("gravity_error", "drift", "plant_velocity_error", "zero_force_error"):
+                    if last.get(name) is not None:
+                        metrics[f"eval/{name}"] = last[name][k]
                 for summary in hparams(h, metrics):
                     wr.file_writer.add_summary(summary)
         if cfg.ensemble > 1 and trainer.history:

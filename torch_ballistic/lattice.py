@@ -1143,7 +1143,7 @@ class ExtendedKohonenMap(nn.Module):
         )
 
     @torch.no_grad()
-    def initialize_(self, arm, table, alpha=0.25, generator=None) -> ExtendedKohonenMap:
+    def initialize_(self, arm, table, alpha=0.25, generator=None, matrix=None) -> ExtendedKohonenMap:
         """The random initial state of Section 13.2, in place (equation 13.8).
 
         For every member and site, w_r = IK(p_r) of a point p_r uniform on the
@@ -1159,6 +1159,9 @@ class ExtendedKohonenMap(nn.Module):
                 (and optionally ``dtype``, ``device`` for its computations).
             table: provides ``sample(n, generator=, dtype=, device=) -> (n, 3)``.
             alpha: α ≥ 0, a python number or a tensor of shape (E,).
+            matrix: what A_r starts near: a function θ (R, n) → (R, out_features,
+                velocity_features); default ``arm.impulse_matrix`` (the chapter). The
+                compliant-motion task passes θ ↦ J(θ)ᵀ (docs/science.md §8).
             generator: ``None``, a ``torch.Generator`` or a sequence of E of them.
                 Member k draws its R table points, then its η, from generator k,
                 so member k equals a single lattice initialized with the same
@@ -1203,10 +1206,10 @@ class ExtendedKohonenMap(nn.Module):
                     f"arm.inverse_kinematics returned shape {tuple(w_k.shape)} for {R} table "
                     f"points of shape {tuple(points.shape)}; expected ({R}, {self.in_features})"
                 )
-            A_k = arm.impulse_matrix(w_k)
+            A_k = arm.impulse_matrix(w_k) if matrix is None else matrix(w_k)
             if tuple(A_k.shape) != matrix_shape:
                 raise ValueError(
-                    f"arm.impulse_matrix returned shape {tuple(A_k.shape)} for {R} "
+                    f"{'arm.impulse_matrix' if matrix is None else 'matrix'} returned shape {tuple(A_k.shape)} for {R} "
                     f"configurations; expected {matrix_shape} (out_features x "
                     f"velocity_features per site)"
                 )

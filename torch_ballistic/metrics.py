@@ -30,6 +30,8 @@ __all__ = [
     "drift",
     "plant_velocity_error",
     "plant_measures",
+    "contact_measures",
+    "compliant_path_forces",
     "map_points",
     "map_quality",
     "quantization_error",
@@ -359,3 +361,73 @@ def plant_velocity_error(lattice: ExtendedKohonenMap, plant, n_directions: int =
 def plant_measures(lattice: ExtendedKohonenMap, arm, plant, n_directions: int = 26) -> tuple[Tensor, Tensor, Tensor]:
     """(:func:`gravity_error`, :func:`drift`, :func:`plant_velocity_error`) in one call."""
     return gravity_error(lattice, arm), drift(lattice, plant), plant_velocity_error(lattice, plant, n_directions)
+
+
+# ------------------------------------------ compliant motion (docs/science.md §8)
+
+COMPLIANT_PATH = ((-0.2, 0.15), (0.2, 0.85))
+"""The straight line across the table (x, y) [m] of figures/compliant_path."""
+COMPLIANT_FORCE = (1.5, 0.0, -5.0)
+"""The desired force f_d [N] pressed along it."""
+COMPLIANT_POINTS = 41
+
+
+@torch.no_grad()
+def contact_measures(
+    lattice: ExtendedKohonenMap, plant, n_directions: int = 128, force_max: float = 10.0
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The compliant-motion measures of every member, on the contact plant (no sensor noise):
+
+    - the force error ⟨‖f − f_d‖⟩ / F_max over the sites and ``n_directions`` unit
+      directions (:func:`fibonacci_sphere`) scaled to F_max, f the force read at w_r
+      under τ = g_r + B_r f_d (B_r the lattice's A);
+    - the zero-force error ⟨‖f₀‖⟩ [N], f₀ read under τ = g_r;
+    - the targets Jᵀ(w_r), (E, R, 3, 3), for :func:`site_errors` (‖B_r − Jᵀ(w_r)‖_F).
+
+    Returns (force error (E,), zero-force error (E,), targets), the first two without the
+    member axis for a single lattice.
+    """
+    if not isinstance(n_directions, numbers.Integral) or isinstance(n_directions, bool) or n_directions < 1:
+        raise ValueError(f"n_directions must be a positive int (at least 64 are recommended); got {n_directions!r}")
+    if (
+        not isinstance(force_max, (int, float))
+        or isinstance(force_max, bool)
+        or not (math.isfinite(force_max) and force_max > 0)
+    ):
+        raise ValueError(f"force_max must be a finite number > 0 [N]; got {force_max!r}")
+    w, B, g, dtype, device = _plant_members(lattice, plant, "contact_measures")
+    E, R, n = w.shape
+    flat = w.reshape(-1, n)
+    Q, c = plant.affine(flat)  # (E R, 3, 3), (E R, 3): f = Q τ − c
+    Q, c = Q.reshape(E, R, 3, 3), c.reshape(E, R, 3)
+    f_d = force_max * fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (D, 3)
+    f0 = (Q @ g.unsqueeze(-1)).squeeze(-1) - c  # (E, R, 3)
+    f = f0[:, :, None, :] + torch.einsum("erij,erjk,dk->erdi", Q, B, f_d)  # (E, R, D, 3)
+    force = (f - f_d).norm(dim=-1).mean(dim=(1, 2)) / force_max
+    zero = f0.norm(dim=-1).mean(-1)
+    targets = plant.arm.jacobian(flat).mT.reshape(E, R, 3, 3)
+    cast = {"device": lattice.device, "dtype": lattice.dtype}
+    return _members_out(lattice, force.to(**cast)), _members_out(lattice, zero.to(**cast)), targets
+
+
+@torch.no_grad()
+def compliant_path_forces(lattice: ExtendedKohonenMap, plant, table=None) -> Tensor:
+    """The forces [N] produced with the tip held at :data:`COMPLIANT_POINTS` points along
+    :data:`COMPLIANT_PATH` (on the table surface) pressing with the desired force
+    :data:`COMPLIANT_FORCE`: τ = g_s + B_s f_d at the winner s of each point. (E, P, 3),
+    without the member axis for a single lattice."""
+    arm = plant.arm
+    dtype, device = _check(lattice, arm, "compliant_path_forces")
+    z = float(getattr(table, "z", 0.0)) if table is not None else 0.0
+    (x0, y0), (x1, y1) = COMPLIANT_PATH
+    s = torch.linspace(0.0, 1.0, COMPLIANT_POINTS, dtype=dtype, device=device)
+    points = torch.stack([x0 + (x1 - x0) * s, y0 + (y1 - y0) * s, torch.full_like(s, z)], dim=-1)  # (P, 3)
+    theta = arm.inverse_kinematics(points)  # (P, n)
+    f_d = torch.tensor(COMPLIANT_FORCE, dtype=dtype, device=device)
+    w, B, g, _, _ = _plant_members(lattice, plant, "compliant_path_forces")
+    E = w.shape[0]
+    s_idx = ((theta[None, :, None, :] - w[:, None, :, :]).square().sum(-1)).argmin(-1)  # (E, P) winners
+    members = torch.arange(E, device=device)[:, None]
+    tau = g[members, s_idx] + (B[members, s_idx] @ f_d)  # (E, P, n)
+    f = _noise_free(plant, plant.contact, theta.expand(E, -1, -1).contiguous(), tau)
+    return _members_out(lattice, f.to(device=lattice.device, dtype=lattice.dtype))

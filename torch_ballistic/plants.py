@@ -48,6 +48,7 @@ __all__ = [
     "ImpulsePlant",
     "PulsePlant",
     "MujocoPlant",
+    "ContactPlant",
     "PLANTS",
     "make_plant",
     "STEPS_PER_PHASE",
@@ -55,8 +56,8 @@ __all__ = [
     "mujoco_model",
 ]
 
-PLANTS = ("impulse", "pulse", "mujoco")
-"""The plants :func:`make_plant` builds."""
+PLANTS = ("impulse", "pulse", "mujoco", "contact")
+"""The plants :func:`make_plant` builds (``contact`` reads forces: compliant motion)."""
 
 STEPS_PER_PHASE = 16
 """Runge–Kutta steps of the pulse and of the hold (both simulated plants)."""
@@ -395,6 +396,64 @@ class MujocoPlant(_Base):
     hold.__doc__ = _Base.hold.__doc__
 
 
+class ContactPlant:
+    """The tip holds a handle fixed to the table through a 3-axis force sensor (rigid,
+    static contact; docs/science.md §8): joint torques τ give the force the tip exerts,
+
+        f = J(θ)⁻ᵀ (τ − g(θ))    [N],   i.e.  τ = g(θ) + J(θ)ᵀ f,
+
+    read with optional Gaussian noise (``sensor_noise`` [N]). Any URDF arm of 3 joints
+    (J square). The reading is affine in τ, f = Q τ − c with Q = J⁻ᵀ, c = J⁻ᵀ g(θ)
+    (:meth:`affine`), which lets a trainer compute Q and c for many trials at once.
+    """
+
+    name = "contact"
+
+    def __init__(self, arm: Arm, *, sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:
+        if not isinstance(arm, Arm):
+            raise TypeError(f"arm must be a torch_ballistic.Arm, got {type(arm).__name__}")
+        if arm.n_joints != 3:
+            raise ValueError(
+                f"the contact plant needs an arm of 3 joints (f = J⁻ᵀ (τ − g), J 3 × 3); this one has {arm.n_joints}"
+            )
+        if (
+            not isinstance(sensor_noise, (int, float))
+            or isinstance(sensor_noise, bool)
+            or not (math.isfinite(sensor_noise) and sensor_noise >= 0)
+        ):
+            raise ValueError(f"sensor_noise must be a finite number >= 0 [N], got {sensor_noise!r}")
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
+        self.arm = arm
+        self.sensor_noise = float(sensor_noise)
+        self.generator = generator
+
+    def __repr__(self) -> str:
+        return f"ContactPlant(sensor_noise={self.sensor_noise:g} N)"
+
+    _read = _Base._read
+
+    def affine(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """(Q, c) with f = Q τ − c: Q = J⁻ᵀ (..., 3, 3), c = J⁻ᵀ g(θ) (..., 3) [N]."""
+        arm = self.arm
+        JT = arm.jacobian(theta).mT
+        Q = torch.linalg.inv(JT)
+        c = (Q @ arm.gravity_torque(theta).unsqueeze(-1)).squeeze(-1)
+        return Q, c
+
+    def contact(self, theta: Tensor, tau: Tensor, *, noise: Tensor | None = None) -> Tensor:
+        """The force [N] the tip exerts on the handle under joint torques τ [N·m] at θ.
+
+        Args: theta, tau: (..., 3), batch shapes broadcast; noise: standard normal numbers of
+        the reading's shape (else drawn from ``generator`` when ``sensor_noise`` > 0).
+        Returns: (..., 3).
+        """
+        batch, (th, ta) = self.arm._broadcast((theta, "theta", 3), (tau, "tau", 3))
+        JT = self.arm.jacobian(th).mT
+        f = torch.linalg.solve(JT, (ta - self.arm.gravity_torque(th)).unsqueeze(-1)).squeeze(-1)
+        return self._read(f.reshape(*batch, 3), noise)
+
+
 def make_plant(
     name: str,
     arm: Arm,
@@ -404,8 +463,11 @@ def make_plant(
     sensor_noise: float = 0.0,
     generator: torch.Generator | None = None,
 ):
-    """The plant called ``name`` (one of :data:`PLANTS`) for the arm."""
+    """The plant called ``name`` (one of :data:`PLANTS`) for the arm (``contact`` takes
+    only ``sensor_noise``, in N, and ``generator``)."""
     classes = {"impulse": ImpulsePlant, "pulse": PulsePlant, "mujoco": MujocoPlant}
+    if name == "contact":
+        return ContactPlant(arm, sensor_noise=sensor_noise, generator=generator)
     if name not in classes:
         raise ValueError(f"plant must be one of {', '.join(PLANTS)}; got {name!r}")
     return classes[name](arm, pulse_duration=pulse_duration, hold_time=hold_time, sensor_noise=sensor_noise,

@@ -40,12 +40,14 @@ from matplotlib.patches import Rectangle
 from mpl_toolkits.mplot3d import art3d
 
 __all__ = [
+    "compliant_path",
     "error_surface",
     "free_flight",
     "figure_to_array",
     "lattice_links",
     "lattice_map",
     "save_figure",
+    "test_forces",
     "test_movements",
     "velocity_error_curves",
 ]
@@ -482,6 +484,120 @@ def free_flight(
         ax.set_title(f"desired velocity {label}", fontsize=10)
         if k == 0:
             ax.legend(loc="upper left", fontsize=8, frameon=False)
+    if title is not None:
+        fig.suptitle(title, fontsize=11)
+    return fig
+
+
+def test_forces(
+    tips: Any,
+    f_x: Any,
+    f_z: Any,
+    force: float,
+    table: Any = None,
+    title: str | None = None,
+    scale: float = 0.02,
+) -> Figure:
+    """Contact forces produced for desired forces along +x and −z (compliant motion, like
+    the chapter's test movements).
+
+    Left, the table seen from above: the force produced for the desired ``force`` · (+x)
+    at each site's tip position (its x–y components). Right, the side view (y
+    horizontal, z up): the force produced for ``force`` · (−z) (its y–z components). A
+    perfect response is the same arrow at every site.
+
+    Args:
+        tips: (R, 3) tip positions q(w_r) [m].
+        f_x, f_z: (R, 3) the forces produced [N].
+        force: the desired force's magnitude [N] (for the legend).
+        table: working area, as in :func:`lattice_map`.
+        title: the figure's title.
+        scale: arrow length [m] per N, > 0.
+    """
+    xyz = _as_array(tips, "tips")
+    num = len(xyz)
+    fx, fz = (_as_array(f, name) for f, name in ((f_x, "f_x"), (f_z, "f_z")))
+    for name, a in (("tips", xyz), ("f_x", fx), ("f_z", fz)):
+        if a.shape != (num, 3):
+            raise ValueError(f"{name} must have shape ({num}, 3) (R sites, x y z); got {tuple(a.shape)}")
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be a positive number of metres per N; got {scale!r}")
+    area = _check_table(table)
+    quiver_style = dict(angles="xy", scale_units="xy", scale=1.0 / scale, width=0.005, headwidth=3.5,
+                        headlength=4.0, headaxislength=3.5, zorder=3)  # fmt: skip
+    fig = _new_figure((9.0, 5.2), left=0.08, right=0.98, bottom=0.16, top=0.88, wspace=0.28)
+    ax = fig.add_subplot(1, 2, 1)
+    _draw_table_and_base(ax, area)
+    ax.scatter(xyz[:, 0], xyz[:, 1], s=2, color="0.6", zorder=2)
+    ax.quiver(xyz[:, 0], xyz[:, 1], fx[:, 0], fx[:, 1], color=COLOR_X, **quiver_style)
+    ends = np.concatenate([xyz[:, :2], xyz[:, :2] + scale * fx[:, :2]])
+    _frame_table_axes(ax, area, ends, f"desired {force:g} N along +x (from above)")
+    ax = fig.add_subplot(1, 2, 2)
+    (_, _), (y0, y1) = area
+    ax.plot([y0, y1], [0.0, 0.0], color=COLOR_TABLE, linewidth=3, solid_capstyle="butt")
+    ax.scatter(xyz[:, 1], xyz[:, 2], s=2, color="0.6", zorder=2)
+    ax.quiver(xyz[:, 1], xyz[:, 2], fz[:, 1], fz[:, 2], color=COLOR_Y, **quiver_style)
+    reach = scale * max(float(np.abs(fz[:, 2]).max()), force)
+    ax.set_xlim(min(0.0, y0) - 0.05, y1 + 0.05)
+    ax.set_ylim(-reach - 0.05, 0.1)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("y [m]")
+    ax.set_ylabel("z [m]")
+    ax.set_title(f"desired {force:g} N along −z (side view)", fontsize=10)
+    fig.text(0.5, 0.02, f"arrows: {scale:g} m per N", ha="center", fontsize=8)
+    if title is not None:
+        fig.suptitle(title, fontsize=11)
+    return fig
+
+
+test_forces.__test__ = False  # not a pytest test despite its name
+
+
+def compliant_path(
+    positions: Any,
+    desired: Any,
+    produced: Mapping[str, Any],
+    title: str | None = None,
+) -> Figure:
+    """Desired and produced contact force along a path of tip positions (compliant motion).
+
+    Args:
+        positions: (P,) where along the path each point lies [m].
+        desired: (3,) the desired force f_d [N].
+        produced: ``{label: (P, 3) forces [N]}``, e.g. one entry per number of trials.
+        title: the figure's title.
+
+    Returns:
+        A Figure with three axes (f_x, f_y, f_z against the position), the desired
+        component dashed, one line per entry of ``produced``.
+    """
+    s = _as_array(positions, "positions")
+    fd = _as_array(desired, "desired").reshape(-1)
+    if s.ndim != 1 or fd.shape != (3,):
+        raise ValueError(f"positions must be (P,) and desired (3,); got {tuple(s.shape)} and {tuple(fd.shape)}")
+    curves = []
+    for label, f in produced.items():
+        f = _as_array(f, f"produced[{label!r}]")
+        if f.shape != (len(s), 3):
+            raise ValueError(f"produced[{label!r}] must have shape ({len(s)}, 3); got {tuple(f.shape)}")
+        curves.append((str(label), f))
+    if not curves:
+        raise ValueError("produced must hold at least one (label, forces) entry; got none")
+    fig = _new_figure((9.0, 3.6), left=0.07, right=0.98, bottom=0.16, top=0.82, wspace=0.3)
+    colors = ["0.65", "tab:orange", "tab:blue", "tab:green", "tab:red", "tab:purple"]
+    for i, comp in enumerate("xyz"):
+        ax = fig.add_subplot(1, 3, i + 1)
+        ax.axhline(fd[i], color="black", linestyle="--", linewidth=1.0, label="desired")
+        for k, (label, f) in enumerate(curves):
+            ax.plot(s, f[:, i], color=colors[k % len(colors)], linewidth=1.3, label=label)
+        ax.set_xlabel("position along the path [m]")
+        ax.set_title(f"$f_{comp}$ [N]", fontsize=10)
+        lo = min(float(fd[i]), *(float(f[:, i].min()) for _, f in curves))
+        hi = max(float(fd[i]), *(float(f[:, i].max()) for _, f in curves))
+        pad = max(0.5, 0.1 * (hi - lo))
+        ax.set_ylim(lo - pad, hi + pad)
+        if i == 0:
+            ax.legend(fontsize=7, frameon=False)
     if title is not None:
         fig.suptitle(title, fontsize=11)
     return fig

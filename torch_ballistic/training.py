@@ -128,9 +128,9 @@ class Evaluation:
     """What :class:`Trainer` measures every ``eval_every`` trials (per member)."""
 
     trial: int
-    velocity_error: torch.Tensor  # (E,) ⟨‖v − u‖⟩ over sites and unit directions
-    site_errors: torch.Tensor  # (E, R) e_r
-    train_velocity_error: torch.Tensor | None  # (E,) mean ‖v − u‖ of the trials since the last one
+    velocity_error: torch.Tensor | None  # (E,) ⟨‖v − u‖⟩ over sites and unit directions (None: compliant task)
+    site_errors: torch.Tensor  # (E, R) e_r (compliant task: ‖B_r − Jᵀ(w_r)‖_F)
+    train_velocity_error: torch.Tensor | None  # (E,) mean ‖v − u‖ (‖f − f_d‖ / F_max) of the trials since the last one
     skipped: torch.Tensor  # (E,) trials skipped so far by the ‖v‖² rule
     schedule: dict[str, torch.Tensor]  # eps, eps_out, sigma, sigma_out (E,) at this trial
     quantization_error: torch.Tensor | None = None  # (E,) ⟨‖θ − w_s‖⟩ [rad] (every map_every trials)
@@ -139,6 +139,10 @@ class Evaluation:
     gravity_error: torch.Tensor | None = None  # (E,) ⟨‖g_r − g(w_r)‖⟩ [N·m]
     drift: torch.Tensor | None = None  # (E,) ⟨‖v_h‖⟩ holding g_r at w_r [m/s]
     plant_velocity_error: torch.Tensor | None = None  # (E,) ⟨‖v − u‖⟩ with v from the plant
+    # on the contact plant (docs/science.md §8), every evaluation:
+    force_error: torch.Tensor | None = None  # (E,) ⟨‖f − f_d‖⟩ / F_max
+    zero_force_error: torch.Tensor | None = None  # (E,) ⟨‖f₀‖⟩ [N] holding g_r
+    path_forces: torch.Tensor | None = None  # (E, P, 3) forces along the compliant path [N] (figure trials)
 
 
 @dataclass
@@ -251,12 +255,18 @@ class Trainer:
         self.plant = make_plant(config.plant, self.arm, pulse_duration=config.pulse_duration,
                                 hold_time=config.hold_time, sensor_noise=config.sensor_noise)  # fmt: skip
         self.linear = config.plant == "impulse" and config.sensor_noise == 0  # v = P τ: trials in compiled stretches
+        self.contact = config.plant == "contact"  # the compliant-motion task: B_r ≈ Jᵀ, forces
+        self.error_key = "force_error" if self.contact else "velocity_error"  # the main measure's history key
         E = config.ensemble
         self.lattice = ExtendedKohonenMap(
             config.shape, self.arm.n_joints, self.arm.n_joints, ensemble=E, dtype=self.dtype, device=self.device
         )
         self.lattice.initialize_(
-            self.arm, self.table, alpha=config.alpha, generator=initial_generators(config.member_seeds())
+            self.arm,
+            self.table,
+            alpha=config.alpha,
+            generator=initial_generators(config.member_seeds()),
+            matrix=(lambda th: self.arm.jacobian(th).mT) if self.contact else None,  # B_r ≈ Jᵀ (§8)
         )
         self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype,
                                   noise=config.sensor_noise > 0)  # fmt: skip
@@ -303,6 +313,8 @@ class Trainer:
         n = self.arm.n_joints
         theta = torch.empty(N, E, n, dtype=self.dtype, device=self.device)
         P = torch.empty(N, E, 3, n, dtype=self.dtype, device=self.device) if self.linear else None
+        Q = torch.empty(N, E, 3, 3, dtype=self.dtype, device=self.device) if self.contact else None
+        c = torch.empty(N, E, 3, dtype=self.dtype, device=self.device) if self.contact else None
         group = max(1, ARM_BATCH // N)  # members per batched call, bounding memory
         for e0 in range(0, E, group):
             e1 = min(E, e0 + group)
@@ -310,7 +322,15 @@ class Trainer:
             theta[:, e0:e1] = th.reshape(e1 - e0, N, n).transpose(0, 1)
             if P is not None:
                 P[:, e0:e1] = self.arm.pulse_matrix(th).reshape(e1 - e0, N, 3, n).transpose(0, 1)
+            if Q is not None:
+                Q_g, c_g = self.plant.affine(th)
+                Q[:, e0:e1] = Q_g.reshape(e1 - e0, N, 3, 3).transpose(0, 1)
+                c[:, e0:e1] = c_g.reshape(e1 - e0, N, 3).transpose(0, 1)
+        if self.contact:
+            u = u * self.config.force_max  # desired forces f_d, magnitudes uniform in [0, F_max]
         data = {"theta": theta, "u": u.transpose(0, 1).contiguous()}
+        if Q is not None:
+            data["Q"], data["c"] = Q, c  # the contact plant's f = Q τ − c at each trial's θ
         if P is not None:
             data["P"] = P  # (N, E, 3, n) J M⁻¹ at each trial's θ
         if noise is not None:
@@ -328,7 +348,8 @@ class Trainer:
         if b.data is None or self.trial <= st.counted_until:
             return
         k0, k1 = st.counted_until - b.start, self.trial - b.start
-        st.since_eval += (b.data["v"][k0:k1] - b.data["u"][k0:k1]).norm(dim=-1).sum(0)
+        scale = 1.0 / self.config.force_max if self.contact else 1.0
+        st.since_eval += (b.data["v"][k0:k1] - b.data["u"][k0:k1]).norm(dim=-1).sum(0) * scale
         st.since_count += k1 - k0
         st.skipped += b.data["skipped"][k0:k1].sum(0)
         st.counted_until = self.trial
@@ -341,11 +362,20 @@ class Trainer:
         lat = self.lattice
         t = min(self.trial, self.config.trials - 1)
         E = self.config.ensemble
-        impulse = impulse_matrices(lat, self.arm)  # (E, R, 3, 3) A(w_r): one physics pass for both measures
+        if self.contact:
+            from .metrics import contact_measures
+
+            force, zero, targets = contact_measures(lat, self.plant, n_directions=self.config.n_directions,
+                                                    force_max=self.config.force_max)  # fmt: skip
+            vel, errors = None, site_errors(lat, self.arm, impulse=targets)
+        else:
+            impulse = impulse_matrices(lat, self.arm)  # (E, R, 3, 3) A(w_r): one physics pass for both measures
+            vel = velocity_error(lat, self.arm, n_directions=self.config.n_directions, impulse=impulse)
+            errors = site_errors(lat, self.arm, impulse=impulse)
         ev = Evaluation(
             trial=self.trial,
-            velocity_error=velocity_error(lat, self.arm, n_directions=self.config.n_directions, impulse=impulse),
-            site_errors=site_errors(lat, self.arm, impulse=impulse),
+            velocity_error=vel,
+            site_errors=errors,
             train_velocity_error=None,
             skipped=self._stats.skipped.clone(),
             schedule={
@@ -353,13 +383,22 @@ class Trainer:
             },
         )
         cfg = self.config
+        if self.contact:
+            from .metrics import gravity_error
+
+            ev.force_error, ev.zero_force_error = force, zero
+            ev.gravity_error = gravity_error(lat, self.arm)
+            if self.trial in cfg.figures_at or self.trial == cfg.trials:
+                from .metrics import compliant_path_forces
+
+                ev.path_forces = compliant_path_forces(lat, self.plant, self.table)
         if self.trial % cfg.map_every == 0 or self.trial in cfg.figures_at or self.trial == cfg.trials:
             if self._map_points is None:
                 from .metrics import map_points
 
                 self._map_points = map_points(self.arm, self.table)  # the fixed evaluation set (4 096 points)
             ev.quantization_error, ev.topographic_error = map_quality(lat, self._map_points)
-        if cfg.plant != "impulse" and (self.trial % cfg.plant_every == 0 or self.trial == cfg.trials):
+        if cfg.plant in ("pulse", "mujoco") and (self.trial % cfg.plant_every == 0 or self.trial == cfg.trials):
             from .metrics import plant_measures
 
             t1 = time.perf_counter()
@@ -441,7 +480,17 @@ class Trainer:
         t0 = time.perf_counter()
         done = 0
         try:
-            if self.linear:
+            if self.contact:
+                noise = b.get("noise")
+                par = self._stretch_parameters(start, stop)
+                for t in range(start, stop):
+                    k = t - self._block.start
+                    b["v"][k], b["skipped"][k] = self._contact_step(
+                        b["theta"][k], b["u"][k], b["Q"][k], b["c"][k], None if noise is None else noise[k],
+                        par[t - start],
+                    )  # fmt: skip
+                    done += 1
+            elif self.linear:
                 k0, k1 = start - self._block.start, stop - self._block.start
                 par = {
                     name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
@@ -507,6 +556,29 @@ class Trainer:
                 columns[name] = list(x.to(self.dtype))
         return [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)]
 
+    def _contact_step(self, theta, f_d, Q, c, noise, par: dict[str, Any]):
+        """Trial t of the compliant-motion task (docs/science.md §8), members together:
+
+        1. τ = g_s → the reading f₀ = Q g_s − c; with ``learn_gravity``
+           g* = g_s − ε′ B_s f₀ and g_r ← g_r + h′_rs (g* − g_r) (``update_gravity_`` with
+           the force as the drift and T_h = 1);
+        2. τ = g_s + B_s f_d → f; Δf = f − f₀;
+        3. (13.5)–(13.7) with τ → B_s f_d, v → Δf (B lives in the lattice's A).
+        """
+        lat, sn = self.lattice, self.config.sensor_noise
+        g_s = lat.hold_torque(theta)  # (E, n)
+        f0 = (Q @ g_s.unsqueeze(-1)).squeeze(-1) - c
+        if noise is not None:
+            f0 = f0 + sn * noise[:, 1]
+        if self.config.learn_gravity:
+            lat.update_gravity_(theta, f0, hold_time=1.0, eps_out=par["eps_out"], sigma_out=par["sigma_out"])
+        tau_d = lat(theta, f_d)  # B_s f_d
+        f = (Q @ (g_s + tau_d).unsqueeze(-1)).squeeze(-1) - c
+        if noise is not None:
+            f = f + sn * noise[:, 0]
+        skipped = lat.update_(theta, f_d, tau_d, f - f0, **par)
+        return f, skipped
+
     def _plant_step(self, theta: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None, par: dict[str, Any]):
         """Trial t on a plant read one command at a time (members together):
 
@@ -533,7 +605,10 @@ class Trainer:
         self.history.append(
             {
                 "trial": ev.trial,
-                "velocity_error": ev.velocity_error.tolist(),
+                "velocity_error": None if ev.velocity_error is None else ev.velocity_error.tolist(),
+                "force_error": None if ev.force_error is None else ev.force_error.tolist(),
+                "zero_force_error": None if ev.zero_force_error is None else ev.zero_force_error.tolist(),
+                "path_forces": None if ev.path_forces is None else ev.path_forces.tolist(),
                 "site_error_mean": ev.site_errors.mean(-1).tolist(),
                 "site_error_max": ev.site_errors.amax(-1).tolist(),
                 "train_velocity_error": None if tve is None else tve.tolist(),
@@ -647,8 +722,11 @@ def plain_loop(
     g_s = ``lattice.hold_torque(θ)``, the drift v_h = ``plant.hold(θ, g_s)`` and
     ``lattice.update_gravity_``; τ = A_s u by ``lattice(θ, u)``; v =
     ``plant.pulse(θ, τ, g_s)`` (on the impulse plant ``arm.pulse_response(θ, τ)``); and
-    ``lattice.update_`` with the schedules evaluated at t. Same seeds, trial stream and
-    sensor noise as :class:`Trainer`; no blocks, no fused step.
+    ``lattice.update_`` with the schedules evaluated at t. On the contact plant the trial
+    of docs/science.md §8 instead: f₀ = ``plant.contact(θ, g_s)``, ``update_gravity_``
+    with f₀ (T_h = 1), f = ``plant.contact(θ, g_s + B_s f_d)``, ``update_`` with τ =
+    B_s f_d and v = f − f₀. Same seeds, trial stream and sensor noise as
+    :class:`Trainer`; no blocks, no fused step.
     """
     config = config.validate()
     dtype = getattr(torch, config.dtype)
@@ -658,7 +736,9 @@ def plain_loop(
                        sensor_noise=config.sensor_noise)  # fmt: skip
     E = config.ensemble
     lat = ExtendedKohonenMap(config.shape, arm.n_joints, arm.n_joints, ensemble=E, dtype=dtype, device=config.device)
-    lat.initialize_(arm, table, alpha=config.alpha, generator=initial_generators(config.member_seeds()))
+    contact = config.plant == "contact"
+    lat.initialize_(arm, table, alpha=config.alpha, generator=initial_generators(config.member_seeds()),
+                    matrix=(lambda th: arm.jacobian(th).mT) if contact else None)  # fmt: skip
     stream = TrialStream(config.member_seeds(), table, config.block, dtype, noise=config.sensor_noise > 0)
     t_max = config.trials
     sched = schedules(config)
@@ -670,6 +750,17 @@ def plain_loop(
         k = t % config.block
         theta = arm.inverse_kinematics(pts[:, k])  # (E, n)
         eps_out, sigma_out = float(sched["eps_out"](t)), sched["sigma_out"](t).to(dtype)
+        par = dict(eps=float(sched["eps"](t)), eps_out=eps_out, sigma=float(sched["sigma"](t)), sigma_out=sigma_out)
+        if contact:
+            f_d = config.force_max * u[:, k]
+            g_s = lat.hold_torque(theta)
+            f0 = plant.contact(theta, g_s, noise=None if noise is None else noise[:, k, 1])
+            if config.learn_gravity:
+                lat.update_gravity_(theta, f0, hold_time=1.0, eps_out=eps_out, sigma_out=sigma_out)
+            tau_d = lat(theta, f_d)  # B_s f_d
+            f = plant.contact(theta, g_s + tau_d, noise=None if noise is None else noise[:, k, 0])
+            lat.update_(theta, f_d, tau_d, f - f0, **par)
+            continue
         g_s = None
         if config.learn_gravity:
             g_s = lat.hold_torque(theta)  # (E, n)
@@ -677,8 +768,7 @@ def plain_loop(
             lat.update_gravity_(theta, v_h, hold_time=config.hold_time, eps_out=eps_out, sigma_out=sigma_out)
         tau = lat(theta, u[:, k])  # (E, n)
         v = plant.pulse(theta, tau, g_s, noise=None if noise is None else noise[:, k, 0])  # (E, 3)
-        lat.update_(theta, u[:, k], tau, v, eps=float(sched["eps"](t)), eps_out=eps_out,
-                    sigma=float(sched["sigma"](t)), sigma_out=sigma_out)  # fmt: skip
+        lat.update_(theta, u[:, k], tau, v, **par)
     return lat
 
 
