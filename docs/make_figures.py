@@ -10,16 +10,20 @@ Runs the three presets with their default seed and writes PNGs to
   (Fig. 13.10), three seeds each;
 - beyond the chapter, ``pulse`` and ``gravity`` (the MuJoCo arm, 20 ms pulses under
   gravity, without and with learned compensation): their velocity errors on the
-  plant against trials in one plot, and the free flight after the ``gravity`` run.
+  plant against trials in one plot, and the free flight after the ``gravity`` run;
+- ``compliant`` (torques ↔ contact force): the force errors against trials, the test
+  forces after 10 000 trials and the forces along the compliant path.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import tempfile
 
 from torch_ballistic import plots
-from torch_ballistic.dashboard import FLIGHT_TIME, figure_data, free_flight_paths
+from torch_ballistic.dashboard import FLIGHT_TIME, TensorBoardLogger, figure_data, free_flight_paths
 from torch_ballistic.training import Trainer, config_for
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -87,6 +91,29 @@ def main(argv=None) -> int:
         free_flight_paths(gravity, 0), gravity.table, title=f"Free flight ({FLIGHT_TIME:g} s) after 10000 trials"
     )
     path = os.path.join(args.out, "gravity_free_flight.png")
+    plots.save_figure(fig, path)
+    print("wrote", os.path.relpath(path))
+
+    compliant = Trainer(config_for("compliant", figures_at=(0, 500)))
+    logger = TensorBoardLogger(tempfile.mkdtemp(), compliant, png_dir=tempfile.mkdtemp())
+    compliant.run(callback=logger)
+    for name in ("test_forces", "compliant_path"):
+        src = os.path.join(logger.png_dir, f"{name}_10000.png")
+        path = os.path.join(args.out, f"compliant_{name}.png")
+        shutil.copyfile(src, path)
+        print("wrote", os.path.relpath(path))
+    logger.close(compliant)
+    hist = compliant.history
+    curves = {
+        "force error ⟨‖f − f_d‖⟩ / F_max": ([h["trial"] for h in hist], [h["force_error"][0] for h in hist]),
+        "zero-force error ⟨‖f₀‖⟩ / F_max": (
+            [h["trial"] for h in hist],
+            [h["zero_force_error"][0] / compliant.config.force_max for h in hist],
+        ),
+    }
+    fig = plots.velocity_error_curves(curves, title="Compliant motion: learning the contact forces")
+    fig.axes[0].set_ylabel("error / F_max")
+    path = os.path.join(args.out, "compliant_errors.png")
     plots.save_figure(fig, path)
     print("wrote", os.path.relpath(path))
     return 0

@@ -117,6 +117,7 @@ def test_lateral_range_writes_one_run_per_member(tmp_path):
         (["--preset", "gravity", "--set", "pulse_duration=0"], r"pulse_duration must be a finite number > 0 \[s\]"),
         (["--preset", "pulse", "--set", "hold_time=-0.01"], r"hold_time must be a finite number > 0 \[s\]"),
         (["--set", "sensor_noise=-1"], r"sensor_noise must be a finite number >= 0 \[m/s, or N\]"),
+        (["--preset", "compliant", "--set", "force_max=0"], r"force_max must be a finite number > 0 \[N\]"),
     ],
 )
 def test_bad_options_exit_with_status_2(argv, message, capsys, tmp_path):
@@ -306,3 +307,21 @@ def test_gravity_run_logs_the_plant_measures_and_figures(tmp_path, capsys):
     assert [e.step for e in acc.Images("figures/free_flight")] == [300]  # drawn at the end
     pngs = {p.name for p in (tmp_path / "g" / "figures").glob("*.png")}
     assert {"free_flight_00300.png", "gravity_error_surface_00000.png", "gravity_error_surface_00300.png"} <= pngs
+
+
+def test_compliant_run_logs_forces_and_its_figures(tmp_path, capsys):
+    argv = ["--preset", "compliant", *SMALL, "--save-png", "--logdir", str(tmp_path), "--name", "c"]
+    assert train.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "force error: initial" in out and "zero force [N]: initial" in out
+    acc = _events(tmp_path / "c")
+    tags = acc.Tags()
+    assert {"eval/force_error", "eval/zero_force_error", "eval/site_error_mean", "eval/site_error_max",
+            "eval/gravity_error", "train/force_error"} <= set(tags["scalars"])  # fmt: skip
+    assert "eval/velocity_error" not in tags["scalars"]  # B_r is not a ballistic map
+    assert {"figures/test_forces", "figures/compliant_path", "figures/lattice_map", "figures/error_surface"} <= set(
+        tags["images"]
+    )
+    force = [e.value for e in acc.Scalars("eval/force_error")]
+    assert [e.step for e in acc.Scalars("eval/force_error")] == [0, 100, 200, 300] and force[-1] < 0.5 * force[0]
+    assert "compliant_path_00300.png" in {p.name for p in (tmp_path / "c" / "figures").glob("*.png")}
