@@ -93,7 +93,7 @@ def _step_us(dtype: str, trials: int, single: bool = False) -> dict:
     lat.initialize_(
         arm, table, alpha=cfg.alpha, generator=initial_generators([0])[0] if single else initial_generators([0])
     )
-    pts, u = TrialStream([0], table, 1024, dt).next_block()
+    pts, u, _ = TrialStream([0], table, 1024, dt).next_block()
     theta = arm.inverse_kinematics(pts[0])[:, None, :]  # (1024, 1, 3)
     P = arm.pulse_matrix(theta)  # (1024, 1, 3, 3)
     u = u[0][:, None, :]

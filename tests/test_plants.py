@@ -49,6 +49,26 @@ def test_torch_and_mujoco_plants_agree(name):
     assert float(v_t.norm(dim=-1).min()) > 1e-2  # the readings are not trivially small
 
 
+def test_mujoco_models_the_same_arm_whatever_the_urdf_adds():
+    """Joint damping and friction in the URDF are not in the torch model: MuJoCo drops them;
+    a chain that does not start at the URDF's root is refused (MuJoCo simulates it all)."""
+    from arms import BOX_ARM_URDF
+
+    damped = BOX_ARM_URDF.replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 1"/><dynamics damping="2" friction="1"/>', 1)
+    arm = tb.Arm.from_urdf(damped, "hand", dtype=F64)
+    theta = configurations("boxes", 20, seed=1)
+    tau, hold = _commands(20, seed=2)
+    assert _relative(MujocoPlant(arm).pulse(theta, tau, hold), PulsePlant(arm).pulse(theta, tau, hold)) < 1e-6
+    mounted = BOX_ARM_URDF.replace(
+        '<link name="base"/>',
+        '<link name="world"/><link name="base"/><joint name="mount" type="fixed"><parent link="world"/>'
+        '<child link="base"/><origin rpy="0 1.0 0"/></joint>',
+    )
+    arm = tb.Arm.from_urdf(mounted, "hand", root_link="base", dtype=F64)
+    with pytest.raises(ValueError, match="the MuJoCo plant simulates the whole URDF from its root link 'world'"):
+        MujocoPlant(arm)
+
+
 def test_mujoco_reads_one_command_and_batches_alike():
     arm = tb.Arm.default(dtype=F64)
     theta = configurations("ritter", 80, seed=3)

@@ -17,7 +17,7 @@ import torch
 
 from . import compiled
 from .checkpoints import load_checkpoint, read_checkpoint, save_checkpoint, write_json_atomic
-from .config import PRESETS, TrainConfig
+from .config import PRESETS, SWEEPABLE, TrainConfig
 from .runs import MARKER_NAME, RunFolderError, check_resume, folder_run_id, new_run_folder, safe_name
 from .training import Trainer
 
@@ -81,6 +81,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="override any configuration field, e.g. --set alpha=0.5 --set shape=10,16; repeatable",
     )
     p.add_argument(
+        "--sweep",
+        action="append",
+        default=[],
+        metavar="FIELD=V1,V2,...",
+        help="run every value of FIELD as one ensemble (one TensorBoard run per member); repeatable, the values of "
+        f"several sweeps are crossed, each setting runs --seeds seeds; FIELD is one of {', '.join(SWEEPABLE)}",
+    )
+    p.add_argument(
         "--checkpoint-every",
         type=int,
         default=0,
@@ -126,6 +134,27 @@ def _overrides(parser: argparse.ArgumentParser, items: Sequence[str]) -> dict[st
             v = tuple(v)
         out[key] = v
     return out
+
+
+def _sweeps(parser: argparse.ArgumentParser, items: Sequence[str]) -> tuple[tuple[str, tuple[float, ...]], ...]:
+    """--sweep FIELD=V1,V2,… options as TrainConfig.sweep."""
+    out = []
+    for item in items:
+        field, sep, text = item.partition("=")
+        field = field.strip().replace("-", "_")
+        if not sep or not text.strip():
+            parser.error(f"--sweep expects FIELD=V1,V2,..., got {item!r}")
+        if field not in SWEEPABLE:
+            parser.error(
+                f"--sweep: {field!r} cannot differ between the members of one ensemble; the fields that can: "
+                f"{', '.join(SWEEPABLE)}"
+            )
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            parser.error(f"--sweep {field}: the values must be numbers separated by commas, got {text!r}")
+        out.append((field, values))
+    return tuple(out)
 
 
 def _table(rows: list[tuple[str, ...]]) -> str:
@@ -211,7 +240,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
         t_imported = time.perf_counter()
         if args.resume:
             run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every",
-                           "set")  # fmt: skip
+                           "set", "sweep", "plant")  # fmt: skip
             given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
             if not os.path.isfile(args.resume):
                 parser.error(f"--resume: no such checkpoint file {args.resume!r}")
@@ -240,6 +269,10 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
             )
             fields = {k: v for k, v in fields.items() if v is not None}
             over = {**PRESETS[args.preset], "preset": args.preset, **fields, **_overrides(parser, args.set)}
+            if args.sweep:
+                given = _sweeps(parser, args.sweep)
+                kept = tuple((f, v) for f, v in tuple(over.get("sweep", ())) if f not in dict(given))
+                over["sweep"] = kept + given
             try:
                 config = TrainConfig.from_dict(over).validate()
             except (ValueError, TypeError) as exc:
@@ -322,6 +355,41 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         if not closed:
             logger.close(trainer)
 
+    if config.sweeps():
+        print(_table(_sweep_rows(trainer)))
+    else:
+        print(_table(_member_rows(trainer)))
+    tm = trainer.timing
+    now = time.perf_counter()
+    parts = [
+        ("Python start-up", startup),
+        ("imports", (t_main - started if started is not None else 0.0) + (t_imported - t_main)),
+        ("set-up", t_ready - t_imported),
+        ("compiled kernels", kernels_s),
+        ("learning loop", tm.loop),
+        ("physics", tm.physics),
+        ("evaluation", tm.evaluation - tm.plant_evaluation),
+        ("evaluation on the plant", tm.plant_evaluation if config.plant in ("pulse", "mujoco") else None),
+        ("logging and figures", tm.logging),
+    ]
+    parts = [(name, x) for name, x in parts if x is not None]
+    total = (now - started if started is not None else now - t_main) + (startup or 0.0)
+    parts.append(("other", max(0.0, total - sum(x for _, x in parts))))
+    scope = (
+        "whole process"
+        if started is not None and startup is not None
+        else "since train.py started"
+        if started is not None
+        else "since main() started"
+    )
+    print(f"wall time {total:.1f} s ({scope}): " + ", ".join(f"{name} {x:.2f} s" for name, x in parts))
+    print(f"TensorBoard: tensorboard --logdir {args.logdir if not args.resume else os.path.dirname(run_dir)}")
+    return 0
+
+
+def _member_rows(trainer) -> list[tuple[str, ...]]:
+    """The summary of a run: one row per member."""
+    config = trainer.config
     first, last = trainer.history[0], trainer.history[-1]
     rows = [("member", "velocity error: initial", "final", "site error mean", "max", "quantization", "topographic",
              "skipped")]  # fmt: skip
@@ -353,33 +421,40 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
                 f"{last['drift'][k]:.4f}",
             )
         rows.append(row)
-    print(_table(rows))
-    tm = trainer.timing
-    now = time.perf_counter()
-    parts = [
-        ("Python start-up", startup),
-        ("imports", (t_main - started if started is not None else 0.0) + (t_imported - t_main)),
-        ("set-up", t_ready - t_imported),
-        ("compiled kernels", kernels_s),
-        ("learning loop", tm.loop),
-        ("physics", tm.physics),
-        ("evaluation", tm.evaluation - tm.plant_evaluation),
-        ("evaluation on the plant", tm.plant_evaluation if config.plant in ("pulse", "mujoco") else None),
-        ("logging and figures", tm.logging),
-    ]
-    parts = [(name, x) for name, x in parts if x is not None]
-    total = (now - started if started is not None else now - t_main) + (startup or 0.0)
-    parts.append(("other", max(0.0, total - sum(x for _, x in parts))))
-    scope = (
-        "whole process"
-        if started is not None and startup is not None
-        else "since train.py started"
-        if started is not None
-        else "since main() started"
-    )
-    print(f"wall time {total:.1f} s ({scope}): " + ", ".join(f"{name} {x:.2f} s" for name, x in parts))
-    print(f"TensorBoard: tensorboard --logdir {args.logdir if not args.resume else os.path.dirname(run_dir)}")
-    return 0
+    return rows
+
+
+def _sweep_rows(trainer) -> list[tuple[str, ...]]:
+    """The summary of a sweep: one row per setting, statistics over its seeds."""
+    import statistics
+
+    config, last = trainer.config, trainer.history[-1]
+    key = trainer.error_key
+    name = "force error" if trainer.contact else "velocity error"
+    rows = [("setting", "seeds", f"final {name}: median", "min", "max", "site error mean", "quantization",
+             "topographic")]  # fmt: skip
+    S = config.seeds
+
+    def median(values):
+        return f"{statistics.median(values):.4f}"
+
+    for j, setting in enumerate(config.settings()):
+        members = range(j * S, (j + 1) * S)
+        err = [last[key][k] for k in members]
+        quant, topo = last.get("quantization_error"), last.get("topographic_error")
+        rows.append(
+            (
+                config.setting_label(setting),
+                str(S),
+                f"{statistics.median(err):.4f}",
+                f"{min(err):.4f}",
+                f"{max(err):.4f}",
+                median([last["site_error_mean"][k] for k in members]),
+                "-" if quant is None else median([quant[k] for k in members]),
+                "-" if topo is None else median([topo[k] for k in members]),
+            )
+        )
+    return rows
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -8,6 +8,7 @@ take; :data:`PRESETS` names the configurations that reproduce the chapter's figu
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -18,7 +19,12 @@ from .lattice import lattice_shape
 from .plants import PLANTS
 from .schedules import ExponentialSchedule
 
-__all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES"]
+__all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES", "SWEEPABLE"]
+
+SWEEPABLE = ("alpha", "eps_i", "eps_f", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f")
+"""The fields that can differ between the members of one ensemble (a sweep): α of (13.8) and
+the ends of the four schedules (the lattice takes every learning parameter per member)."""
+_SWEEPABLE = ", ".join(SWEEPABLE)
 
 DEVICE_TYPES = ("cpu", "cuda")
 """Devices a run can use."""
@@ -28,9 +34,12 @@ DEVICE_TYPES = ("cpu", "cuda")
 class TrainConfig:
     """Everything that defines a run (docs/science.md §3); the presets fill it in.
 
-    Sequences in ``sigma_out_i`` make a sweep: one ensemble member per value
-    and per seed (``seeds`` seeds each, all sharing seeds across values, so
-    the values start from the same disordered state, as in Fig. 13.10).
+    ``sweep`` makes a parameter sweep, run as one ensemble: ``((field, (v1, v2, …)),
+    …)`` for fields of :data:`SWEEPABLE` (those that can differ between the members of
+    one lattice ensemble); the values of several fields are crossed (the first field
+    varies slowest), and every setting runs ``seeds`` seeds. Members that share a seed
+    share their initial state and trial stream, whatever their setting (as Fig. 13.10
+    needs). A tuple in ``sigma_out_i`` is the older shorthand for a sweep over it.
     """
 
     preset: str = "ballistic"  # the preset this configuration started from
@@ -64,21 +73,45 @@ class TrainConfig:
     dtype: str = "float64"
     device: str = "cpu"
     figures_at: tuple[int, ...] = (0, 500)  # trials at which figures are drawn (and at the end)
+    sweep: tuple[tuple[str, tuple[float, ...]], ...] = ()  # ((field, values), …): one member per setting and seed
 
-    def settings(self) -> list[float]:
-        """The σ′_i values of the sweep (one for an ordinary run)."""
-        s = self.sigma_out_i
-        return [float(x) for x in s] if isinstance(s, (list, tuple)) else [float(s)]
+    def sweeps(self) -> list[tuple[str, tuple[float, ...]]]:
+        """The swept fields and their values, in order (the ``sigma_out_i`` tuple shorthand first)."""
+        out = [(str(f), tuple(float(v) for v in values)) for f, values in self.sweep]
+        if isinstance(self.sigma_out_i, (list, tuple)):
+            out.insert(0, ("sigma_out_i", tuple(float(v) for v in self.sigma_out_i)))
+        return out
+
+    def settings(self) -> list[dict[str, float]]:
+        """One dict {field: value} per setting of the sweep (``[{}]`` for an ordinary run)."""
+        sweeps = self.sweeps()
+        fields = [f for f, _ in sweeps]
+        return [dict(zip(fields, combo, strict=True)) for combo in itertools.product(*(v for _, v in sweeps))]
 
     @property
     def ensemble(self) -> int:
         return len(self.settings()) * self.seeds
 
+    def member_settings(self) -> list[dict[str, float]]:
+        """The setting of each member (settings in order, ``seeds`` members each)."""
+        return [s for s in self.settings() for _ in range(self.seeds)]
+
+    def member_values(self, field: str) -> list[float]:
+        """A field's value for every member: its swept value, or the configuration's."""
+        if field not in SWEEPABLE:
+            raise ValueError(f"{field!r} is the same for every member; the fields that can differ: {_SWEEPABLE}")
+        base = getattr(self, field)
+        return [float(s.get(field, base)) for s in self.member_settings()]
+
+    @staticmethod
+    def setting_label(setting: dict[str, float]) -> str:
+        """'sigma_out_i=0.5 alpha=2' for a setting ('' for an ordinary run)."""
+        return " ".join(f"{f}={v:g}" for f, v in setting.items())
+
     def member_labels(self) -> list[str]:
-        """A label per member: 'seed 0', or 'sigma_out_i=0.5 seed 0' in a sweep."""
-        sweep = isinstance(self.sigma_out_i, (list, tuple))
+        """A label per member: 'seed 0', or 'sigma_out_i=0.5 alpha=2 seed 0' in a sweep."""
         return [
-            (f"sigma_out_i={s:g} " if sweep else "") + f"seed {self.seed + k}"
+            (f"{self.setting_label(s)} " if s else "") + f"seed {self.seed + k}"
             for s in self.settings()
             for k in range(self.seeds)
         ]
@@ -122,6 +155,7 @@ class TrainConfig:
             "sigma_out_i",
             "a number >= 0 or a tuple of them",
         )
+        self._validate_sweep(number)
         need(self.plant in PLANTS, "plant", "one of " + ", ".join(repr(p) for p in PLANTS))
         for name in ("pulse_duration", "hold_time"):
             v = getattr(self, name)
@@ -147,14 +181,47 @@ class TrainConfig:
             count = torch.cuda.device_count()
             need(device.index is None or device.index < count, "device", f"one of the {count} CUDA devices here")
         # schedules refuse x_i = 0 with x_f != 0 and the like; build them to check
-        pairs = [("eps", self.eps_i, self.eps_f), ("eps_out", self.eps_out_i, self.eps_out_f)]
-        pairs += [("sigma", self.sigma_i, self.sigma_f)] + [("sigma_out", x, self.sigma_out_f) for x in values]
-        for name, initial, final in pairs:
-            try:
-                ExponentialSchedule(initial, final, self.trials)
-            except ValueError as exc:
-                raise ValueError(f"{name}_i → {name}_f = {initial!r} → {final!r}: {exc}") from None
+        for setting in self.settings():
+            member = dataclasses.replace(self, sweep=(), **setting)  # the tuple shorthand is in the setting too
+            where = f" (sweep setting {self.setting_label(setting)})" if setting else ""
+            for name in ("eps_i", "eps_f"):
+                v = getattr(member, name)
+                if not 0 <= v <= 1:
+                    raise ValueError(f"{name} must be a number in [0, 1], got {v!r}{where}")
+            for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f"):
+                v = getattr(member, name)
+                if not v >= 0:
+                    raise ValueError(f"{name} must be a finite number >= 0, got {v!r}{where}")
+            pairs = [("eps", member.eps_i, member.eps_f), ("eps_out", member.eps_out_i, member.eps_out_f)]
+            pairs += [("sigma", member.sigma_i, member.sigma_f), ("sigma_out", member.sigma_out_i, member.sigma_out_f)]
+            for name, initial, final in pairs:
+                try:
+                    ExponentialSchedule(initial, final, self.trials)
+                except ValueError as exc:
+                    raise ValueError(f"{name}_i → {name}_f = {initial!r} → {final!r}{where}: {exc}") from None
         return self
+
+    def _validate_sweep(self, number) -> None:
+        sweep = self.sweep
+        form = "a tuple of (field, (value, …)) pairs, e.g. (('alpha', (0.25, 1.0)),)"
+        if not isinstance(sweep, (tuple, list)) or not all(
+            isinstance(p, (tuple, list)) and len(p) == 2 and isinstance(p[0], str) for p in sweep
+        ):
+            raise ValueError(f"sweep must be {form}, got {sweep!r}")
+        seen = ["sigma_out_i"] if isinstance(self.sigma_out_i, (list, tuple)) else []
+        for field, values in sweep:
+            if field not in SWEEPABLE:
+                raise ValueError(
+                    f"sweep: {field!r} cannot differ between the members of one ensemble (it shapes the whole run); "
+                    f"the fields that can: {_SWEEPABLE}"
+                )
+            if field in seen:
+                raise ValueError(f"sweep: {field!r} is swept twice; give all its values in one entry")
+            seen.append(field)
+            if not isinstance(values, (tuple, list)) or not values or not all(number(v) for v in values):
+                raise ValueError(f"sweep: the values of {field!r} must be a non-empty tuple of numbers, got {values!r}")
+            if len(set(float(v) for v in values)) != len(values):
+                raise ValueError(f"sweep: the values of {field!r} repeat: {values!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -177,6 +244,11 @@ class TrainConfig:
                 d[key] = tuple(d[key])
         if isinstance(d.get("sigma_out_i"), list):
             d["sigma_out_i"] = tuple(d["sigma_out_i"])
+        if isinstance(d.get("sweep"), list):
+            d["sweep"] = tuple(
+                (p[0], tuple(p[1]) if isinstance(p[1], list) else p[1]) if isinstance(p, list) and len(p) == 2 else p
+                for p in d["sweep"]
+            )
         return cls(**d)
 
 
@@ -186,7 +258,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Fig 13.9: no lateral interaction for A_r (h′ = δ_rs)
     "no-lateral": {"sigma_out_i": 0.0, "sigma_out_f": 0.0},
     # Fig 13.10: three initial ranges σ′_i from a badly disordered start (α = 2)
-    "lateral-range": {"alpha": 2.0, "sigma_out_i": (0.5, 1.0, 2.0)},
+    "lateral-range": {"alpha": 2.0, "sweep": (("sigma_out_i", (0.5, 1.0, 2.0)),)},
     # beyond the chapter (docs/science.md §7): the `ballistic` schedules on the MuJoCo arm
     # with 20 ms pulses under gravity; without compensation the map cannot learn …
     "pulse": {"plant": "mujoco", "pulse_duration": 0.02, "hold_time": 0.02, "learn_gravity": False},

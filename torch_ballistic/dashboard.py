@@ -65,6 +65,7 @@ def figure_data(trainer: Trainer, member: int, errors: torch.Tensor | None = Non
     return {"tips": tips.cpu(), "v_x": v_x.cpu(), "v_y": v_y.cpu(), "errors": errors.cpu()}
 
 
+MAX_FIGURE_SETTINGS = 4  # sweeps of more settings draw the member figures of the first setting only
 FLIGHT_TIME = 0.3  # [s] of free flight in figures/free_flight
 FLIGHT_SPEED = 0.5  # [m/s] desired tip speed of its pulses
 FLIGHT_SITES = (4, 6)  # the grid of sites whose paths it draws (every n-th along each lattice axis)
@@ -138,7 +139,9 @@ class TensorBoardLogger:
         logdir: the run folder.
         trainer: the trainer whose evaluations are logged.
         figure_members: members whose figures are drawn (default: the first seed
-            of every setting).
+            of every setting, or of the first setting only in a sweep of more than
+            :data:`MAX_FIGURE_SETTINGS` settings: its phase diagram, ``figures/sweep``,
+            shows them all).
         png_dir: if given, figures are also saved there as PNG.
         purge_step: when continuing a run, the first step to (re)write: TensorBoard
             drops events from this step on that an interrupted process left behind.
@@ -165,7 +168,10 @@ class TensorBoardLogger:
                 SummaryWriter(os.path.join(logdir, member_folder(lab)), purge_step=purge_step) for lab in self.labels
             ]
             self.root = SummaryWriter(logdir, purge_step=purge_step)
-        self.figure_members = figure_members if figure_members is not None else list(range(0, E, cfg.seeds))
+        if figure_members is None:  # the first seed of every setting; of the first setting only in a large sweep
+            settings = len(cfg.settings())
+            figure_members = list(range(0, E, cfg.seeds)) if settings <= MAX_FIGURE_SETTINGS else [0]
+        self.figure_members = figure_members
         self.png_dir = png_dir
         self.figure_at = set(cfg.figures_at) | {cfg.trials}
         config_json = json.dumps(cfg.to_dict(), indent=2)
@@ -275,6 +281,16 @@ class TensorBoardLogger:
                 suffix = "" if len(self.labels) == 1 else f"_{member_folder(self.labels[k])}"
                 plots.save_figure(fig, os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png"))
 
+    def sweep_figure(self, trainer: Trainer):
+        """The phase diagram of a sweep: the final error against the swept values (figures/sweep)."""
+        cfg, last = trainer.config, trainer.history[-1]
+        key = trainer.error_key
+        errors = torch.tensor(last[key], dtype=torch.float64).reshape(len(cfg.settings()), cfg.seeds)
+        quantity = r"final $\langle\|f - f_d\|\rangle / F_{max}$" if trainer.contact else None
+        title = f"{cfg.preset}: {cfg.trials} trials, {cfg.seeds} seed(s) per setting"
+        kw = {"quantity": quantity} if quantity else {}
+        return plots.sweep_figure(cfg.sweeps(), errors, title=title, **kw)
+
     def curves_figure(self, trainer: Trainer):
         """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member (the whole run's history)."""
         steps = [h["trial"] for h in trainer.history]
@@ -290,7 +306,7 @@ class TensorBoardLogger:
             last = trainer.history[-1]
             flat = hparams_dict(cfg)
             for k, wr in enumerate(self.writers):
-                h = dict(flat, member=self.labels[k], member_sigma_out_i=cfg.settings()[k // cfg.seeds])
+                h = dict(flat, member=self.labels[k], seed=cfg.member_seeds()[k], **cfg.member_settings()[k])
                 metrics = {
                     f"eval/{trainer.error_key}": last[trainer.error_key][k],
                     "eval/site_error_mean": last["site_error_mean"][k],
@@ -304,6 +320,11 @@ class TensorBoardLogger:
                         metrics[f"eval/{name}"] = last[name][k]
                 for summary in hparams(h, metrics):
                     wr.file_writer.add_summary(summary)
+        if cfg.sweeps() and trainer.history and trainer.trial == cfg.trials:
+            fig = self.sweep_figure(trainer)
+            self.root.add_image("figures/sweep", plots.figure_to_array(fig), trainer.trial, dataformats="HWC")
+            if self.png_dir:
+                plots.save_figure(fig, os.path.join(self.png_dir, "sweep.png"))
         if cfg.ensemble > 1 and trainer.history:
             fig = self.curves_figure(trainer)
             self.root.add_image(

@@ -376,6 +376,7 @@ class ExtendedKohonenMap(nn.Module):
             views = None
             ok = w.is_cpu and A.is_cpu and g.is_cpu and w.dtype in _KERNEL_DTYPES and A.dtype is w.dtype
             ok = ok and g.dtype is w.dtype and w.is_contiguous() and A.is_contiguous() and g.is_contiguous()
+            ok = ok and g.shape == (*w.shape[:-1], A.shape[-2])  # a replaced g of another shape: the torch path
             ok = ok and not (w.requires_grad or A.requires_grad or g.requires_grad)
             if ok:
                 E, R = self._E, self.n_sites

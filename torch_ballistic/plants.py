@@ -22,7 +22,8 @@ Every plant has the same two readings, batched over any leading dimensions:
 
 Both simulated plants use classical Runge–Kutta with 16 steps per phase (step
 Δt/16 during the pulse, T_h/16 while holding), so with the same arm they agree to
-rounding (about 1e-8 relative at Δt = 20 ms; tested to 1e-6).
+about 1e-8 relative at Δt = 20 ms on the default arm (a few 1e-7 on arms with full
+inertia tensors; tested to 1e-6).
 
 Optional sensor noise: Gaussian, standard deviation ``sensor_noise`` [m/s], on
 every reading. Pass ``noise`` (standard normal numbers of the reading's shape) to
@@ -216,18 +217,41 @@ class PulsePlant(_Base):
         return traj.tip_velocity[traj.pulse_index]
 
 
+def _urdf_root(urdf: str) -> str:
+    """The URDF's root link: the link that is no joint's child."""
+    import xml.etree.ElementTree as ET
+
+    robot = ET.fromstring(urdf)
+    children = {j.find("child").get("link") for j in robot.iter("joint") if j.find("child") is not None}
+    roots = [link.get("name") for link in robot.iter("link") if link.get("name") not in children]
+    return roots[0] if roots else ""
+
+
 def mujoco_model(arm: Arm, timestep: float):
     """A MuJoCo model of the arm, built by MuJoCo from the arm's URDF.
 
-    Bodies without mass or inertia get :data:`NEGLIGIBLE` ones; geoms are dropped
-    and contacts and joint limits disabled (the arm moves freely through the air);
+    Bodies without mass or inertia get :data:`NEGLIGIBLE` ones; geoms are dropped,
+    joint damping, friction, armature and stiffness set to 0 (the torch model has
+    none), and contacts and joint limits disabled (the arm moves freely through the air);
     gravity is the arm's; RK4 with the given step; a site at the end link's origin
     carries a velocity sensor (``framelinvel``, world frame). Returns
     (model, qpos addresses, dof addresses) with the addresses in the arm's joint order.
     """
     import mujoco
 
+    root = _urdf_root(arm.urdf)
+    if arm.root_link not in ("", root):
+        raise ValueError(
+            f"the MuJoCo plant simulates the whole URDF from its root link {root!r}, in that link's frame; this "
+            f"arm's chain starts at {arm.root_link!r}: give the arm the URDF's root (root_link={root!r}) or a URDF "
+            "of the chain alone"
+        )
     spec = mujoco.MjSpec.from_string(arm.urdf)
+    for joint in spec.joints:  # the torch model has none of these: neither may MuJoCo
+        joint.damping = np.zeros_like(np.asarray(joint.damping, dtype=float))
+        joint.stiffness = np.zeros_like(np.asarray(joint.stiffness, dtype=float))
+        joint.frictionloss = 0.0
+        joint.armature = 0.0
     for geom in list(spec.geoms):
         spec.delete(geom)
     for mesh in list(spec.meshes):
@@ -241,7 +265,7 @@ def mujoco_model(arm: Arm, timestep: float):
             body.inertia = np.maximum(np.asarray(body.inertia, dtype=float), NEGLIGIBLE)
         else:
             full = np.array(body.fullinertia, dtype=float)
-            full[:3] += NEGLIGIBLE
+            full[:3] = np.maximum(full[:3], NEGLIGIBLE)
             body.fullinertia = full
         if body.name == arm.end_link:
             end = body

@@ -47,6 +47,7 @@ __all__ = [
     "lattice_links",
     "lattice_map",
     "save_figure",
+    "sweep_figure",
     "test_forces",
     "test_movements",
     "velocity_error_curves",
@@ -600,6 +601,89 @@ def compliant_path(
             ax.legend(fontsize=7, frameon=False)
     if title is not None:
         fig.suptitle(title, fontsize=11)
+    return fig
+
+
+def sweep_figure(
+    sweeps: Sequence[tuple[str, Sequence[float]]],
+    errors: Any,
+    title: str | None = None,
+    quantity: str = r"final $\langle\|v - u\|\rangle$",
+) -> Figure:
+    """Where learning succeeds: the final error of a sweep against its settings.
+
+    Args:
+        sweeps: the swept fields and their values, ``[(field, values), …]`` (the settings
+            are their cross product, the first field varying slowest).
+        errors: (settings, seeds) the final error of every member, settings in that order.
+        title: axes title.
+        quantity: what ``errors`` measures (the colour bar's or the y axis's label).
+
+    Returns:
+        One swept field: the median over seeds against the value (log axes where all
+        values are positive), the seeds' range shaded and each seed a dot. Two or more: a
+        heat map of the median over seeds (and over the fields after the first two) for
+        the first two fields, a logarithmic colour scale, the value printed in each cell.
+    """
+    from matplotlib.colors import LogNorm
+
+    sweeps = [(str(f), [float(v) for v in values]) for f, values in sweeps]
+    if not sweeps:
+        raise ValueError("sweeps must name at least one swept field; got none")
+    shape = [len(v) for _, v in sweeps]
+    err = _as_array(errors, "errors")
+    n_settings = int(np.prod(shape))
+    if err.ndim != 2 or err.shape[0] != n_settings:
+        raise ValueError(
+            f"errors must have shape ({n_settings}, seeds) (one row per setting of {shape}); got {tuple(err.shape)}"
+        )
+    if np.any(err <= 0):
+        raise ValueError("errors must be > 0 (logarithmic scale)")
+    fig = _new_figure(FIGSIZE_CURVES, left=0.15, right=0.95, bottom=0.13, top=0.9)
+    if len(sweeps) == 1:
+        field, values = sweeps[0]
+        x = np.asarray(values)
+        med = np.median(err, axis=1)
+        ax = fig.add_subplot()
+        ax.fill_between(x, err.min(axis=1), err.max(axis=1), color=COLOR_Y, alpha=0.2, label="range over seeds")
+        for j in range(err.shape[1]):
+            ax.plot(x, err[:, j], ".", color=COLOR_Y, markersize=5, alpha=0.7)
+        ax.plot(x, med, "-o", color=COLOR_Y, label=f"median of {err.shape[1]} seed(s)")
+        if np.all(x > 0):
+            ax.set_xscale("log")
+            ax.set_xticks(x)
+            ax.set_xticklabels([f"{v:g}" for v in x])
+            ax.minorticks_off()
+        ax.set_yscale("log")
+        ax.set_xlabel(field)
+        ax.set_ylabel(quantity)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, frameon=False)
+    else:
+        (f0, v0), (f1, v1) = sweeps[0], sweeps[1]
+        grid = np.median(err.reshape(len(v0), len(v1), -1), axis=2)  # median over the rest and the seeds
+        ax = fig.add_subplot()
+        fig.subplots_adjust(right=0.86)
+        lo, hi = float(grid.min()), max(float(grid.max()), float(grid.min()) * 1.01)
+        image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis_r", norm=LogNorm(vmin=lo, vmax=hi))
+        for i in range(len(v0)):
+            for j in range(len(v1)):
+                value = grid[i, j]
+                dark = np.log(value / grid.min()) < 0.5 * np.log(max(grid.max() / grid.min(), 1.0001))
+                ax.text(
+                    j, i, f"{value:.3g}", ha="center", va="center", fontsize=8, color="white" if not dark else "black"
+                )
+        ax.set_xticks(range(len(v1)))
+        ax.set_xticklabels([f"{v:g}" for v in v1])
+        ax.set_yticks(range(len(v0)))
+        ax.set_yticklabels([f"{v:g}" for v in v0])
+        ax.set_xlabel(f1)
+        ax.set_ylabel(f0)
+        bar = fig.colorbar(image, cax=fig.add_axes((0.88, 0.13, 0.03, 0.77)))
+        rest = "" if len(sweeps) == 2 else " and " + ", ".join(f for f, _ in sweeps[2:])
+        bar.set_label(f"{quantity}, median over seeds{rest}", fontsize=8)
+    if title is not None:
+        ax.set_title(title, fontsize=10)
     return fig
 
 

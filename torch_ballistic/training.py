@@ -109,15 +109,20 @@ def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
 
 
 def schedules(config: TrainConfig) -> dict[str, ExponentialSchedule]:
-    """The run's four schedules x_i (x_f/x_i)^(t/t_max), per member: eps, eps_out, sigma, sigma_out."""
-    t_max = config.trials
-    sig_out = torch.tensor([s for s in config.settings() for _ in range(config.seeds)], dtype=torch.float64)
+    """The run's four schedules x_i (x_f/x_i)^(t/t_max): eps, eps_out, sigma, sigma_out; per
+    member (of shape (E,)) where a sweep makes the members' ends differ, else python numbers."""
     return {
-        "eps": ExponentialSchedule(config.eps_i, config.eps_f, t_max),
-        "eps_out": ExponentialSchedule(config.eps_out_i, config.eps_out_f, t_max),
-        "sigma": ExponentialSchedule(config.sigma_i, config.sigma_f, t_max),
-        "sigma_out": ExponentialSchedule(sig_out, torch.full_like(sig_out, config.sigma_out_f), t_max),
+        name: ExponentialSchedule(
+            member_parameter(config, f"{name}_i"), member_parameter(config, f"{name}_f"), config.trials
+        )  # fmt: skip
+        for name in ("eps", "eps_out", "sigma", "sigma_out")
     }
+
+
+def member_parameter(config: TrainConfig, field: str) -> float | torch.Tensor:
+    """A sweepable field's value: a python number if every member has it, else (E,) float64."""
+    values = config.member_values(field)
+    return values[0] if all(v == values[0] for v in values) else torch.tensor(values, dtype=torch.float64)
 
 
 # ---------------------------------------------------------------- the trainer
@@ -264,7 +269,7 @@ class Trainer:
         self.lattice.initialize_(
             self.arm,
             self.table,
-            alpha=config.alpha,
+            alpha=member_parameter(config, "alpha"),
             generator=initial_generators(config.member_seeds()),
             matrix=(lambda th: self.arm.jacobian(th).mT) if self.contact else None,  # B_r ≈ Jᵀ (§8)
         )
@@ -549,11 +554,12 @@ class Trainer:
         every member shares the value, else (E,) tensors."""
         columns = {}
         for name, sched in self.schedules.items():
-            x = sched.values(start, stop).reshape(stop - start, -1)  # (trials, 1 or E) float64
+            # rounded to the lattice's dtype either way, as tensor parameters are: members equal single runs
+            x = sched.values(start, stop).reshape(stop - start, -1).to(self.dtype)  # (trials, 1 or E)
             if x.shape[1] == 1 or bool((x == x[:, :1]).all()):
-                columns[name] = x[:, 0].tolist()
+                columns[name] = x[:, 0].double().tolist()
             else:
-                columns[name] = list(x.to(self.dtype))
+                columns[name] = list(x)
         return [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)]
 
     def _contact_step(self, theta, f_d, Q, c, noise, par: dict[str, Any]):
@@ -737,7 +743,8 @@ def plain_loop(
     E = config.ensemble
     lat = ExtendedKohonenMap(config.shape, arm.n_joints, arm.n_joints, ensemble=E, dtype=dtype, device=config.device)
     contact = config.plant == "contact"
-    lat.initialize_(arm, table, alpha=config.alpha, generator=initial_generators(config.member_seeds()),
+    lat.initialize_(arm, table, alpha=member_parameter(config, "alpha"),
+                    generator=initial_generators(config.member_seeds()),
                     matrix=(lambda th: arm.jacobian(th).mT) if contact else None)  # fmt: skip
     stream = TrialStream(config.member_seeds(), table, config.block, dtype, noise=config.sensor_noise > 0)
     t_max = config.trials
@@ -749,8 +756,8 @@ def plain_loop(
             pts, u, noise = stream.next_block()
         k = t % config.block
         theta = arm.inverse_kinematics(pts[:, k])  # (E, n)
-        eps_out, sigma_out = float(sched["eps_out"](t)), sched["sigma_out"](t).to(dtype)
-        par = dict(eps=float(sched["eps"](t)), eps_out=eps_out, sigma=float(sched["sigma"](t)), sigma_out=sigma_out)
+        par = {name: s(t) if not isinstance(s(t), torch.Tensor) else s(t).to(dtype) for name, s in sched.items()}
+        eps_out, sigma_out = par["eps_out"], par["sigma_out"]
         if contact:
             f_d = config.force_max * u[:, k]
             g_s = lat.hold_torque(theta)
@@ -776,6 +783,7 @@ __all__ += [
     "Evaluation",
     "Timing",
     "schedules",
+    "member_parameter",
     "initial_generators",
     "write_json_atomic",
 ]

@@ -1,0 +1,165 @@
+"""Parameter sweeps run as one ensemble: the grid of members, their equality with single
+runs, the command line, the phase diagram."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import train
+from torch_ballistic import plots
+from torch_ballistic.config import SWEEPABLE, TrainConfig
+from torch_ballistic.training import Trainer, config_for
+
+SMALL = dict(trials=300, shape=(6, 8), block=160, eval_every=100, figures_at=())
+
+
+def test_the_grid_crosses_the_sweeps_and_shares_seeds():
+    cfg = config_for("ballistic", sweep=(("sigma_out_i", (0.5, 2.0)), ("alpha", (0.25, 1.0, 2.0))), seeds=2, seed=5)
+    assert cfg.ensemble == 12
+    assert cfg.member_labels()[:4] == [
+        "sigma_out_i=0.5 alpha=0.25 seed 5",
+        "sigma_out_i=0.5 alpha=0.25 seed 6",
+        "sigma_out_i=0.5 alpha=1 seed 5",
+        "sigma_out_i=0.5 alpha=1 seed 6",
+    ]
+    assert cfg.member_labels()[-1] == "sigma_out_i=2 alpha=2 seed 6"
+    assert cfg.member_seeds() == [5, 6] * 6
+    assert cfg.member_values("alpha") == [0.25, 0.25, 1.0, 1.0, 2.0, 2.0] * 2
+    assert cfg.member_values("sigma_out_i") == [0.5] * 6 + [2.0] * 6
+    assert cfg.member_values("eps_i") == [0.8] * 12  # not swept: the configuration's
+    # the same seed, the same initial w and trial stream, whatever the setting
+    tr = Trainer(dataclass_small(cfg))
+    w = tr.lattice.w
+    assert torch.equal(w[0], w[2]) and torch.equal(w[0], w[10]) and not torch.equal(w[0], w[1])
+    A = tr.lattice.A
+    assert not torch.equal(A[0], A[2])  # α differs: (13.8) scales the same η differently
+    # a round trip through the JSON of config.json
+    assert TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
+def dataclass_small(cfg: TrainConfig) -> TrainConfig:
+    import dataclasses
+
+    return dataclasses.replace(cfg, **SMALL).validate()
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("preset", ["ballistic", "gravity"])
+def test_a_sweep_member_equals_the_single_run(preset, dtype):
+    """Bit for bit on the CPU: the compiled block path (ballistic) and the per-trial plant path (gravity)."""
+    sweep = (("sigma_out_i", (0.5, 1.0, 3.0)), ("alpha", (0.25, 2.0)), ("eps_f", (0.02, 0.1)))
+    trials = 300 if preset == "ballistic" else 120
+    cfg = config_for(preset, sweep=sweep, seeds=2, dtype=dtype, **{**SMALL, "trials": trials})
+    ens = Trainer(cfg).run()
+    for k in (0, 5, 9, 22):  # settings and seeds across the grid
+        setting, seed = cfg.member_settings()[k], cfg.member_seeds()[k]
+        one = Trainer(config_for(preset, seed=seed, dtype=dtype, **{**SMALL, "trials": trials}, **setting)).run()
+        for name in ("w", "A", "g"):
+            assert torch.equal(getattr(ens.lattice, name)[k], getattr(one.lattice, name)[0]), (k, name)
+        assert ens.history[-1]["velocity_error"][k] == one.history[-1]["velocity_error"][0]
+
+
+def test_lateral_range_is_a_sweep_with_the_old_results():
+    cfg = config_for("lateral-range")
+    assert cfg.sweeps() == [("sigma_out_i", (0.5, 1.0, 2.0))] and cfg.alpha == 2.0
+    old = TrainConfig.from_dict({**cfg.to_dict(), "sweep": (), "sigma_out_i": (0.5, 1.0, 2.0)}).validate()
+    assert old.member_labels() == cfg.member_labels()  # the tuple shorthand is the same sweep
+    a = Trainer(dataclass_small(cfg)).run()
+    b = Trainer(dataclass_small(old)).run()
+    assert torch.equal(a.lattice.A, b.lattice.A)
+
+
+@pytest.mark.parametrize(
+    "sweep, message",
+    [
+        ((("trials", (100, 200)),), "'trials' cannot differ between the members of one ensemble"),
+        ((("shape", (1, 2)),), "the fields that can: " + ", ".join(SWEEPABLE)),
+        ((("alpha", (0.25,)), ("alpha", (1.0,))), "'alpha' is swept twice"),
+        ((("alpha", ()),), "must be a non-empty tuple of numbers"),
+        ((("alpha", (1.0, 1.0)),), "the values of 'alpha' repeat"),
+        ((("eps_i", (0.5, 1.5)),), r"eps_i must be a number in \[0, 1\], got 1.5 \(sweep setting eps_i=1.5\)"),
+        ((("sigma_out_f", (0.0,)),), r"sigma_out_i → sigma_out_f = 3.0 → 0.0 \(sweep setting sigma_out_f=0\)"),
+    ],
+)
+def test_bad_sweeps_are_refused(sweep, message):
+    with pytest.raises(ValueError, match=message):
+        config_for("ballistic", sweep=sweep)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (
+            ["--sweep", "trials=10,20"],
+            "--sweep: 'trials' cannot differ between the members of one ensemble; the "
+            "fields that can: " + ", ".join(SWEEPABLE),
+        ),  # fmt: skip
+        (["--sweep", "plant=1,2"], "'plant' cannot differ"),
+        (["--sweep", "dtype=1"], "'dtype' cannot differ"),
+        (["--sweep", "alpha"], "--sweep expects FIELD=V1,V2,..."),
+        (["--sweep", "alpha=1,x"], "the values must be numbers separated by commas"),
+        (["--sweep", "eps_i=0.5,2"], r"eps_i must be a number in \[0, 1\]"),
+    ],
+)
+def test_bad_sweep_options_exit_with_status_2(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        train.main([*argv, "--logdir", str(tmp_path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message.replace("\\", "") in err or __import__("re").search(message, err), err
+    assert not any(tmp_path.iterdir())
+
+
+def _events(folder) -> EventAccumulator:
+    acc = EventAccumulator(str(folder), size_guidance={"images": 0, "scalars": 0, "tensors": 0})
+    acc.Reload()
+    return acc
+
+
+def test_sweep_from_the_command_line(tmp_path, capsys):
+    argv = ["--sweep", "sigma_out_i=0.5,2", "--sweep", "alpha=0.25,2", "--seeds", "2", "--trials", "300",
+            "--set", "shape=(6,8)", "--set", "block=160", "--no-progress", "--save-png", "--logdir", str(tmp_path),
+            "--name", "sw"]  # fmt: skip
+    assert train.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "setting" in out and "sigma_out_i=2 alpha=0.25" in out and "final velocity error: median" in out
+    run = tmp_path / "sw"
+    members = sorted(p.name for p in run.iterdir() if p.is_dir() and p.name != "figures")
+    assert members == sorted(
+        f"sigma_out_i={s}-alpha={a}-seed{k}" for s in ("0.5", "2") for a in ("0.25", "2") for k in (0, 1)
+    )
+    assert "figures/sweep" in _events(run).Tags()["images"]
+    assert (run / "figures" / "sweep.png").is_file()
+    # each member's hparams hold its own swept values
+    acc = _events(run / "sigma_out_i=2-alpha=0.25-seed1")
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    content = acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]
+    info = plugin_data_pb2.HParamsPluginData.FromString(content).session_start_info
+    assert info.hparams["sigma_out_i"].number_value == 2.0 and info.hparams["alpha"].number_value == 0.25
+    assert info.hparams["seed"].number_value == 1
+    # the preset's own sweep is kept and crossed with a new one
+    capsys.readouterr()
+    argv = ["--preset", "lateral-range", "--sweep", "eps_f=0.02,0.05", "--trials", "100", "--set", "shape=(6,8)",
+            "--set", "block=160", "--no-progress", "--logdir", str(tmp_path), "--name", "lr"]  # fmt: skip
+    assert train.main(argv) == 0
+    assert len([p for p in (tmp_path / "lr").iterdir() if p.is_dir()]) == 6
+
+
+def test_phase_diagrams():
+    errors = torch.tensor([[0.5, 0.6], [0.02, 0.03], [0.01, 0.012]])
+    fig = plots.sweep_figure([("sigma_out_i", (0.5, 1.0, 2.0))], errors)
+    assert fig.axes[0].get_xlabel() == "sigma_out_i" and fig.axes[0].get_yscale() == "log"
+    grid = torch.rand(6, 3) + 0.01
+    fig = plots.sweep_figure([("sigma_out_i", (0.5, 1.0, 2.0)), ("alpha", (0.25, 2.0))], grid)
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "alpha" and ax.get_ylabel() == "sigma_out_i"
+    texts = sorted(float(t.get_text()) for t in ax.texts)
+    medians = sorted(float(f"{v:.3g}") for v in grid.median(dim=1).values.tolist())
+    assert len(texts) == 6 and texts == pytest.approx(medians, rel=1e-2)
+    with pytest.raises(ValueError, match=r"errors must have shape \(6, seeds\)"):
+        plots.sweep_figure([("sigma_out_i", (0.5, 1.0, 2.0)), ("alpha", (0.25, 2.0))], grid[:5])
