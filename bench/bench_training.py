@@ -8,7 +8,8 @@ peak memory and start-up are its own). CPU rows; CUDA rows too when present.
     ``learn_``) and with the block physics (IK and J M⁻¹ in batches), trials/s;
 (b) ``ensemble E``: E = 1, 16, 256 lattices learning at once (the first
     ``--ensemble-trials`` trials of the same schedule): lattice-trials/s, loop
-    and physics apart, peak memory;
+    and physics apart, peak memory; ``sweep``: the README's example sweep
+    (σ′_i × α, 5 × 3 settings × 4 seeds = 60 lattices, 10 000 trials);
 (c) ``torch``: (a)'s trials with the compiled kernels switched off — the same
     rule as a loop of torch operations (what runs on CUDA): trials/s;
 (d) ``plain``: the reference loop (per-trial IK and pulse response, the
@@ -51,13 +52,20 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled_on: bool = True) -> dict:
+EXAMPLE_SWEEP = (("sigma_out_i", (0.25, 0.5, 1.0, 2.0, 4.0)), ("alpha", (0.25, 1.0, 2.0)))
+"""The README's example sweep (× 4 seeds: 60 lattices)."""
+
+
+def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled_on: bool = True,
+                   sweep: tuple = ()) -> dict:  # fmt: skip
     from torch_ballistic import compiled
     from torch_ballistic.training import Trainer, config_for
 
     cfg = config_for(
-        "ballistic", dtype=dtype, device=device, trials=10_000, seeds=ensemble, eval_every=10_000, figures_at=()
-    )
+        "ballistic", dtype=dtype, device=device, trials=10_000, seeds=ensemble, eval_every=10_000, figures_at=(),
+        sweep=sweep,
+    )  # fmt: skip
+    ensemble = cfg.ensemble
     tr = Trainer(cfg)
     with compiled.disabled() if not compiled_on else contextlib.nullcontext():
         tr.run(until=1)  # the first trial: loads the kernels, draws the first block
@@ -171,6 +179,9 @@ def run_row(kind: str, dtype: str, device: str, ensemble: int, trials: int) -> d
         row.update(_step_us(dtype, trials, single=kind == "step1"))
     elif kind == "compile":
         row.update(_compile_seconds())
+    elif kind == "sweep":  # the example sweep: `ensemble` seeds per setting, the whole run without evaluations
+        row.update(_trainer_rates(dtype, device, ensemble, trials, sweep=EXAMPLE_SWEEP))
+        row["ensemble"] = ensemble * 15
     else:  # book, ensemble, torch
         row.update(_trainer_rates(dtype, device, ensemble, trials, compiled_on=kind != "torch"))
     row["peak_rss_mib"] = _peak_rss_mib()
@@ -231,6 +242,7 @@ def main(argv=None) -> int:
         for dtype in args.dtypes.split(","):
             plan += [("book", dtype, device, 1, 10_000)] * args.repeat
             plan += [("ensemble", dtype, device, e, args.ensemble_trials) for e in (1, 16, 256)]
+            plan += [("sweep", dtype, device, 4, 10_000)]
             plan += [("torch", dtype, device, 1, args.torch_trials), ("plain", dtype, device, 1, args.plain_trials)]
             if device == "cpu":
                 plan += [("step", dtype, device, 1, args.step_trials), ("step1", dtype, device, 1, args.step_trials)]
@@ -276,6 +288,19 @@ def main(argv=None) -> int:
                     "compiled_over_plain": rate_med / plain["rate"],
                     "step_us_per_trial": None if step is None else step["us_per_trial"],
                     "step_single_us_per_trial": None if step1 is None else step1["us_per_trial"],
+                    "sweep": next(
+                        (
+                            {
+                                "lattices": r["ensemble"],
+                                "lattice_trials_per_s": r["rate"],
+                                "seconds": r["loop_seconds"] + r["physics_seconds"],
+                                "peak_rss_mib": r["peak_rss_mib"],
+                            }
+                            for r in rows
+                            if r["row"] == "sweep"
+                        ),
+                        None,
+                    ),
                     "ensembles": [
                         {
                             "E": r["ensemble"],
@@ -330,6 +355,13 @@ def main(argv=None) -> int:
             print(
                 f"{d:6} {t:7} {label:30} {e['lattice_trials_per_s']:>10,.0f} l-t/s {mem:>10}  loop "
                 f"{e['loop_us_per_lattice_trial']:.2f} + physics {e['physics_us_per_lattice_trial']:.2f} us{cuda}"
+            )
+        if s["sweep"] is not None:
+            w = s["sweep"]
+            label = f"(b) example sweep, {w['lattices']} lattices"
+            print(
+                f"{d:6} {t:7} {label:30} {w['lattice_trials_per_s']:>10,.0f} l-t/s {w['peak_rss_mib']:>6,.0f} MiB  "
+                f"10 000 trials in {w['seconds']:.1f} s (learning and physics, no evaluations)"
             )
         print(f"{d:6} {t:7} {'(c) torch step':30} {s['torch_step_trials_per_s']:>12,.0f} t/s")
         print(f"{d:6} {t:7} {'(d) plain loop':30} {s['plain_trials_per_s']:>12,.0f} t/s")

@@ -12,7 +12,9 @@ Runs the three presets with their default seed and writes PNGs to
   gravity, without and with learned compensation): their velocity errors on the
   plant against trials in one plot, and the free flight after the ``gravity`` run;
 - ``compliant`` (torques ↔ contact force): the force errors against trials, the test
-  forces after 10 000 trials and the forces along the compliant path.
+  forces after 10 000 trials and the forces along the compliant path;
+- the README's example sweep (σ′_i × α × 4 seeds, 60 lattices as one ensemble): its
+  phase diagram.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import shutil
 import tempfile
 
 from torch_ballistic import plots
-from torch_ballistic.dashboard import FLIGHT_TIME, TensorBoardLogger, figure_data, free_flight_paths
+from torch_ballistic.dashboard import FLIGHT_TIME, TensorBoardLogger, figure_data, free_flight_paths, sweep_figure
 from torch_ballistic.training import Trainer, config_for
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -115,6 +117,12 @@ def main(argv=None) -> int:
     fig.axes[0].set_ylabel("error / F_max")
     path = os.path.join(args.out, "compliant_errors.png")
     plots.save_figure(fig, path)
+    print("wrote", os.path.relpath(path))
+
+    sweep = (("sigma_out_i", (0.25, 0.5, 1.0, 2.0, 4.0)), ("alpha", (0.25, 1.0, 2.0)))
+    tr = Trainer(config_for("ballistic", sweep=sweep, seeds=4, eval_every=10_000, figures_at=())).run()
+    path = os.path.join(args.out, "sweep_sigma_out_i_alpha.png")
+    plots.save_figure(sweep_figure(tr), path)
     print("wrote", os.path.relpath(path))
     return 0
 

@@ -35,3 +35,15 @@ def test_bench_training_rows():
         row = json.loads(out.strip().splitlines()[-1])
         assert row["row"] == kind and row["ensemble"] == e and row["trials"] == 40
         assert row["rate"] > 0 and row["peak_rss_mib"] > 0
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "bench_training.py"), "--_row", "sweep", "float64", "cpu", "1", "40"],
+        capture_output=True, text=True, check=True, cwd=ROOT,
+    ).stdout  # fmt: skip
+    row = json.loads(out.strip().splitlines()[-1])
+    assert row["row"] == "sweep" and row["ensemble"] == 15 and row["rate"] > 0  # 5 × 3 settings × 1 seed
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "bench_training.py"), "--_row", "step", "float64", "cpu", "1", "40"],
+        capture_output=True, text=True, check=True, cwd=ROOT,
+    ).stdout  # fmt: skip
+    row = json.loads(out.strip().splitlines()[-1])
+    assert row["us_per_trial"] > 0 and row["equals_dry_run"]

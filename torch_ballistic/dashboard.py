@@ -37,7 +37,7 @@ from torch.utils.tensorboard.summary import hparams
 from . import plots
 from .training import Evaluation, Trainer
 
-__all__ = ["TensorBoardLogger", "member_folder", "figure_data"]
+__all__ = ["TensorBoardLogger", "member_folder", "figure_data", "sweep_figure", "free_flight_paths"]
 
 
 def member_folder(label: str) -> str:
@@ -130,6 +130,15 @@ def gravity_figures(
         title=f"Free flight ({FLIGHT_TIME:g} s) {what}",
     )  # fmt: skip
     return figs
+
+
+def sweep_figure(trainer: Trainer):
+    """The phase diagram of a sweep: the final error against the swept values (figures/sweep)."""
+    cfg, last = trainer.config, trainer.history[-1]
+    errors = torch.tensor(last[trainer.error_key], dtype=torch.float64).reshape(len(cfg.settings()), cfg.seeds)
+    kw = {"quantity": r"final $\langle\|f - f_d\|\rangle / F_{max}$"} if trainer.contact else {}
+    title = f"{cfg.preset}: {cfg.trials} trials, {cfg.seeds} seed(s) per setting"
+    return plots.sweep_figure(cfg.sweeps(), errors, title=title, **kw)
 
 
 class TensorBoardLogger:
@@ -281,16 +290,6 @@ class TensorBoardLogger:
                 suffix = "" if len(self.labels) == 1 else f"_{member_folder(self.labels[k])}"
                 plots.save_figure(fig, os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png"))
 
-    def sweep_figure(self, trainer: Trainer):
-        """The phase diagram of a sweep: the final error against the swept values (figures/sweep)."""
-        cfg, last = trainer.config, trainer.history[-1]
-        key = trainer.error_key
-        errors = torch.tensor(last[key], dtype=torch.float64).reshape(len(cfg.settings()), cfg.seeds)
-        quantity = r"final $\langle\|f - f_d\|\rangle / F_{max}$" if trainer.contact else None
-        title = f"{cfg.preset}: {cfg.trials} trials, {cfg.seeds} seed(s) per setting"
-        kw = {"quantity": quantity} if quantity else {}
-        return plots.sweep_figure(cfg.sweeps(), errors, title=title, **kw)
-
     def curves_figure(self, trainer: Trainer):
         """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member (the whole run's history)."""
         steps = [h["trial"] for h in trainer.history]
@@ -321,7 +320,7 @@ class TensorBoardLogger:
                 for summary in hparams(h, metrics):
                     wr.file_writer.add_summary(summary)
         if cfg.sweeps() and trainer.history and trainer.trial == cfg.trials:
-            fig = self.sweep_figure(trainer)
+            fig = sweep_figure(trainer)
             self.root.add_image("figures/sweep", plots.figure_to_array(fig), trainer.trial, dataformats="HWC")
             if self.png_dir:
                 plots.save_figure(fig, os.path.join(self.png_dir, "sweep.png"))

@@ -662,8 +662,9 @@ def sweep_figure(
     else:
         (f0, v0), (f1, v1) = sweeps[0], sweeps[1]
         grid = np.median(err.reshape(len(v0), len(v1), -1), axis=2)  # median over the rest and the seeds
+        fig.set_size_inches(FIGSIZE_CURVES[0] + 1.0, FIGSIZE_CURVES[1])
         ax = fig.add_subplot()
-        fig.subplots_adjust(right=0.86)
+        fig.subplots_adjust(left=0.13, right=0.8)
         lo, hi = float(grid.min()), max(float(grid.max()), float(grid.min()) * 1.01)
         image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis_r", norm=LogNorm(vmin=lo, vmax=hi))
         for i in range(len(v0)):
@@ -679,7 +680,7 @@ def sweep_figure(
         ax.set_yticklabels([f"{v:g}" for v in v0])
         ax.set_xlabel(f1)
         ax.set_ylabel(f0)
-        bar = fig.colorbar(image, cax=fig.add_axes((0.88, 0.13, 0.03, 0.77)))
+        bar = fig.colorbar(image, cax=fig.add_axes((0.83, 0.13, 0.025, 0.77)))
         rest = "" if len(sweeps) == 2 else " and " + ", ".join(f for f, _ in sweeps[2:])
         bar.set_label(f"{quantity}, median over seeds{rest}", fontsize=8)
     if title is not None:
