@@ -242,3 +242,37 @@ def test_compliant_figures():
     assert len(fig.axes) == 3 and len(fig.axes[2].lines) == 2
     with pytest.raises(ValueError, match="must have shape \\(5, 3\\)"):
         plots.compliant_path(s, (1.5, 0.0, -5.0), {"x": torch.zeros(4, 3)})
+
+
+@pytest.mark.slow
+def test_one_affine_map_on_f_and_a_constant_does_not_learn():
+    """docs/science.md §8: the naive alternative — one 3 × 4 map τ = A [f_d; 1] learned by
+    (13.5)–(13.7) on v = [f; 1] — confounds the offset with the bias of f and stays where it
+    started, while the rule of §8 learns (3 000 trials of the `compliant` schedules each)."""
+    from torch_ballistic.metrics import fibonacci_sphere
+    from torch_ballistic.training import TrialStream, schedules
+
+    arm, table = tb.Arm.default(dtype=F64), tb.Table()
+    plant = ContactPlant(arm)
+    cfg = config_for("compliant", trials=3000, figures_at=(), eval_every=3000)
+    proper = Trainer(cfg).run()
+    lat = tb.ExtendedKohonenMap(cfg.shape, velocity_features=4)
+    start = proper.history[0]
+    init = Trainer(cfg)  # the same initial w and B, for the naive map's first three columns
+    lat.w.copy_(init.lattice.w[0])
+    lat.A[:, :, :3] = init.lattice.A[0]
+    sched, stream = schedules(cfg), TrialStream([cfg.seed], table, cfg.block, F64)
+    for t in range(cfg.trials):
+        if t % cfg.block == 0:
+            pts, us, _ = stream.next_block()
+        theta = arm.inverse_kinematics(pts[0, t % cfg.block])
+        x = torch.cat([cfg.force_max * us[0, t % cfg.block], torch.ones(1, dtype=F64)])
+        tau = lat(theta, x)
+        v = torch.cat([plant.contact(theta, tau), torch.ones(1, dtype=F64)])
+        lat.update_(theta, x, tau, v, **{k: float(s(t)) for k, s in sched.items()})
+    f_d = cfg.force_max * fibonacci_sphere(cfg.n_directions, dtype=F64)
+    x = torch.cat([f_d, torch.ones(len(f_d), 1, dtype=F64)], 1)
+    f = plant.contact(lat.w[:, None, :].expand(-1, len(f_d), -1).contiguous(), torch.einsum("rij,dj->rdi", lat.A, x))
+    naive = float((f - f_d).norm(dim=-1).mean()) / cfg.force_max
+    assert naive > 0.8 * start["force_error"][0]  # about where it started (2.1)
+    assert proper.history[-1]["force_error"][0] < 0.05 * start["force_error"][0]

@@ -4,6 +4,7 @@ runs, the command line, the phase diagram."""
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -79,7 +80,9 @@ def test_lateral_range_is_a_sweep_with_the_old_results():
         ((("trials", (100, 200)),), "'trials' cannot differ between the members of one ensemble"),
         ((("shape", (1, 2)),), "the fields that can: " + ", ".join(SWEEPABLE)),
         ((("alpha", (0.25,)), ("alpha", (1.0,))), "'alpha' is swept twice"),
-        ((("alpha", ()),), "must be a non-empty tuple of numbers"),
+        ((("alpha", ()),), "must be a non-empty tuple of finite numbers"),
+        ((("alpha", (float("nan"), 1.0)),), "must be a non-empty tuple of finite numbers"),
+        ((("foo", (1.0, 2.0)),), "sweep: unknown configuration field 'foo'; the fields that can be swept: alpha"),
         ((("alpha", (1.0, 1.0)),), "the values of 'alpha' repeat"),
         ((("eps_i", (0.5, 1.5)),), r"eps_i must be a number in \[0, 1\], got 1.5 \(sweep setting eps_i=1.5\)"),
         ((("sigma_out_f", (0.0,)),), r"sigma_out_i → sigma_out_f = 3.0 → 0.0 \(sweep setting sigma_out_f=0\)"),
@@ -163,3 +166,64 @@ def test_phase_diagrams():
     assert len(texts) == 6 and texts == pytest.approx(medians, rel=1e-2)
     with pytest.raises(ValueError, match=r"errors must have shape \(6, seeds\)"):
         plots.sweep_figure([("sigma_out_i", (0.5, 1.0, 2.0)), ("alpha", (0.25, 2.0))], grid[:5])
+
+
+def test_an_explicit_value_leaves_the_presets_sweep():
+    assert config_for("lateral-range", sigma_out_i=1.0).ensemble == 1
+    assert config_for("lateral-range", sigma_out_i=(0.5, 1.0)).ensemble == 2  # the tuple shorthand replaces it
+    assert config_for("lateral-range", sweep=(("alpha", (1.0, 2.0)),)).sweeps() == [("alpha", (1.0, 2.0))]
+    # the base value of a swept field is not the members': only theirs are checked
+    cfg = config_for("ballistic", eps_i=2.0, sweep=(("eps_i", (0.5, 0.8)),))
+    assert cfg.member_values("eps_i") == [0.5, 0.8]
+
+
+def test_labels_keep_values_apart_and_configs_survive_json():
+    cfg = config_for("ballistic", sweep=(("alpha", [0.2500001, 0.2500002]),))
+    labels = cfg.member_labels()
+    assert len(set(labels)) == 2 and labels[0] == "alpha=0.2500001 seed 0"
+    assert config_for("ballistic", sweep=(("alpha", (2, 0.25)),)).member_labels() == [
+        "alpha=2 seed 0",
+        "alpha=0.25 seed 0",
+    ]
+    again = TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg and again.sweep == (("alpha", (0.2500001, 0.2500002)),)
+
+
+def test_a_diverging_member_is_frozen_and_the_sweep_finishes(tmp_path, capsys):
+    """ε′ = 4 makes the compliant rule diverge; its member is frozen and reported, the others
+    learn on, and every figure and table of the run is still written."""
+    argv = ["--preset", "compliant", "--sweep", "eps_out_i=1,4", "--sweep", "eps_out_f=0.5,4", "--trials", "600",
+            "--set", "shape=(6,8)", "--set", "block=160", "--no-progress", "--save-png", "--logdir", str(tmp_path),
+            "--name", "d"]  # fmt: skip
+    assert train.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "diverged (frozen from then on, errors nan):" in out and "eps_out_i=4 eps_out_f=4 seed 0" in out
+    assert (tmp_path / "d" / "figures" / "sweep.png").is_file() and (tmp_path / "d" / "checkpoint.pt").is_file()
+    cfg = config_for("compliant", sweep=(("eps_out_i", (1.0, 4.0)), ("eps_out_f", (0.5, 4.0))), trials=600,
+                     shape=(6, 8), block=160, figures_at=())  # fmt: skip
+    tr = Trainer(cfg).run()
+    assert not bool(tr.diverged[0]) and bool(tr.diverged[3])
+    assert torch.isfinite(tr.lattice.A[3]).all()  # frozen before anything non-finite was written
+    first, last = tr.history[0], tr.history[-1]
+    assert math.isnan(last["force_error"][3])  # reported as NaN, not as a number
+    assert last["force_error"][0] < 0.1 * first["force_error"][0]  # the healthy member learned on
+    # frozen: once diverged, the member's lattice no longer changes
+    when = next(h["trial"] for h in tr.history if math.isnan(h["force_error"][3]))
+    part = Trainer(cfg)
+    part.run(until=when)
+    assert bool(part.diverged[3])
+    frozen = part.lattice.A[3].clone()
+    part.run()
+    assert torch.equal(part.lattice.A[3], frozen) and torch.equal(part.lattice.A, tr.lattice.A)
+
+
+def test_phase_diagrams_sort_values_and_mark_diverged_settings():
+    errors = torch.tensor([[0.5, float("nan")], [0.02, 0.03], [float("nan"), float("nan")]])
+    fig = plots.sweep_figure([("alpha", (2.0, 0.25, 1.0))], errors)
+    ax = fig.axes[0]
+    median_line = [line for line in ax.lines if line.get_label().startswith("median")][0]
+    assert list(median_line.get_xdata()) == [0.25, 2.0]  # sorted; the all-diverged value left out
+    assert any(t.get_text() == "diverged" for t in ax.texts)
+    grid = torch.tensor([[0.1], [float("nan")], [0.2], [0.3]])
+    fig = plots.sweep_figure([("a", (1.0, 2.0)), ("b", (1.0, 2.0))], grid)
+    assert sorted(t.get_text() for t in fig.axes[0].texts) == ["0.1", "0.2", "0.3", "diverged"]

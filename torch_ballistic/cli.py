@@ -6,6 +6,7 @@ import argparse
 import ast
 import dataclasses
 import datetime as _dt
+import math
 import os
 import signal
 import sys
@@ -17,7 +18,7 @@ import torch
 
 from . import compiled
 from .checkpoints import load_checkpoint, read_checkpoint, save_checkpoint, write_json_atomic
-from .config import PRESETS, SWEEPABLE, TrainConfig
+from .config import PRESETS, SWEEPABLE, TrainConfig, preset_fields
 from .runs import MARKER_NAME, RunFolderError, check_resume, folder_run_id, new_run_folder, safe_name
 from .training import Trainer
 
@@ -144,6 +145,9 @@ def _sweeps(parser: argparse.ArgumentParser, items: Sequence[str]) -> tuple[tupl
         field = field.strip().replace("-", "_")
         if not sep or not text.strip():
             parser.error(f"--sweep expects FIELD=V1,V2,..., got {item!r}")
+        if field not in {f.name for f in dataclasses.fields(TrainConfig)}:
+            parser.error(f"--sweep: unknown configuration field {field!r}; the fields that can be swept: "
+                         f"{', '.join(SWEEPABLE)}")  # fmt: skip
         if field not in SWEEPABLE:
             parser.error(
                 f"--sweep: {field!r} cannot differ between the members of one ensemble; the fields that can: "
@@ -268,11 +272,15 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
                 plant=args.plant,
             )
             fields = {k: v for k, v in fields.items() if v is not None}
-            over = {**PRESETS[args.preset], "preset": args.preset, **fields, **_overrides(parser, args.set)}
+            settings = _overrides(parser, args.set)
+            over = preset_fields(args.preset, {**fields, **settings})  # a --set field leaves the preset's sweep
             if args.sweep:
                 given = _sweeps(parser, args.sweep)
+                both = [f for f, _ in given if f in settings]
+                if both:
+                    parser.error(f"--set {both[0]}=... and --sweep {both[0]}=... give the same field: choose one")
                 kept = tuple((f, v) for f, v in tuple(over.get("sweep", ())) if f not in dict(given))
-                over["sweep"] = kept + given
+                over["sweep"] = kept + given  # a --sweep field replaces the preset's sweep of it
             try:
                 config = TrainConfig.from_dict(over).validate()
             except (ValueError, TypeError) as exc:
@@ -338,8 +346,8 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         bar.close()
         save_checkpoint(ckpt, trainer)
         if received and trainer.trial < config.trials:
+            closed = True  # once, even if it fails
             logger.close(trainer)
-            closed = True
             name = signal.Signals(received[0]).name
             print(
                 f"interrupted ({name}) at trial {trainer.trial}; checkpoint written to {ckpt}\n"
@@ -347,8 +355,8 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
             )
             return _SIGNAL_STATUS[received[0]]
         t_fig = time.perf_counter()
-        logger.close(trainer)
         closed = True
+        logger.close(trainer)
         trainer.timing.logging += time.perf_counter() - t_fig
     finally:
         bar.close()
@@ -359,6 +367,10 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         print(_table(_sweep_rows(trainer)))
     else:
         print(_table(_member_rows(trainer)))
+    if bool(trainer.diverged.any()):
+        labels = [lab for lab, d in zip(config.member_labels(), trainer.diverged.tolist(), strict=True) if d]
+        more = f" and {len(labels) - 8} more" if len(labels) > 8 else ""
+        print(f"diverged (frozen from then on, errors nan): {', '.join(labels[:8])}{more}")
     tm = trainer.timing
     now = time.perf_counter()
     parts = [
@@ -387,6 +399,11 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
     return 0
 
 
+def _fmt(x: float) -> str:
+    """A table entry: 4 decimals, or 4 significant digits for a value that has blown up."""
+    return f"{x:.4f}" if not math.isfinite(x) or abs(x) < 1e4 else f"{x:.3e}"
+
+
 def _member_rows(trainer) -> list[tuple[str, ...]]:
     """The summary of a run: one row per member."""
     config = trainer.config
@@ -395,7 +412,8 @@ def _member_rows(trainer) -> list[tuple[str, ...]]:
              "skipped")]  # fmt: skip
     key = trainer.error_key
     if trainer.contact:
-        rows[0] = ("member", "force error: initial", "final", *rows[0][3:], "zero force [N]: initial", "final")
+        rows[0] = ("member", "force error: initial", "final", *rows[0][3:], "zero force [N]: initial", "final",
+                   "gravity error [N·m]")  # fmt: skip
     on_plant = last.get("plant_velocity_error") is not None and first.get("plant_velocity_error") is not None
     if on_plant:
         rows[0] += ("plant velocity error: initial", "final", "gravity error [N·m]", "drift [m/s]")
@@ -403,22 +421,26 @@ def _member_rows(trainer) -> list[tuple[str, ...]]:
         quant, topo = last.get("quantization_error"), last.get("topographic_error")
         row = (
             label,
-            f"{first[key][k]:.4f}",
-            f"{last[key][k]:.4f}",
-            f"{last['site_error_mean'][k]:.4f}",
-            f"{last['site_error_max'][k]:.4f}",
-            "-" if quant is None else f"{quant[k]:.4f}",
-            "-" if topo is None else f"{topo[k]:.4f}",
+            _fmt(first[key][k]),
+            _fmt(last[key][k]),
+            _fmt(last["site_error_mean"][k]),
+            _fmt(last["site_error_max"][k]),
+            "-" if quant is None else _fmt(quant[k]),
+            "-" if topo is None else _fmt(topo[k]),
             f"{last['skipped'][k]}",
         )
         if trainer.contact:
-            row += (f"{first['zero_force_error'][k]:.4f}", f"{last['zero_force_error'][k]:.4f}")
+            row += (
+                _fmt(first["zero_force_error"][k]),
+                _fmt(last["zero_force_error"][k]),
+                _fmt(last["gravity_error"][k]),
+            )
         if on_plant:
             row += (
-                f"{first['plant_velocity_error'][k]:.4f}",
-                f"{last['plant_velocity_error'][k]:.4f}",
-                f"{last['gravity_error'][k]:.4f}",
-                f"{last['drift'][k]:.4f}",
+                _fmt(first["plant_velocity_error"][k]),
+                _fmt(last["plant_velocity_error"][k]),
+                _fmt(last["gravity_error"][k]),
+                _fmt(last["drift"][k]),
             )
         rows.append(row)
     return rows
@@ -432,28 +454,36 @@ def _sweep_rows(trainer) -> list[tuple[str, ...]]:
     key = trainer.error_key
     name = "force error" if trainer.contact else "velocity error"
     rows = [("setting", "seeds", f"final {name}: median", "min", "max", "site error mean", "quantization",
-             "topographic")]  # fmt: skip
+             "topographic", "diverged")]  # fmt: skip
+    if trainer.contact:
+        rows[0] += ("zero force [N]",)
     S = config.seeds
 
+    def finite(values):
+        return [v for v in values if v is not None and math.isfinite(v)]
+
     def median(values):
-        return f"{statistics.median(values):.4f}"
+        values = finite(values)
+        return _fmt(statistics.median(values)) if values else "-"
 
     for j, setting in enumerate(config.settings()):
         members = range(j * S, (j + 1) * S)
-        err = [last[key][k] for k in members]
+        err = finite([last[key][k] for k in members])
         quant, topo = last.get("quantization_error"), last.get("topographic_error")
-        rows.append(
-            (
-                config.setting_label(setting),
-                str(S),
-                f"{statistics.median(err):.4f}",
-                f"{min(err):.4f}",
-                f"{max(err):.4f}",
-                median([last["site_error_mean"][k] for k in members]),
-                "-" if quant is None else median([quant[k] for k in members]),
-                "-" if topo is None else median([topo[k] for k in members]),
-            )
+        row = (
+            config.setting_label(setting),
+            str(S),
+            median(err),
+            _fmt(min(err)) if err else "-",
+            _fmt(max(err)) if err else "-",
+            median([last["site_error_mean"][k] for k in members]),
+            "-" if quant is None else median([quant[k] for k in members]),
+            "-" if topo is None else median([topo[k] for k in members]),
+            str(sum(bool(trainer.diverged[k]) for k in members)),
         )
+        if trainer.contact:
+            row += (median([last["zero_force_error"][k] for k in members]),)
+        rows.append(row)
     return rows
 
 

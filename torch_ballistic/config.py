@@ -68,8 +68,8 @@ class TrainConfig:
     sensor_noise: float = 0.0  # std of Gaussian noise on every velocity reading [m/s]
     plant_every: int = 1000  # measure on the plant at evaluations at multiples of this and at the end (9 360 readings)
     plant_directions: int = 26  # unit directions u in the plant's velocity error
-    block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 16 keeps
-    # ensemble members bit-identical to single runs: vectorized math has no tails inside a member)
+    block: int = 1024  # trials whose physics is computed in one batched call (a multiple of 32 keeps
+    # ensemble members bit-identical to single runs, float32 too: vectorized math has no tails inside a member)
     dtype: str = "float64"
     device: str = "cpu"
     figures_at: tuple[int, ...] = (0, 500)  # trials at which figures are drawn (and at the end)
@@ -105,8 +105,9 @@ class TrainConfig:
 
     @staticmethod
     def setting_label(setting: dict[str, float]) -> str:
-        """'sigma_out_i=0.5 alpha=2' for a setting ('' for an ordinary run)."""
-        return " ".join(f"{f}={v:g}" for f, v in setting.items())
+        """'sigma_out_i=0.5 alpha=2' for a setting ('' for an ordinary run); values as short
+        as they print exactly."""
+        return " ".join(f"{f}={_short(v)}" for f, v in setting.items())
 
     def member_labels(self) -> list[str]:
         """A label per member: 'seed 0', or 'sigma_out_i=0.5 alpha=2 seed 0' in a sweep."""
@@ -142,20 +143,21 @@ class TrainConfig:
         except ValueError:
             ok = False
         need(ok, "shape", "1 to 3 positive ints, e.g. (15, 24)")
+        self._validate_sweep(number)
+        swept = {f for f, _ in self.sweep}  # their own values are what the members use: checked per setting below
         for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f"):
             v = getattr(self, name)
-            need(number(v) and v >= 0, name, "a finite number >= 0")
+            need(number(v) and (v >= 0 or name in swept), name, "a finite number >= 0")
         for name in ("eps_i", "eps_f"):
             v = getattr(self, name)
-            need(number(v) and 0 <= v <= 1, name, "a number in [0, 1]")
+            need(number(v) and (0 <= v <= 1 or name in swept), name, "a number in [0, 1]")
         s = self.sigma_out_i
         values = list(s) if isinstance(s, (list, tuple)) else [s]
         need(
-            bool(values) and all(number(x) and x >= 0 for x in values),
+            bool(values) and all(number(x) and (x >= 0 or "sigma_out_i" in swept) for x in values),
             "sigma_out_i",
             "a number >= 0 or a tuple of them",
         )
-        self._validate_sweep(number)
         need(self.plant in PLANTS, "plant", "one of " + ", ".join(repr(p) for p in PLANTS))
         for name in ("pulse_duration", "hold_time"):
             v = getattr(self, name)
@@ -209,7 +211,12 @@ class TrainConfig:
         ):
             raise ValueError(f"sweep must be {form}, got {sweep!r}")
         seen = ["sigma_out_i"] if isinstance(self.sigma_out_i, (list, tuple)) else []
+        names = {f.name for f in dataclasses.fields(self)}
         for field, values in sweep:
+            if field not in names:
+                raise ValueError(
+                    f"sweep: unknown configuration field {field!r}; the fields that can be swept: {_SWEEPABLE}"
+                )
             if field not in SWEEPABLE:
                 raise ValueError(
                     f"sweep: {field!r} cannot differ between the members of one ensemble (it shapes the whole run); "
@@ -219,9 +226,13 @@ class TrainConfig:
                 raise ValueError(f"sweep: {field!r} is swept twice; give all its values in one entry")
             seen.append(field)
             if not isinstance(values, (tuple, list)) or not values or not all(number(v) for v in values):
-                raise ValueError(f"sweep: the values of {field!r} must be a non-empty tuple of numbers, got {values!r}")
+                raise ValueError(
+                    f"sweep: the values of {field!r} must be a non-empty tuple of finite numbers, got {values!r}"
+                )
             if len(set(float(v) for v in values)) != len(values):
                 raise ValueError(f"sweep: the values of {field!r} repeat: {values!r}")
+        # normalized, so that a configuration equals itself after a trip through config.json
+        self.sweep = tuple((str(f), tuple(float(v) for v in values)) for f, values in sweep)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -270,8 +281,22 @@ PRESETS: dict[str, dict[str, Any]] = {
 """Named configurations, after the figures they reproduce (docs/science.md §3)."""
 
 
-def config_for(preset: str, **overrides: Any) -> TrainConfig:
-    """The configuration of a preset, with fields overridden."""
+def _short(v: float) -> str:
+    text = f"{v:g}"
+    return text if float(text) == v else repr(float(v))
+
+
+def preset_fields(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """A preset's fields with ``overrides``: a field given explicitly leaves the preset's own
+    sweep (``config_for('lateral-range', sigma_out_i=1.0)`` is one member at σ′_i = 1)."""
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid presets are {sorted(PRESETS)}")
-    return TrainConfig.from_dict({**PRESETS[preset], "preset": preset, **overrides}).validate()
+    fields = {**PRESETS[preset], "preset": preset}
+    if "sweep" not in overrides and fields.get("sweep"):
+        fields["sweep"] = tuple((f, v) for f, v in fields["sweep"] if f not in overrides)
+    return {**fields, **overrides}
+
+
+def config_for(preset: str, **overrides: Any) -> TrainConfig:
+    """The configuration of a preset, with fields overridden (see :func:`preset_fields`)."""
+    return TrainConfig.from_dict(preset_fields(preset, overrides)).validate()

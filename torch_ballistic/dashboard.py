@@ -15,9 +15,12 @@ overlays them.  Tags:
 ``eval/gravity_error``, ``eval/drift``,            scalars on a simulated plant, every
 ``eval/plant_velocity_error``                      ``plant_every`` trials (docs/science.md §7)
 ``figures/lattice_map``, ``figures/test_movements``, ``figures/error_surface``  images
-``figures/gravity_error_surface``, ``figures/free_flight``  images on a simulated plant (free flight: at the end)
+``figures/gravity_error_surface``, ``figures/free_flight``  images on a simulated plant (free flight: at the end of
+                                                   a run that learns the compensation)
+``figures/sweep``, ``figures/velocity_error_curves``  the parent run of a sweep / an ensemble
 compliant task (contact plant): ``eval/force_error`` (for ``eval/velocity_error``), ``eval/zero_force_error``,
-``eval/gravity_error``, ``train/force_error``, ``figures/test_forces``, ``figures/compliant_path``
+``eval/gravity_error``, ``train/force_error``, ``figures/test_forces``, ``figures/compliant_path``,
+``figures/force_error_curves``
 =================================================  ==========
 
 plus the configuration as hparams and as text.
@@ -25,9 +28,12 @@ plus the configuration as hparams and as text.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import os
 import re
+import warnings
 from typing import Any
 
 import torch
@@ -198,7 +204,8 @@ class TensorBoardLogger:
             wr.add_scalar(f"eval/{key}", float(main[k]), t)
             wr.add_scalar("eval/site_error_mean", float(se_mean[k]), t)
             wr.add_scalar("eval/site_error_max", float(se_max[k]), t)
-            wr.add_histogram("eval/site_error", ev.site_errors[k].cpu(), t)
+            if bool(torch.isfinite(ev.site_errors[k]).all()):  # not for a member that diverged
+                wr.add_histogram("eval/site_error", ev.site_errors[k].cpu(), t)
             if ev.train_velocity_error is not None:
                 wr.add_scalar(f"train/{key}", float(ev.train_velocity_error[k]), t)
             wr.add_scalar("train/skipped", int(ev.skipped[k]), t)
@@ -221,25 +228,27 @@ class TensorBoardLogger:
         if trainer.contact:
             self._contact_figures(trainer, t, site_errors)
             return
-        for k in self.figure_members:
-            d = figure_data(trainer, k, None if site_errors is None else site_errors[k])
-            label = self.labels[k]
-            what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
-            figs = {
-                "test_movements": plots.test_movements(
-                    d["tips"], d["v_x"], d["v_y"], trainer.table, title=f"Test movements {what}"
-                )
-            }
-            if len(cfg.shape) <= 2:
-                figs["lattice_map"] = plots.lattice_map(
-                    d["tips"], cfg.shape, trainer.table, title=f"Lattice map {what}"
-                )
-                figs["error_surface"] = plots.error_surface(
-                    d["tips"], d["errors"], cfg.shape, trainer.table, title=f"Error surface {what}"
-                )
-            if cfg.plant != "impulse":
-                figs.update(gravity_figures(trainer, k, d["tips"], what, flight=t == cfg.trials))
-            self._write_figures(figs, k, t)
+        for k in self._drawable(trainer):
+            with self._skipped_on_failure(k, trainer.trial):
+                d = figure_data(trainer, k, None if site_errors is None else site_errors[k])
+                label = self.labels[k]
+                what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
+                figs = {
+                    "test_movements": plots.test_movements(
+                        d["tips"], d["v_x"], d["v_y"], trainer.table, title=f"Test movements {what}"
+                    )
+                }
+                if len(cfg.shape) <= 2:
+                    figs["lattice_map"] = plots.lattice_map(
+                        d["tips"], cfg.shape, trainer.table, title=f"Lattice map {what}"
+                    )
+                    figs["error_surface"] = plots.error_surface(
+                        d["tips"], d["errors"], cfg.shape, trainer.table, title=f"Error surface {what}"
+                    )
+                if cfg.plant != "impulse":
+                    flight = t == cfg.trials and cfg.learn_gravity  # with nothing learned, both paths are one
+                    figs.update(gravity_figures(trainer, k, d["tips"], what, flight=flight))
+                self._write_figures(figs, k, t)
 
     def _contact_figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None) -> None:
         """The compliant-motion task's figures: lattice map, error surface of ‖B_r − Jᵀ(w_r)‖_F,
@@ -253,35 +262,51 @@ class TensorBoardLogger:
         (x0, y0), (x1, y1) = COMPLIANT_PATH
         positions = torch.linspace(0.0, ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5, COMPLIANT_POINTS)
         force = 0.5 * cfg.force_max
-        for k in self.figure_members:
-            w, B, g = lat.w[k], lat.A[k], lat.g[k]
-            tips = arm.forward_kinematics(w)
-            fd = torch.zeros(2, 3, dtype=w.dtype, device=w.device)
-            fd[0, 0], fd[1, 2] = force, -force
-            f = trainer.plant.contact(w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd),
-                                      noise=torch.zeros(w.shape[0], 2, 3, dtype=w.dtype, device=w.device))  # fmt: skip
-            label = self.labels[k]
-            what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
-            figs = {
-                "test_forces": plots.test_forces(
-                    tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, trainer.table, title=f"Test forces {what}"
-                ),  # fmt: skip
-                "compliant_path": plots.compliant_path(
-                    positions,
-                    COMPLIANT_FORCE,
-                    {f"after {h['trial']} trials": h["path_forces"][k] for h in paths},
-                    title=f"Pressing f_d = {COMPLIANT_FORCE} N along a line across the table",
-                ),  # fmt: skip
-            }
-            if len(cfg.shape) <= 2:
-                figs["lattice_map"] = plots.lattice_map(
-                    tips.cpu(), cfg.shape, trainer.table, title=f"Lattice map {what}"
+        for k in self._drawable(trainer):
+            with self._skipped_on_failure(k, trainer.trial):
+                w, B, g = lat.w[k], lat.A[k], lat.g[k]
+                tips = arm.forward_kinematics(w)
+                fd = torch.zeros(2, 3, dtype=w.dtype, device=w.device)
+                fd[0, 0], fd[1, 2] = force, -force
+                quiet = torch.zeros(w.shape[0], 2, 3, dtype=w.dtype, device=w.device)  # no sensor noise
+                f = trainer.plant.contact(
+                    w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd), noise=quiet
                 )
-                figs["error_surface"] = plots.error_surface(
-                    tips.cpu(), site_errors[k].cpu(), cfg.shape, trainer.table, title=f"Error surface {what}",
-                    label=r"$\|B_r - J^T(w_r)\|_F$",
-                )  # fmt: skip
-            self._write_figures(figs, k, t)
+                label = self.labels[k]
+                what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
+                figs = {
+                    "test_forces": plots.test_forces(
+                        tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, trainer.table, title=f"Test forces {what}"
+                    ),  # fmt: skip
+                    "compliant_path": plots.compliant_path(
+                        positions,
+                        COMPLIANT_FORCE,
+                        {f"after {h['trial']} trials": h["path_forces"][k] for h in paths},
+                        title=f"Pressing f_d = {COMPLIANT_FORCE} N along a line across the table",
+                    ),  # fmt: skip
+                }
+                if len(cfg.shape) <= 2:
+                    figs["lattice_map"] = plots.lattice_map(
+                        tips.cpu(), cfg.shape, trainer.table, title=f"Lattice map {what}"
+                    )
+                    figs["error_surface"] = plots.error_surface(
+                        tips.cpu(), site_errors[k].cpu(), cfg.shape, trainer.table, title=f"Error surface {what}",
+                        label=r"$\|B_r - J^T(w_r)\|_F$",
+                    )  # fmt: skip
+                self._write_figures(figs, k, t)
+
+    @contextlib.contextmanager
+    def _skipped_on_failure(self, k: int, t: int):
+        """A member's figures that cannot be drawn (e.g. a member on its way to diverging:
+        huge values) are skipped with a warning; the run goes on."""
+        try:
+            yield
+        except (ValueError, ArithmeticError, RuntimeError) as exc:
+            warnings.warn(f"figures of member {self.labels[k]!r} at trial {t} skipped: {exc}", stacklevel=3)
+
+    def _drawable(self, trainer: Trainer) -> list[int]:
+        """The figure members, less those that diverged (nothing finite to draw)."""
+        return [k for k in self.figure_members if not bool(trainer.diverged[k])]
 
     def _write_figures(self, figs: dict[str, Any], k: int, t: int) -> None:
         for name, fig in figs.items():
@@ -294,7 +319,11 @@ class TensorBoardLogger:
         """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member (the whole run's history)."""
         steps = [h["trial"] for h in trainer.history]
         key = trainer.error_key
-        curves = {lab: (steps, [h[key][k] for h in trainer.history]) for k, lab in enumerate(self.labels)}
+        curves = {}
+        for k, lab in enumerate(self.labels):  # the finite points (a member that diverged ends early)
+            points = [(t, h[key][k]) for t, h in zip(steps, trainer.history, strict=True) if math.isfinite(h[key][k])]
+            if points:
+                curves[lab] = ([p[0] for p in points], [p[1] for p in points])
         title = "Force error ⟨‖f − f_d‖⟩ / F_max" if trainer.contact else "Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)"
         return plots.velocity_error_curves(curves, title=title)
 
@@ -327,10 +356,10 @@ class TensorBoardLogger:
         if cfg.ensemble > 1 and trainer.history:
             fig = self.curves_figure(trainer)
             self.root.add_image(
-                "figures/velocity_error_curves", plots.figure_to_array(fig), trainer.trial, dataformats="HWC"
+                f"figures/{trainer.error_key}_curves", plots.figure_to_array(fig), trainer.trial, dataformats="HWC"
             )
             if self.png_dir:
-                plots.save_figure(fig, os.path.join(self.png_dir, "velocity_error_curves.png"))
+                plots.save_figure(fig, os.path.join(self.png_dir, f"{trainer.error_key}_curves.png"))
         for wr in {id(w): w for w in [*self.writers, self.root]}.values():
             wr.flush()
             wr.close()

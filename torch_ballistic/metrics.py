@@ -296,12 +296,29 @@ def topographic_error(lattice: ExtendedKohonenMap, theta: Tensor) -> Tensor:
 
 
 def _plant_members(lattice: ExtendedKohonenMap, plant, what: str):
+    """w, A, g cast for the plant, with members that hold non-finite values (a diverged run)
+    replaced by a harmless finite state, and the mask of those members (their results are NaN)."""
     arm = getattr(plant, "arm", None)
     dtype, device = _check(lattice, arm, what)
     w_m, A_m = lattice.members_view()
     g_m = lattice._gE
     cast = {"device": device, "dtype": dtype}
-    return w_m.to(**cast), A_m.to(**cast), g_m.to(**cast), dtype, device
+    w, A, g = w_m.to(**cast), A_m.to(**cast), g_m.to(**cast)
+    bad = ~(
+        torch.isfinite(w).flatten(1).all(1) & torch.isfinite(A).flatten(1).all(1) & torch.isfinite(g).flatten(1).all(1)
+    )
+    if bool(bad.any()):
+        good = (~bad).nonzero()
+        if good.numel() == 0:
+            raise ValueError(f"{what}: every member's lattice holds non-finite values (the runs diverged)")
+        k = int(good[0])
+        w, A, g = w.clone(), A.clone(), g.clone()
+        w[bad], A[bad], g[bad] = w[k].clone(), A[k].clone(), g[k].clone()  # computed, then reported as NaN
+    return w, A, g, dtype, device, bad
+
+
+def _nan_where(x: Tensor, bad: Tensor) -> Tensor:
+    return x.masked_fill(bad, float("nan")) if bool(bad.any()) else x
 
 
 def _noise_free(plant, reading, *args) -> Tensor:
@@ -328,9 +345,9 @@ def gravity_error(lattice: ExtendedKohonenMap, arm) -> Tensor:
 def drift(lattice: ExtendedKohonenMap, plant) -> Tensor:
     """⟨‖v_h‖⟩ over the sites [m/s]: the tip velocity after holding g_r at w_r for the
     plant's hold time (no sensor noise). (E,), or 0-d for a single lattice."""
-    w, _, g, _, _ = _plant_members(lattice, plant, "drift")
+    w, _, g, _, _, bad = _plant_members(lattice, plant, "drift")
     v_h = _noise_free(plant, plant.hold, w.reshape(-1, w.shape[-1]), g.reshape(-1, g.shape[-1]))
-    err = v_h.reshape(*w.shape[:2], 3).norm(dim=-1).mean(-1)
+    err = _nan_where(v_h.reshape(*w.shape[:2], 3).norm(dim=-1).mean(-1), bad)
     return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
 
 
@@ -345,7 +362,7 @@ def plant_velocity_error(lattice: ExtendedKohonenMap, plant, n_directions: int =
     and 26 directions)."""
     if not isinstance(n_directions, numbers.Integral) or isinstance(n_directions, bool) or n_directions < 1:
         raise ValueError(f"n_directions must be a positive int; got {n_directions!r}")
-    w, A, g, dtype, device = _plant_members(lattice, plant, "plant_velocity_error")
+    w, A, g, dtype, device, bad = _plant_members(lattice, plant, "plant_velocity_error")
     u = fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (D, 3)
     E, R, n = w.shape
     tau = torch.einsum("erij,dj->erdi", A, u)  # (E, R, D, n) A_r u
@@ -354,7 +371,7 @@ def plant_velocity_error(lattice: ExtendedKohonenMap, plant, n_directions: int =
     tau = tau.reshape(-1, n)
     v = torch.cat([_noise_free(plant, plant.pulse, th[i : i + ARM_BATCH], tau[i : i + ARM_BATCH],
                                hold[i : i + ARM_BATCH]) for i in range(0, th.shape[0], ARM_BATCH)])  # fmt: skip
-    err = (v.reshape(E, R, n_directions, 3) - u).norm(dim=-1).mean(dim=(1, 2))
+    err = _nan_where((v.reshape(E, R, n_directions, 3) - u).norm(dim=-1).mean(dim=(1, 2)), bad)
     return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
 
 
@@ -395,7 +412,7 @@ def contact_measures(
         or not (math.isfinite(force_max) and force_max > 0)
     ):
         raise ValueError(f"force_max must be a finite number > 0 [N]; got {force_max!r}")
-    w, B, g, dtype, device = _plant_members(lattice, plant, "contact_measures")
+    w, B, g, dtype, device, bad = _plant_members(lattice, plant, "contact_measures")
     E, R, n = w.shape
     flat = w.reshape(-1, n)
     Q, c = plant.affine(flat)  # (E R, 3, 3), (E R, 3): f = Q τ − c
@@ -403,8 +420,8 @@ def contact_measures(
     f_d = force_max * fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (D, 3)
     f0 = (Q @ g.unsqueeze(-1)).squeeze(-1) - c  # (E, R, 3)
     f = f0[:, :, None, :] + torch.einsum("erij,erjk,dk->erdi", Q, B, f_d)  # (E, R, D, 3)
-    force = (f - f_d).norm(dim=-1).mean(dim=(1, 2)) / force_max
-    zero = f0.norm(dim=-1).mean(-1)
+    force = _nan_where((f - f_d).norm(dim=-1).mean(dim=(1, 2)) / force_max, bad)
+    zero = _nan_where(f0.norm(dim=-1).mean(-1), bad)
     targets = plant.arm.jacobian(flat).mT.reshape(E, R, 3, 3)
     cast = {"device": lattice.device, "dtype": lattice.dtype}
     return _members_out(lattice, force.to(**cast)), _members_out(lattice, zero.to(**cast)), targets
@@ -424,10 +441,11 @@ def compliant_path_forces(lattice: ExtendedKohonenMap, plant, table=None) -> Ten
     points = torch.stack([x0 + (x1 - x0) * s, y0 + (y1 - y0) * s, torch.full_like(s, z)], dim=-1)  # (P, 3)
     theta = arm.inverse_kinematics(points)  # (P, n)
     f_d = torch.tensor(COMPLIANT_FORCE, dtype=dtype, device=device)
-    w, B, g, _, _ = _plant_members(lattice, plant, "compliant_path_forces")
+    w, B, g, _, _, bad = _plant_members(lattice, plant, "compliant_path_forces")
     E = w.shape[0]
     s_idx = ((theta[None, :, None, :] - w[:, None, :, :]).square().sum(-1)).argmin(-1)  # (E, P) winners
     members = torch.arange(E, device=device)[:, None]
     tau = g[members, s_idx] + (B[members, s_idx] @ f_d)  # (E, P, n)
     f = _noise_free(plant, plant.contact, theta.expand(E, -1, -1).contiguous(), tau)
+    f = f.masked_fill(bad[:, None, None], float("nan")) if bool(bad.any()) else f
     return _members_out(lattice, f.to(device=lattice.device, dtype=lattice.dtype))

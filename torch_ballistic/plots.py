@@ -26,9 +26,11 @@ Importing ``pytorch_kinematics`` (as the rest of the package does) imports
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, NamedTuple
 
+import matplotlib
 import numpy as np
 import torch
 from matplotlib import ticker
@@ -81,8 +83,9 @@ DEFAULT_TABLE = _Area(x=(-0.25, 0.25), y=(0.10, 0.90))
 # --------------------------------------------------------------------------- inputs
 
 
-def _as_array(value: Any, name: str) -> np.ndarray:
-    """Any tensor or array-like as a float64 numpy array; non-finite entries rejected."""
+def _as_array(value: Any, name: str, finite: bool = True) -> np.ndarray:
+    """Any tensor or array-like as a float64 numpy array; non-finite entries rejected (with
+    ``finite``)."""
     if isinstance(value, torch.Tensor):
         array = value.detach().to(device="cpu", dtype=torch.float64).numpy()
     else:
@@ -91,7 +94,7 @@ def _as_array(value: Any, name: str) -> np.ndarray:
         except (TypeError, ValueError) as err:
             raise ValueError(f"{name} must be a tensor or an array of numbers; got {type(value).__name__}") from err
     bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
-    if bad:
+    if bad and finite:
         raise ValueError(
             f"{name} must be finite; got {bad} non-finite value(s) (NaN or inf) "
             f"in an array of shape {tuple(array.shape)}"
@@ -615,7 +618,8 @@ def sweep_figure(
     Args:
         sweeps: the swept fields and their values, ``[(field, values), …]`` (the settings
             are their cross product, the first field varying slowest).
-        errors: (settings, seeds) the final error of every member, settings in that order.
+        errors: (settings, seeds) the final error of every member, settings in that order;
+            NaN for a member that diverged (a setting whose seeds all did is marked so).
         title: axes title.
         quantity: what ``errors`` measures (the colour bar's or the y axis's label).
 
@@ -631,24 +635,36 @@ def sweep_figure(
     if not sweeps:
         raise ValueError("sweeps must name at least one swept field; got none")
     shape = [len(v) for _, v in sweeps]
-    err = _as_array(errors, "errors")
+    err = _as_array(errors, "errors", finite=False)
     n_settings = int(np.prod(shape))
     if err.ndim != 2 or err.shape[0] != n_settings:
         raise ValueError(
             f"errors must have shape ({n_settings}, seeds) (one row per setting of {shape}); got {tuple(err.shape)}"
         )
-    if np.any(err <= 0):
+    err = np.where(np.isfinite(err), err, np.nan)  # members that diverged: NaN, left out
+    if np.any(err[np.isfinite(err)] <= 0):
         raise ValueError("errors must be > 0 (logarithmic scale)")
+    if not np.isfinite(err).any():
+        raise ValueError("errors has no finite value (every member diverged)")
     fig = _new_figure(FIGSIZE_CURVES, left=0.15, right=0.95, bottom=0.13, top=0.9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # settings where every seed diverged: NaN
+        med_all = np.nanmedian(err, axis=1)
+        lo_all, hi_all = np.nanmin(err, axis=1), np.nanmax(err, axis=1)
     if len(sweeps) == 1:
         field, values = sweeps[0]
-        x = np.asarray(values)
-        med = np.median(err, axis=1)
+        order = np.argsort(values)
+        x = np.asarray(values)[order]
+        med, lo, hi, e = med_all[order], lo_all[order], hi_all[order], err[order]
         ax = fig.add_subplot()
-        ax.fill_between(x, err.min(axis=1), err.max(axis=1), color=COLOR_Y, alpha=0.2, label="range over seeds")
-        for j in range(err.shape[1]):
-            ax.plot(x, err[:, j], ".", color=COLOR_Y, markersize=5, alpha=0.7)
-        ax.plot(x, med, "-o", color=COLOR_Y, label=f"median of {err.shape[1]} seed(s)")
+        ok = np.isfinite(med)
+        ax.fill_between(x[ok], lo[ok], hi[ok], color=COLOR_Y, alpha=0.2, label="range over seeds")
+        for j in range(e.shape[1]):
+            ax.plot(x, e[:, j], ".", color=COLOR_Y, markersize=5, alpha=0.7)
+        ax.plot(x[ok], med[ok], "-o", color=COLOR_Y, label=f"median of {err.shape[1]} seed(s)")
+        for xv in x[~ok]:
+            ax.axvline(xv, color=COLOR_X, linestyle=":", linewidth=1.0)
+            ax.text(xv, 0.98, "diverged", transform=ax.get_xaxis_transform(), rotation=90, va="top", fontsize=7)
         if np.all(x > 0):
             ax.set_xscale("log")
             ax.set_xticks(x)
@@ -661,16 +677,24 @@ def sweep_figure(
         ax.legend(fontsize=8, frameon=False)
     else:
         (f0, v0), (f1, v1) = sweeps[0], sweeps[1]
-        grid = np.median(err.reshape(len(v0), len(v1), -1), axis=2)  # median over the rest and the seeds
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            grid = np.nanmedian(err.reshape(len(v0), len(v1), -1), axis=2)  # over the rest and the seeds
         fig.set_size_inches(FIGSIZE_CURVES[0] + 1.0, FIGSIZE_CURVES[1])
         ax = fig.add_subplot()
         fig.subplots_adjust(left=0.13, right=0.8)
-        lo, hi = float(grid.min()), max(float(grid.max()), float(grid.min()) * 1.01)
-        image = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis_r", norm=LogNorm(vmin=lo, vmax=hi))
+        finite = grid[np.isfinite(grid)]
+        lo, hi = float(finite.min()), max(float(finite.max()), float(finite.min()) * 1.01)
+        cmap = matplotlib.colormaps["viridis_r"].with_extremes(bad="0.8")  # grey: every seed diverged
+        image = ax.imshow(np.ma.masked_invalid(grid), origin="lower", aspect="auto", cmap=cmap,
+                          norm=LogNorm(vmin=lo, vmax=hi))  # fmt: skip
         for i in range(len(v0)):
             for j in range(len(v1)):
                 value = grid[i, j]
-                dark = np.log(value / grid.min()) < 0.5 * np.log(max(grid.max() / grid.min(), 1.0001))
+                if not np.isfinite(value):
+                    ax.text(j, i, "diverged", ha="center", va="center", fontsize=7, color="black")
+                    continue
+                dark = np.log(value / lo) < 0.5 * np.log(max(hi / lo, 1.0001))
                 ax.text(
                     j, i, f"{value:.3g}", ha="center", va="center", fontsize=8, color="white" if not dark else "black"
                 )

@@ -286,6 +286,7 @@ class Trainer:
             since_eval=torch.zeros(E, dtype=self.dtype, device=self.device),
         )
         self._pending_eval = False  # an evaluation is due at this trial
+        self.diverged = torch.zeros(E, dtype=torch.bool, device=self.device)  # members whose lattice blew up
         self._map_points: torch.Tensor | None = None  # the map-quality evaluation set, made when first needed
         self.timing.startup = time.perf_counter() - t0
 
@@ -367,6 +368,9 @@ class Trainer:
         lat = self.lattice
         t = min(self.trial, self.config.trials - 1)
         E = self.config.ensemble
+        w, A = lat.members_view()
+        finite = torch.isfinite(w).flatten(1).all(1) & torch.isfinite(A).flatten(1).all(1)
+        self.diverged |= ~(finite & torch.isfinite(lat._gE).flatten(1).all(1))  # e.g. ε′ too large for the plant
         if self.contact:
             from .metrics import contact_measures
 
@@ -572,18 +576,42 @@ class Trainer:
         3. (13.5)–(13.7) with τ → B_s f_d, v → Δf (B lives in the lattice's A).
         """
         lat, sn = self.lattice, self.config.sensor_noise
-        g_s = lat.hold_torque(theta)  # (E, n)
+        g_s = self._guard(lat.hold_torque(theta))  # (E, n)
         f0 = (Q @ g_s.unsqueeze(-1)).squeeze(-1) - c
         if noise is not None:
             f0 = f0 + sn * noise[:, 1]
+        f0 = self._guard(f0)
         if self.config.learn_gravity:
-            lat.update_gravity_(theta, f0, hold_time=1.0, eps_out=par["eps_out"], sigma_out=par["sigma_out"])
-        tau_d = lat(theta, f_d)  # B_s f_d
+            p = self._frozen(par)
+            lat.update_gravity_(theta, f0, hold_time=1.0, eps_out=p["eps_out"], sigma_out=p["sigma_out"])
+        tau_d = self._guard(lat(theta, f_d))  # B_s f_d
         f = (Q @ (g_s + tau_d).unsqueeze(-1)).squeeze(-1) - c
         if noise is not None:
             f = f + sn * noise[:, 0]
-        skipped = lat.update_(theta, f_d, tau_d, f - f0, **par)
+        f = self._guard(f)
+        skipped = lat.update_(theta, f_d, tau_d, self._guard(f - f0), **self._frozen(par))
         return f, skipped
+
+    def _guard(self, x: torch.Tensor) -> torch.Tensor:
+        """x (E, k) with the rows of diverged members set to 0; a member whose row is not
+        finite has diverged from now on (its lattice is frozen: :meth:`_frozen`)."""
+        bad = ~torch.isfinite(x).all(-1)
+        if bool(bad.any()):
+            self.diverged |= bad
+        if bool(self.diverged.any()):
+            x = x.masked_fill(self.diverged[:, None], 0.0)
+        return x
+
+    def _frozen(self, par: dict[str, Any]) -> dict[str, Any]:
+        """The parameters of a trial with ε, ε′, σ, σ′ = 0 for diverged members: w, A and g
+        then stay as they are (h = h′ = δ_rs, A* = A_s, g* = g_s)."""
+        if not bool(self.diverged.any()):
+            return par
+        keep = ~self.diverged
+        return {
+            name: torch.as_tensor(x, dtype=self.dtype, device=self.device).expand(keep.shape[0]) * keep
+            for name, x in par.items()
+        }
 
     def _plant_step(self, theta: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None, par: dict[str, Any]):
         """Trial t on a plant read one command at a time (members together):
@@ -597,13 +625,14 @@ class Trainer:
         lat, plant, cfg = self.lattice, self.plant, self.config
         tau_hold = None
         if cfg.learn_gravity:
-            tau_hold = lat.hold_torque(theta)
-            v_h = plant.hold(theta, tau_hold, noise=None if noise is None else noise[:, 1])
-            lat.update_gravity_(theta, v_h, hold_time=plant.hold_time, eps_out=par["eps_out"],
-                                sigma_out=par["sigma_out"])  # fmt: skip
-        tau = lat(theta, u)
-        v = plant.pulse(theta, tau, tau_hold, noise=None if noise is None else noise[:, 0])
-        skipped = lat.update_(theta, u, tau, v, **par)  # validates the reading
+            tau_hold = self._guard(lat.hold_torque(theta))
+            v_h = self._guard(plant.hold(theta, tau_hold, noise=None if noise is None else noise[:, 1]))
+            p = self._frozen(par)
+            lat.update_gravity_(theta, v_h, hold_time=plant.hold_time, eps_out=p["eps_out"],
+                                sigma_out=p["sigma_out"])  # fmt: skip
+        tau = self._guard(lat(theta, u))
+        v = self._guard(plant.pulse(theta, tau, tau_hold, noise=None if noise is None else noise[:, 0]))
+        skipped = lat.update_(theta, u, tau, v, **self._frozen(par))  # validates the reading
         return v, skipped
 
     def _record(self, ev: Evaluation) -> None:
@@ -651,6 +680,7 @@ class Trainer:
             "since_count": st.since_count,
             "pending_eval": self._pending_eval,
             "history": [dict(h) for h in self.history],
+            "diverged": self.diverged.clone(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -701,6 +731,12 @@ class Trainer:
             counted_until=trial,
         )
         self._pending_eval = bool(state["pending_eval"])
+        diverged = state.get("diverged")
+        self.diverged = (
+            diverged.to(self.device).clone()
+            if isinstance(diverged, torch.Tensor) and tuple(diverged.shape) == (E,)
+            else torch.zeros(E, dtype=torch.bool, device=self.device)
+        )
         start = int(state["block_start"])
         if start <= trial < start + self.config.block:
             # in a block: draw it again from the stream state at its start
