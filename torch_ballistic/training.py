@@ -37,6 +37,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from .arm import Arm, Table
@@ -287,6 +288,7 @@ class Trainer:
         )
         self._pending_eval = False  # an evaluation is due at this trial
         self.diverged = torch.zeros(E, dtype=torch.bool, device=self.device)  # members whose lattice blew up
+        self._any_diverged = False
         self._map_points: torch.Tensor | None = None  # the map-quality evaluation set, made when first needed
         self.timing.startup = time.perf_counter() - t0
 
@@ -370,7 +372,7 @@ class Trainer:
         E = self.config.ensemble
         w, A = lat.members_view()
         finite = torch.isfinite(w).flatten(1).all(1) & torch.isfinite(A).flatten(1).all(1)
-        self.diverged |= ~(finite & torch.isfinite(lat._gE).flatten(1).all(1))  # e.g. ε′ too large for the plant
+        self._mark_diverged(~(finite & torch.isfinite(lat._gE).flatten(1).all(1)))  # e.g. ε′ too large
         if self.contact:
             from .metrics import contact_measures
 
@@ -595,17 +597,21 @@ class Trainer:
     def _guard(self, x: torch.Tensor) -> torch.Tensor:
         """x (E, k) with the rows of diverged members set to 0; a member whose row is not
         finite has diverged from now on (its lattice is frozen: :meth:`_frozen`)."""
-        bad = ~torch.isfinite(x).all(-1)
-        if bool(bad.any()):
-            self.diverged |= bad
-        if bool(self.diverged.any()):
-            x = x.masked_fill(self.diverged[:, None], 0.0)
-        return x
+        if not self._any_diverged:  # the common case, checked cheaply
+            finite = np.isfinite(x.detach().numpy()).all() if x.device.type == "cpu" else bool(torch.isfinite(x).all())
+            if finite:
+                return x
+        self._mark_diverged(~torch.isfinite(x).all(-1))
+        return x.masked_fill(self.diverged[:, None], 0.0) if self._any_diverged else x
+
+    def _mark_diverged(self, bad: torch.Tensor) -> None:
+        self.diverged |= bad
+        self._any_diverged = bool(self.diverged.any())
 
     def _frozen(self, par: dict[str, Any]) -> dict[str, Any]:
         """The parameters of a trial with ε, ε′, σ, σ′ = 0 for diverged members: w, A and g
         then stay as they are (h = h′ = δ_rs, A* = A_s, g* = g_s)."""
-        if not bool(self.diverged.any()):
+        if not self._any_diverged:
             return par
         keep = ~self.diverged
         return {
@@ -732,11 +738,10 @@ class Trainer:
         )
         self._pending_eval = bool(state["pending_eval"])
         diverged = state.get("diverged")
-        self.diverged = (
-            diverged.to(self.device).clone()
-            if isinstance(diverged, torch.Tensor) and tuple(diverged.shape) == (E,)
-            else torch.zeros(E, dtype=torch.bool, device=self.device)
-        )
+        self.diverged = torch.zeros(E, dtype=torch.bool, device=self.device)
+        if isinstance(diverged, torch.Tensor) and tuple(diverged.shape) == (E,):
+            self.diverged = diverged.to(device=self.device, dtype=torch.bool).clone()
+        self._any_diverged = bool(self.diverged.any())
         start = int(state["block_start"])
         if start <= trial < start + self.config.block:
             # in a block: draw it again from the stream state at its start
