@@ -227,3 +227,41 @@ def test_phase_diagrams_sort_values_and_mark_diverged_settings():
     grid = torch.tensor([[0.1], [float("nan")], [0.2], [0.3]])
     fig = plots.sweep_figure([("a", (1.0, 2.0)), ("b", (1.0, 2.0))], grid)
     assert sorted(t.get_text() for t in fig.axes[0].texts) == ["0.1", "0.2", "0.3", "diverged"]
+
+
+def test_divergence_on_every_path_is_frozen_reported_and_survived(tmp_path, capsys):
+    # the compiled block path: marked at an evaluation, frozen from then on
+    cfg = config_for("ballistic", sweep=(("eps_out_i", (1.0, 4.0)),), eps_out_f=4.0, trials=3000, shape=(6, 8),
+                     block=160, eval_every=100, figures_at=())  # fmt: skip
+    tr = Trainer(cfg).run()
+    assert tr.diverged.tolist() == [False, True]
+    when = next(h["trial"] for h in tr.history if math.isnan(h["velocity_error"][1]))
+    part = Trainer(cfg)
+    part.run(until=when)
+    w = part.lattice.w[1].clone()
+    part.run()
+    assert torch.equal(part.lattice.w[1], w) and torch.equal(part.lattice.w[0], tr.lattice.w[0])
+    # a single run whose only member diverges still ends with its table, checkpoint and figures
+    argv = ["--preset", "compliant", "--set", "eps_out_i=12", "--set", "eps_out_f=0.1", "--trials", "600",
+            "--set", "shape=(6,8)", "--set", "block=160", "--no-progress", "--logdir", str(tmp_path),
+            "--name", "one"]  # fmt: skip
+    assert train.main(argv) == 0
+    assert "diverged (frozen from then on, errors nan): seed 0" in capsys.readouterr().out
+    assert (tmp_path / "one" / "checkpoint.pt").is_file()
+
+
+def test_mujoco_reports_an_unstable_motion_as_nan():
+    import torch_ballistic as tb
+    from torch_ballistic.plants import MujocoPlant
+
+    arm = tb.Arm.default(dtype=torch.float64)
+    theta = arm.inverse_kinematics(
+        tb.Table().sample(70, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    )
+    tau = torch.zeros(70, 3, dtype=torch.float64)
+    tau[3] = 1e12  # far beyond anything the arm can follow
+    plant = MujocoPlant(arm)
+    one_by_one, batch = plant.pulse(theta[:5], tau[:5]), plant.pulse(theta, tau)  # its own loop and MuJoCo's threads
+    assert torch.isnan(one_by_one[3]).all() and torch.isnan(batch[3]).all()
+    assert torch.isfinite(batch[torch.arange(70) != 3]).all()
+    assert torch.equal(one_by_one[4], batch[4])

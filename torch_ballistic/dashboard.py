@@ -204,7 +204,8 @@ class TensorBoardLogger:
             wr.add_scalar(f"eval/{key}", float(main[k]), t)
             wr.add_scalar("eval/site_error_mean", float(se_mean[k]), t)
             wr.add_scalar("eval/site_error_max", float(se_max[k]), t)
-            if bool(torch.isfinite(ev.site_errors[k]).all()):  # not for a member that diverged
+            e = ev.site_errors[k]
+            if bool(torch.isfinite(e).all()) and float(e.abs().max()) < 1e19:  # TensorBoard bins no larger values
                 wr.add_histogram("eval/site_error", ev.site_errors[k].cpu(), t)
             if ev.train_velocity_error is not None:
                 wr.add_scalar(f"train/{key}", float(ev.train_velocity_error[k]), t)
@@ -247,7 +248,8 @@ class TensorBoardLogger:
                     )
                 if cfg.plant != "impulse":
                     flight = t == cfg.trials and cfg.learn_gravity  # with nothing learned, both paths are one
-                    figs.update(gravity_figures(trainer, k, d["tips"], what, flight=flight))
+                    with self._skipped_on_failure(k, trainer.trial):  # the chapter's figures do not depend on it
+                        figs.update(gravity_figures(trainer, k, d["tips"], what, flight=flight))
                 self._write_figures(figs, k, t)
 
     def _contact_figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None) -> None:
@@ -348,12 +350,14 @@ class TensorBoardLogger:
                         metrics[f"eval/{name}"] = last[name][k]
                 for summary in hparams(h, metrics):
                     wr.file_writer.add_summary(summary)
-        if cfg.sweeps() and trainer.history and trainer.trial == cfg.trials:
+        last = trainer.history[-1] if trainer.history else None
+        anything = last is not None and any(math.isfinite(x) for x in last[trainer.error_key])
+        if cfg.sweeps() and anything and trainer.trial == cfg.trials:
             fig = sweep_figure(trainer)
             self.root.add_image("figures/sweep", plots.figure_to_array(fig), trainer.trial, dataformats="HWC")
             if self.png_dir:
                 plots.save_figure(fig, os.path.join(self.png_dir, "sweep.png"))
-        if cfg.ensemble > 1 and trainer.history:
+        if cfg.ensemble > 1 and anything:
             fig = self.curves_figure(trainer)
             self.root.add_image(
                 f"figures/{trainer.error_key}_curves", plots.figure_to_array(fig), trainer.trial, dataformats="HWC"

@@ -309,11 +309,12 @@ def _plant_members(lattice: ExtendedKohonenMap, plant, what: str):
     )
     if bool(bad.any()):
         good = (~bad).nonzero()
-        if good.numel() == 0:
-            raise ValueError(f"{what}: every member's lattice holds non-finite values (the runs diverged)")
-        k = int(good[0])
         w, A, g = w.clone(), A.clone(), g.clone()
-        w[bad], A[bad], g[bad] = w[k].clone(), A[k].clone(), g[k].clone()  # computed, then reported as NaN
+        if good.numel() == 0:  # every member diverged: a harmless state, every result NaN
+            w, A[:], g[:] = torch.nan_to_num(w, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 0.0
+        else:
+            k = int(good[0])
+            w[bad], A[bad], g[bad] = w[k].clone(), A[k].clone(), g[k].clone()  # computed, then reported as NaN
     return w, A, g, dtype, device, bad
 
 

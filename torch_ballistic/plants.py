@@ -326,7 +326,7 @@ class MujocoPlant(_Base):
 
     def _run(self, th: Tensor, torque: Tensor, duration: float) -> Tensor:
         """Tip velocity after ``duration`` of constant torque from rest: (B, n) → (B, 3)."""
-        mj, m = self._mj, self.model
+        m = self.model
         q = th.detach().to("cpu", torch.float64).numpy()
         f = torque.detach().to("cpu", torch.float64).numpy()
         out = np.empty((q.shape[0], 3))
@@ -341,9 +341,7 @@ class MujocoPlant(_Base):
                     d.qvel[:] = 0.0
                     d.qfrc_applied[:] = 0.0
                     d.qfrc_applied[self._dadr] = f[b]
-                    mj.mj_step(m, d, STEPS_PER_PHASE)
-                    mj.mj_forward(m, d)  # the sensor at the state reached
-                    out[b] = d.sensordata[:3]
+                    out[b] = self._step_and_read(d)
             else:
                 out[:] = self._rollout(q, f)
         return torch.from_numpy(out).to(dtype=self.arm.dtype, device=self.arm.device)
@@ -360,9 +358,13 @@ class MujocoPlant(_Base):
         control = np.zeros((B, 1, m.nv))
         control[:, 0, self._dadr] = f
         # one more step: its sensor reading is taken at the state the first 16 reached
-        _, sensors = rollout.rollout(m, self._pool, state, control, control_spec=int(mj.mjtState.mjSTATE_QFRC_APPLIED),
-                                     nstep=STEPS_PER_PHASE + 1)  # fmt: skip
-        return sensors[:, STEPS_PER_PHASE, :3]
+        spec = int(mj.mjtState.mjSTATE_QFRC_APPLIED)
+        states, sensors = rollout.rollout(m, self._pool, state, control, control_spec=spec, nstep=STEPS_PER_PHASE + 1)
+        out = sensors[:, STEPS_PER_PHASE, :3].copy()
+        # MuJoCo resets a rollout whose motion turned unstable (its clock restarts): NaN there
+        expected = (STEPS_PER_PHASE + 1) * m.opt.timestep
+        out[~np.isclose(states[:, -1, 0], expected, rtol=1e-9, atol=0.0)] = np.nan
+        return out
 
     def _pulse(self, th, ta, hold):
         return self._run(th, ta / self.pulse_duration + hold, self.pulse_duration)
@@ -383,7 +385,7 @@ class MujocoPlant(_Base):
             return None
         if any(a.shape != shape for a in arrays) or not all(np.isfinite(a).all() for a in arrays):
             return None  # the general path broadcasts, or says what is wrong
-        mj, m, d = self._mj, self.model, self._data
+        m, d = self.model, self._data
         f = arrays[1] / self.pulse_duration + arrays[2] if len(arrays) == 3 else arrays[1]
         out = np.empty(shape)
         with self._lock:
@@ -393,10 +395,20 @@ class MujocoPlant(_Base):
                 d.qpos[self._qadr] = arrays[0][b]
                 d.qvel[:] = 0.0
                 d.qfrc_applied[self._dadr] = f[b]
-                mj.mj_step(m, d, STEPS_PER_PHASE)
-                mj.mj_forward(m, d)
-                out[b] = d.sensordata[:3]
+                out[b] = self._step_and_read(d)
         return self._read(torch.from_numpy(out), noise)
+
+    def _step_and_read(self, d) -> np.ndarray:
+        """16 steps, then the tip velocity sensor at the state reached; NaN where MuJoCo found
+        the motion unstable (it resets its state then, and would read a velocity of that)."""
+        mj = self._mj
+        bad = d.warning[mj.mjtWarning.mjWARN_BADQACC]
+        before = bad.number
+        mj.mj_step(self.model, d, STEPS_PER_PHASE)
+        mj.mj_forward(self.model, d)
+        if bad.number != before:
+            return np.full(3, np.nan)
+        return d.sensordata[:3].copy()
 
     def pulse(
         self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *, noise: Tensor | None = None

@@ -59,6 +59,10 @@ __all__ = [
     "load_checkpoint",
 ]
 
+DIVERGED = 1e10
+"""A member whose lattice or readings reach this size (or are not finite) has diverged: it is
+frozen and its measures are NaN from then on."""
+
 # ----------------------------------------------------------------- the trials
 
 
@@ -359,7 +363,7 @@ class Trainer:
         scale = 1.0 / self.config.force_max if self.contact else 1.0
         st.since_eval += (b.data["v"][k0:k1] - b.data["u"][k0:k1]).norm(dim=-1).sum(0) * scale
         st.since_count += k1 - k0
-        st.skipped += b.data["skipped"][k0:k1].sum(0)
+        st.skipped += (b.data["skipped"][k0:k1] & ~self.diverged).sum(0)  # a frozen member's trials are no skips
         st.counted_until = self.trial
 
     def evaluate(self) -> Evaluation:
@@ -371,8 +375,8 @@ class Trainer:
         t = min(self.trial, self.config.trials - 1)
         E = self.config.ensemble
         w, A = lat.members_view()
-        finite = torch.isfinite(w).flatten(1).all(1) & torch.isfinite(A).flatten(1).all(1)
-        self._mark_diverged(~(finite & torch.isfinite(lat._gE).flatten(1).all(1)))  # e.g. ε′ too large
+        sane = [(x.abs() < DIVERGED).flatten(1).all(1) for x in (w, A, lat._gE)]  # NaN compares False
+        self._mark_diverged(~(sane[0] & sane[1] & sane[2]))  # e.g. ε′ too large for the plant
         if self.contact:
             from .metrics import contact_measures
 
@@ -417,6 +421,16 @@ class Trainer:
                 lat, self.arm, self.plant, n_directions=cfg.plant_directions
             )
             self.timing.plant_evaluation += time.perf_counter() - t1
+        if self._any_diverged:  # a frozen member's measures say nothing: NaN
+            d, nan = self.diverged, float("nan")
+            for name in ("velocity_error", "quantization_error", "topographic_error", "gravity_error", "drift",
+                         "plant_velocity_error", "force_error", "zero_force_error"):  # fmt: skip
+                x = getattr(ev, name)
+                if x is not None:
+                    setattr(ev, name, x.masked_fill(d, nan))
+            ev.site_errors = ev.site_errors.masked_fill(d[:, None], nan)
+            if ev.path_forces is not None:
+                ev.path_forces = ev.path_forces.masked_fill(d[:, None, None], nan)
         self.timing.evaluation += time.perf_counter() - t0
         return ev
 
@@ -507,6 +521,9 @@ class Trainer:
                     name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
                     for name, sched in self.schedules.items()
                 }  # (trials, 1 or E) per schedule
+                if self._any_diverged:  # diverged members learn nothing more: ε, ε′, σ, σ′ = 0
+                    keep = (~self.diverged).to(torch.float64)
+                    par = {name: x * keep for name, x in par.items()}
                 v = b["v"][k0:k1]
                 v.fill_(float("nan"))  # trials not run stay NaN: what an exception left is counted below
                 try:
@@ -547,6 +564,8 @@ class Trainer:
             st = self._stats
             first = self.trial == 0 and not self.history
             ev.train_velocity_error = None if first else st.since_eval / max(st.since_count, 1)
+            if ev.train_velocity_error is not None and self._any_diverged:
+                ev.train_velocity_error = ev.train_velocity_error.masked_fill(self.diverged, float("nan"))
             st.since_eval, st.since_count = torch.zeros_like(st.since_eval), 0
             self._record(ev)
             self._pending_eval = False
@@ -596,12 +615,17 @@ class Trainer:
 
     def _guard(self, x: torch.Tensor) -> torch.Tensor:
         """x (E, k) with the rows of diverged members set to 0; a member whose row is not
-        finite has diverged from now on (its lattice is frozen: :meth:`_frozen`)."""
+        finite, or beyond :data:`DIVERGED` in size, has diverged from now on (its lattice is
+        frozen: :meth:`_frozen`)."""
         if not self._any_diverged:  # the common case, checked cheaply
-            finite = np.isfinite(x.detach().numpy()).all() if x.device.type == "cpu" else bool(torch.isfinite(x).all())
-            if finite:
+            if x.device.type == "cpu":
+                a = x.detach().numpy()
+                ok = bool(np.isfinite(a).all()) and bool(np.abs(a).max(initial=0.0) < DIVERGED)
+            else:
+                ok = bool((x.abs() < DIVERGED).all())
+            if ok:
                 return x
-        self._mark_diverged(~torch.isfinite(x).all(-1))
+        self._mark_diverged(~(x.abs() < DIVERGED).all(-1))  # NaN compares False: caught too
         return x.masked_fill(self.diverged[:, None], 0.0) if self._any_diverged else x
 
     def _mark_diverged(self, bad: torch.Tensor) -> None:
