@@ -144,17 +144,18 @@ class TrainConfig:
             ok = False
         need(ok, "shape", "1 to 3 positive ints, e.g. (15, 24)")
         self._validate_sweep(number)
-        swept = {f for f, _ in self.sweep}  # their own values are what the members use: checked per setting below
+        # numbers here; their ranges below, as every member sees them (a swept field's own value is no member's)
         for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f"):
-            v = getattr(self, name)
-            need(number(v) and (v >= 0 or name in swept), name, "a finite number >= 0")
+            need(number(getattr(self, name)), name, "a finite number >= 0")
         for name in ("eps_i", "eps_f"):
-            v = getattr(self, name)
-            need(number(v) and (0 <= v <= 1 or name in swept), name, "a number in [0, 1]")
+            need(number(getattr(self, name)), name, "a number in [0, 1]")
         s = self.sigma_out_i
         values = list(s) if isinstance(s, (list, tuple)) else [s]
+        tuple_ok = not isinstance(s, (list, tuple)) or all(
+            number(x) and x >= 0 for x in values
+        )  # the shorthand's values
         need(
-            bool(values) and all(number(x) and (x >= 0 or "sigma_out_i" in swept) for x in values),
+            bool(values) and all(number(x) for x in values) and tuple_ok,
             "sigma_out_i",
             "a number >= 0 or a tuple of them",
         )

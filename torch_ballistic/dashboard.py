@@ -41,6 +41,7 @@ from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
 from . import plots
+from .plants import noiseless
 from .training import Evaluation, Trainer
 
 __all__ = ["TensorBoardLogger", "member_folder", "figure_data", "sweep_figure", "free_flight_paths"]
@@ -270,10 +271,7 @@ class TensorBoardLogger:
                 tips = arm.forward_kinematics(w)
                 fd = torch.zeros(2, 3, dtype=w.dtype, device=w.device)
                 fd[0, 0], fd[1, 2] = force, -force
-                quiet = torch.zeros(w.shape[0], 2, 3, dtype=w.dtype, device=w.device)  # no sensor noise
-                f = trainer.plant.contact(
-                    w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd), noise=quiet
-                )
+                f = noiseless(trainer.plant.contact, w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd))
                 label = self.labels[k]
                 what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
                 figs = {

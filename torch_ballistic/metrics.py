@@ -20,6 +20,7 @@ from torch import Tensor
 
 from . import compiled as _compiled
 from .lattice import ExtendedKohonenMap
+from .plants import noiseless
 
 __all__ = [
     "ARM_BATCH",
@@ -322,15 +323,6 @@ def _nan_where(x: Tensor, bad: Tensor) -> Tensor:
     return x.masked_fill(bad, float("nan")) if bool(bad.any()) else x
 
 
-def _noise_free(plant, reading, *args) -> Tensor:
-    """A plant reading without sensor noise (measures judge the learner, not the sensor)."""
-    noise = None
-    if getattr(plant, "sensor_noise", 0.0):
-        noise = torch.zeros((*torch.broadcast_shapes(*(a.shape[:-1] for a in args if a is not None)), 3),
-                            dtype=args[0].dtype, device=args[0].device)  # fmt: skip
-    return reading(*args, noise=noise)
-
-
 @torch.no_grad()
 def gravity_error(lattice: ExtendedKohonenMap, arm) -> Tensor:
     """⟨‖g_r − g(w_r)‖⟩ over the sites [N·m]: how far the learned holding torques are from
@@ -347,7 +339,7 @@ def drift(lattice: ExtendedKohonenMap, plant) -> Tensor:
     """⟨‖v_h‖⟩ over the sites [m/s]: the tip velocity after holding g_r at w_r for the
     plant's hold time (no sensor noise). (E,), or 0-d for a single lattice."""
     w, _, g, _, _, bad = _plant_members(lattice, plant, "drift")
-    v_h = _noise_free(plant, plant.hold, w.reshape(-1, w.shape[-1]), g.reshape(-1, g.shape[-1]))
+    v_h = noiseless(plant.hold, w.reshape(-1, w.shape[-1]), g.reshape(-1, g.shape[-1]))
     err = _nan_where(v_h.reshape(*w.shape[:2], 3).norm(dim=-1).mean(-1), bad)
     return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
 
@@ -370,7 +362,7 @@ def plant_velocity_error(lattice: ExtendedKohonenMap, plant, n_directions: int =
     th = w[:, :, None, :].expand(E, R, n_directions, n).reshape(-1, n)
     hold = g[:, :, None, :].expand(E, R, n_directions, n).reshape(-1, n)
     tau = tau.reshape(-1, n)
-    v = torch.cat([_noise_free(plant, plant.pulse, th[i : i + ARM_BATCH], tau[i : i + ARM_BATCH],
+    v = torch.cat([noiseless(plant.pulse, th[i : i + ARM_BATCH], tau[i : i + ARM_BATCH],
                                hold[i : i + ARM_BATCH]) for i in range(0, th.shape[0], ARM_BATCH)])  # fmt: skip
     err = _nan_where((v.reshape(E, R, n_directions, 3) - u).norm(dim=-1).mean(dim=(1, 2)), bad)
     return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
@@ -447,6 +439,6 @@ def compliant_path_forces(lattice: ExtendedKohonenMap, plant, table=None) -> Ten
     s_idx = ((theta[None, :, None, :] - w[:, None, :, :]).square().sum(-1)).argmin(-1)  # (E, P) winners
     members = torch.arange(E, device=device)[:, None]
     tau = g[members, s_idx] + (B[members, s_idx] @ f_d)  # (E, P, n)
-    f = _noise_free(plant, plant.contact, theta.expand(E, -1, -1).contiguous(), tau)
+    f = noiseless(plant.contact, theta.expand(E, -1, -1).contiguous(), tau)
     f = f.masked_fill(bad[:, None, None], float("nan")) if bool(bad.any()) else f
     return _members_out(lattice, f.to(device=lattice.device, dtype=lattice.dtype))

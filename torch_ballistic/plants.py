@@ -54,6 +54,7 @@ __all__ = [
     "make_plant",
     "STEPS_PER_PHASE",
     "free_flight",
+    "noiseless",
     "mujoco_model",
 ]
 
@@ -326,25 +327,26 @@ class MujocoPlant(_Base):
 
     def _run(self, th: Tensor, torque: Tensor, duration: float) -> Tensor:
         """Tip velocity after ``duration`` of constant torque from rest: (B, n) → (B, 3)."""
-        m = self.model
         q = th.detach().to("cpu", torch.float64).numpy()
         f = torque.detach().to("cpu", torch.float64).numpy()
-        out = np.empty((q.shape[0], 3))
+        return torch.from_numpy(self._simulate(q, f, duration)).to(dtype=self.arm.dtype, device=self.arm.device)
+
+    def _simulate(self, q: np.ndarray, f: np.ndarray, duration: float) -> np.ndarray:
+        """Readings (B, 3) after ``duration`` of the constant joint torques f (B, n) from rest at
+        q (B, n): in this thread below ``batch_threshold`` commands, else in MuJoCo's threads.
+        (The model's joints are the chain's alone, so q and f set every coordinate.)"""
         with self._lock:
-            m.opt.timestep = duration / STEPS_PER_PHASE
-            if q.shape[0] < self.batch_threshold:
-                d = self._data
-                for b in range(q.shape[0]):
-                    d.time = 0.0
-                    d.qpos[:] = 0.0
-                    d.qpos[self._qadr] = q[b]
-                    d.qvel[:] = 0.0
-                    d.qfrc_applied[:] = 0.0
-                    d.qfrc_applied[self._dadr] = f[b]
-                    out[b] = self._step_and_read(d)
-            else:
-                out[:] = self._rollout(q, f)
-        return torch.from_numpy(out).to(dtype=self.arm.dtype, device=self.arm.device)
+            self.model.opt.timestep = duration / STEPS_PER_PHASE
+            if q.shape[0] >= self.batch_threshold:
+                return self._rollout(q, f)
+            d, out = self._data, np.empty((q.shape[0], 3))
+            for b in range(q.shape[0]):
+                d.time = 0.0
+                d.qpos[self._qadr] = q[b]
+                d.qvel[:] = 0.0
+                d.qfrc_applied[self._dadr] = f[b]
+                out[b] = self._step_and_read(d)
+            return out
 
     def _rollout(self, q: np.ndarray, f: np.ndarray) -> np.ndarray:
         from mujoco import rollout
@@ -385,18 +387,8 @@ class MujocoPlant(_Base):
             return None
         if any(a.shape != shape for a in arrays) or not all(np.isfinite(a).all() for a in arrays):
             return None  # the general path broadcasts, or says what is wrong
-        m, d = self.model, self._data
         f = arrays[1] / self.pulse_duration + arrays[2] if len(arrays) == 3 else arrays[1]
-        out = np.empty(shape)
-        with self._lock:
-            m.opt.timestep = duration / STEPS_PER_PHASE
-            for b in range(shape[0]):
-                d.time = 0.0
-                d.qpos[self._qadr] = arrays[0][b]
-                d.qvel[:] = 0.0
-                d.qfrc_applied[self._dadr] = f[b]
-                out[b] = self._step_and_read(d)
-        return self._read(torch.from_numpy(out), noise)
+        return self._read(torch.from_numpy(self._simulate(arrays[0], f, duration)), noise)
 
     def _step_and_read(self, d) -> np.ndarray:
         """16 steps, then the tip velocity sensor at the state reached; NaN where MuJoCo found
@@ -488,6 +480,16 @@ class ContactPlant:
         JT = self.arm.jacobian(th).mT
         f = torch.linalg.solve(JT, (ta - self.arm.gravity_torque(th)).unsqueeze(-1)).squeeze(-1)
         return self._read(f.reshape(*batch, 3), noise)
+
+
+def noiseless(reading, *args: Tensor) -> Tensor:
+    """``reading(*args)`` of a plant (``plant.pulse``, ``plant.hold``, ``plant.contact``)
+    without its sensor noise: what the measures of a learner use."""
+    plant = reading.__self__
+    if not plant.sensor_noise:
+        return reading(*args)
+    batch = torch.broadcast_shapes(*(a.shape[:-1] for a in args if a is not None))
+    return reading(*args, noise=torch.zeros((*batch, 3), dtype=args[0].dtype, device=args[0].device))
 
 
 def make_plant(

@@ -505,25 +505,14 @@ class Trainer:
         t0 = time.perf_counter()
         done = 0
         try:
-            if self.contact:
-                noise = b.get("noise")
-                par = self._stretch_parameters(start, stop)
-                for t in range(start, stop):
-                    k = t - self._block.start
-                    b["v"][k], b["skipped"][k] = self._contact_step(
-                        b["theta"][k], b["u"][k], b["Q"][k], b["c"][k], None if noise is None else noise[k],
-                        par[t - start],
-                    )  # fmt: skip
-                    done += 1
-            elif self.linear:
+            if self.linear:
                 k0, k1 = start - self._block.start, stop - self._block.start
-                par = {
-                    name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
-                    for name, sched in self.schedules.items()
-                }  # (trials, 1 or E) per schedule
-                if self._any_diverged:  # diverged members learn nothing more: ε, ε′, σ, σ′ = 0
-                    keep = (~self.diverged).to(torch.float64)
-                    par = {name: x * keep for name, x in par.items()}
+                par = self._frozen(
+                    {
+                        name: sched.values(start, stop, device=self.device).reshape(stop - start, -1)
+                        for name, sched in self.schedules.items()
+                    }
+                )  # (trials, 1 or E) per schedule
                 v = b["v"][k0:k1]
                 v.fill_(float("nan"))  # trials not run stay NaN: what an exception left is counted below
                 try:
@@ -542,14 +531,13 @@ class Trainer:
                     done = int(ran.to(torch.int64).cumprod(0).sum())
                     raise
                 done = stop - start
-            else:
+            else:  # a plant read one trial at a time
+                step, extra = (self._contact_step, ("Q", "c")) if self.contact else (self._plant_step, ())
                 noise = b.get("noise")
-                par = self._stretch_parameters(start, stop)
-                for t in range(start, stop):
-                    k = t - self._block.start
-                    b["v"][k], b["skipped"][k] = self._plant_step(
-                        b["theta"][k], b["u"][k], None if noise is None else noise[k], par[t - start]
-                    )
+                for i, p in enumerate(self._stretch_parameters(start, stop)):
+                    k = start + i - self._block.start
+                    inputs = [b[name][k] for name in ("theta", "u", *extra)]
+                    b["v"][k], b["skipped"][k] = step(*inputs, None if noise is None else noise[k], p)
                     done += 1
         finally:
             self.trial = start + done
@@ -610,7 +598,7 @@ class Trainer:
         if noise is not None:
             f = f + sn * noise[:, 0]
         f = self._guard(f)
-        skipped = lat.update_(theta, f_d, tau_d, self._guard(f - f0), **self._frozen(par))
+        skipped = lat.update_(theta, f_d, tau_d, f - f0, **self._frozen(par))
         return f, skipped
 
     def _guard(self, x: torch.Tensor) -> torch.Tensor:
@@ -633,15 +621,13 @@ class Trainer:
         self._any_diverged = bool(self.diverged.any())
 
     def _frozen(self, par: dict[str, Any]) -> dict[str, Any]:
-        """The parameters of a trial with ε, ε′, σ, σ′ = 0 for diverged members: w, A and g
-        then stay as they are (h = h′ = δ_rs, A* = A_s, g* = g_s)."""
+        """Parameters with ε, ε′, σ, σ′ = 0 for diverged members: w, A and g then stay as they
+        are (h = h′ = δ_rs, A* = A_s, g* = g_s). ``par``: a trial's numbers or (E,) tensors, or a
+        stretch's (trials, 1 or E) tensors; the result is (E,) or (trials, E) float64."""
         if not self._any_diverged:
             return par
-        keep = ~self.diverged
-        return {
-            name: torch.as_tensor(x, dtype=self.dtype, device=self.device).expand(keep.shape[0]) * keep
-            for name, x in par.items()
-        }
+        keep = (~self.diverged).to(torch.float64)
+        return {name: torch.as_tensor(x, dtype=torch.float64, device=self.device) * keep for name, x in par.items()}
 
     def _plant_step(self, theta: torch.Tensor, u: torch.Tensor, noise: torch.Tensor | None, par: dict[str, Any]):
         """Trial t on a plant read one command at a time (members together):
