@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from helpers import assert_refused, events
 
 import train
 from torch_ballistic.dashboard import TensorBoardLogger
@@ -34,12 +34,6 @@ SCALAR_TAGS = {
     "schedule/sigma_out",
 }
 IMAGE_TAGS = {"figures/lattice_map", "figures/test_movements", "figures/error_surface"}
-
-
-def _events(folder: Path) -> EventAccumulator:
-    acc = EventAccumulator(str(folder), size_guidance={"images": 0, "scalars": 0, "histograms": 0, "tensors": 0})
-    acc.Reload()
-    return acc
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +58,7 @@ def test_short_run_writes_config_events_and_checkpoint(short_run, capsys):
 
 def test_event_files_hold_every_tag(short_run):
     _, run = short_run
-    acc = _events(run)
+    acc = events(run)
     tags = acc.Tags()
     assert SCALAR_TAGS <= set(tags["scalars"])
     assert "eval/site_error" in tags["histograms"]
@@ -98,8 +92,8 @@ def test_lateral_range_writes_one_run_per_member(tmp_path):
         "sigma_out_i=2-seed1",
     ]
     for m in members:
-        assert SCALAR_TAGS <= set(_events(tmp_path / "sweep" / m).Tags()["scalars"])
-    assert "figures/velocity_error_curves" in _events(tmp_path / "sweep").Tags()["images"]
+        assert SCALAR_TAGS <= set(events(tmp_path / "sweep" / m).Tags()["scalars"])
+    assert "figures/velocity_error_curves" in events(tmp_path / "sweep").Tags()["images"]
 
 
 @pytest.mark.parametrize(
@@ -121,12 +115,7 @@ def test_lateral_range_writes_one_run_per_member(tmp_path):
     ],
 )
 def test_bad_options_exit_with_status_2(argv, message, capsys, tmp_path):
-    with pytest.raises(SystemExit) as exc:
-        train.main([*argv, "--logdir", str(tmp_path)])
-    assert exc.value.code == 2
-    err = capsys.readouterr().err
-    assert message.replace("\\", "") in err or __import__("re").search(message, err), err
-    assert not any(tmp_path.iterdir())  # nothing written
+    assert_refused(argv, message, capsys, tmp_path)
 
 
 def test_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
@@ -147,8 +136,8 @@ def test_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
     assert resumed.trial == 400
     assert torch.equal(full.lattice.A, resumed.lattice.A) and torch.equal(full.lattice.w, resumed.lattice.w)
     # two processes wrote the folder (two event files); TensorBoard orders the points by step
-    part_points = sorted((e.step, e.value) for e in _events(tmp_path / "part").Scalars("eval/velocity_error"))
-    full_points = sorted((e.step, e.value) for e in _events(tmp_path / "full").Scalars("eval/velocity_error"))
+    part_points = sorted((e.step, e.value) for e in events(tmp_path / "part").Scalars("eval/velocity_error"))
+    full_points = sorted((e.step, e.value) for e in events(tmp_path / "full").Scalars("eval/velocity_error"))
     assert [p[0] for p in part_points] == [0, 100, 200, 300, 400]
     assert part_points == full_points
 
@@ -164,7 +153,7 @@ def test_resume_takes_no_other_run_options(tmp_path, capsys):
 def test_three_dimensional_lattice_runs(tmp_path):
     assert train.main(["--trials", "200", "--set", "shape=(4,5,6)", "--logdir", str(tmp_path), "--name", "cube",
                        "--no-progress"]) == 0  # fmt: skip
-    tags = _events(tmp_path / "cube").Tags()
+    tags = events(tmp_path / "cube").Tags()
     assert "figures/test_movements" in tags["images"] and "figures/lattice_map" not in tags["images"]
 
 
@@ -262,7 +251,7 @@ def test_tensorboard_server_serves_the_velocity_error(short_run):
     steps = [row[1] for row in data]
     values = [row[2] for row in data]
     assert steps == [0, 100, 200, 300]
-    acc = _events(run)
+    acc = events(run)
     assert values == pytest.approx([e.value for e in acc.Scalars("eval/velocity_error")])
 
 
@@ -298,7 +287,7 @@ def test_gravity_run_logs_the_plant_measures_and_figures(tmp_path, capsys):
     assert train.main(argv) == 0
     out = capsys.readouterr().out
     assert "plant velocity error: initial" in out and "evaluation on the plant" in out
-    acc = _events(tmp_path / "g")
+    acc = events(tmp_path / "g")
     tags = acc.Tags()
     assert PLANT_SCALARS <= set(tags["scalars"]) and PLANT_IMAGES <= set(tags["images"])
     assert [e.step for e in acc.Scalars("eval/plant_velocity_error")] == [0, 200, 300]
@@ -314,7 +303,7 @@ def test_compliant_run_logs_forces_and_its_figures(tmp_path, capsys):
     assert train.main(argv) == 0
     out = capsys.readouterr().out
     assert "force error: initial" in out and "zero force [N]: initial" in out
-    acc = _events(tmp_path / "c")
+    acc = events(tmp_path / "c")
     tags = acc.Tags()
     assert {"eval/force_error", "eval/zero_force_error", "eval/site_error_mean", "eval/site_error_max",
             "eval/gravity_error", "train/force_error"} <= set(tags["scalars"])  # fmt: skip

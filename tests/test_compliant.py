@@ -12,12 +12,13 @@ import math
 import pytest
 import torch
 from arms import ARMS, configurations, make_arm
+from helpers import run_and_resume
 
 import torch_ballistic as tb
 from torch_ballistic import compiled, plots
 from torch_ballistic.metrics import COMPLIANT_POINTS, compliant_path_forces, contact_measures
 from torch_ballistic.plants import ContactPlant, make_plant
-from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
+from torch_ballistic.training import Trainer, config_for, plain_loop
 
 F64 = torch.float64
 
@@ -194,9 +195,7 @@ def test_compliant_measures_and_resume(tmp_path):
     torch.testing.assert_close(targets, full.arm.jacobian(full.lattice.w).mT)
     path = compliant_path_forces(full.lattice, full.plant, full.table)
     assert path.shape == (1, COMPLIANT_POINTS, 3) and path.tolist() == h1["path_forces"]
-    part = Trainer(cfg).run(until=170)
-    save_checkpoint(tmp_path / "c.pt", part)
-    resumed = load_checkpoint(tmp_path / "c.pt").run()
+    _, resumed = run_and_resume(cfg, 170, tmp_path / "c.pt")
     for name in ("w", "A", "g"):
         assert torch.equal(getattr(full.lattice, name), getattr(resumed.lattice, name))
     assert resumed.history == full.history

@@ -13,13 +13,14 @@ import math
 import pytest
 import torch
 from arms import ARMS, configurations, make_arm
+from helpers import run_and_resume
 
 import torch_ballistic as tb
 from torch_ballistic import compiled, plots
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.metrics import drift, gravity_error, plant_velocity_error
 from torch_ballistic.plants import MujocoPlant, PulsePlant, free_flight, make_plant
-from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
+from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop
 
 F64 = torch.float64
 
@@ -338,10 +339,7 @@ def test_plant_velocity_error_on_the_impulse_plant_is_the_velocity_error():
 
 def test_a_plant_run_with_noise_resumes_bit_exactly(tmp_path):
     cfg = _plant_config(sensor_noise=0.02)
-    full = Trainer(cfg).run()
-    part = Trainer(cfg).run(until=230)
-    save_checkpoint(tmp_path / "c.pt", part)
-    resumed = load_checkpoint(tmp_path / "c.pt").run()
+    full, resumed = run_and_resume(cfg, 230, tmp_path / "c.pt")
     for name in ("w", "A", "g"):
         assert torch.equal(getattr(full.lattice, name), getattr(resumed.lattice, name))
     assert full.history == resumed.history

@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from helpers import assert_refused, events
 
 import train
 from torch_ballistic import plots
@@ -109,18 +109,7 @@ def test_bad_sweeps_are_refused(sweep, message):
     ],
 )
 def test_bad_sweep_options_exit_with_status_2(argv, message, capsys, tmp_path):
-    with pytest.raises(SystemExit) as exc:
-        train.main([*argv, "--logdir", str(tmp_path)])
-    assert exc.value.code == 2
-    err = capsys.readouterr().err
-    assert message.replace("\\", "") in err or __import__("re").search(message, err), err
-    assert not any(tmp_path.iterdir())
-
-
-def _events(folder) -> EventAccumulator:
-    acc = EventAccumulator(str(folder), size_guidance={"images": 0, "scalars": 0, "tensors": 0})
-    acc.Reload()
-    return acc
+    assert_refused(argv, message, capsys, tmp_path)
 
 
 def test_sweep_from_the_command_line(tmp_path, capsys):
@@ -135,10 +124,10 @@ def test_sweep_from_the_command_line(tmp_path, capsys):
     assert members == sorted(
         f"sigma_out_i={s}-alpha={a}-seed{k}" for s in ("0.5", "2") for a in ("0.25", "2") for k in (0, 1)
     )
-    assert "figures/sweep" in _events(run).Tags()["images"]
+    assert "figures/sweep" in events(run).Tags()["images"]
     assert (run / "figures" / "sweep.png").is_file()
     # each member's hparams hold its own swept values
-    acc = _events(run / "sigma_out_i=2-alpha=0.25-seed1")
+    acc = events(run / "sigma_out_i=2-alpha=0.25-seed1")
     from tensorboard.plugins.hparams import plugin_data_pb2
 
     content = acc.PluginTagToContent("hparams")["_hparams_/session_start_info"]

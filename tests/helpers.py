@@ -1,0 +1,37 @@
+"""Shared checks of the command line and of runs: TensorBoard events, refused options, resume."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import train
+from torch_ballistic.training import Trainer, load_checkpoint, save_checkpoint
+
+
+def events(folder: Path) -> EventAccumulator:
+    """All events of a run folder (no sampling)."""
+    acc = EventAccumulator(str(folder), size_guidance={"images": 0, "scalars": 0, "histograms": 0, "tensors": 0})
+    acc.Reload()
+    return acc
+
+
+def assert_refused(argv: list[str], message: str, capsys, logdir: Path) -> None:
+    """train.py refuses ``argv`` with exit status 2 and a line containing (or matching) ``message``,
+    and writes nothing into ``logdir``."""
+    with pytest.raises(SystemExit) as exc:
+        train.main([*argv, "--logdir", str(logdir)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message.replace("\\", "") in err or re.search(message, err), err
+    assert not any(logdir.iterdir())  # nothing written
+
+
+def run_and_resume(cfg, until: int, path: Path) -> tuple[Trainer, Trainer]:
+    """(the uninterrupted run, the run checkpointed at ``until`` and continued from the file)."""
+    full = Trainer(cfg).run()
+    save_checkpoint(path, Trainer(cfg).run(until=until))
+    return full, load_checkpoint(path).run()
