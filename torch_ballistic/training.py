@@ -35,7 +35,7 @@ import time
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -153,6 +153,12 @@ class Evaluation:
     force_error: torch.Tensor | None = None  # (E,) ⟨‖f − f_d‖⟩ / F_max
     zero_force_error: torch.Tensor | None = None  # (E,) ⟨‖f₀‖⟩ [N] holding g_r
     path_forces: torch.Tensor | None = None  # (E, P, 3) forces along the compliant path [N] (figure trials)
+
+    MEASURES: ClassVar[tuple[str, ...]] = (
+        "velocity_error", "force_error", "zero_force_error", "quantization_error", "topographic_error",
+        "gravity_error", "drift", "plant_velocity_error",
+    )  # fmt: skip
+    """The (E,) measures, each None where it was not taken."""
 
 
 @dataclass
@@ -423,8 +429,7 @@ class Trainer:
             self.timing.plant_evaluation += time.perf_counter() - t1
         if self._any_diverged:  # a frozen member's measures say nothing: NaN
             d, nan = self.diverged, float("nan")
-            for name in ("velocity_error", "quantization_error", "topographic_error", "gravity_error", "drift",
-                         "plant_velocity_error", "force_error", "zero_force_error"):  # fmt: skip
+            for name in Evaluation.MEASURES:
                 x = getattr(ev, name)
                 if x is not None:
                     setattr(ev, name, x.masked_fill(d, nan))
@@ -584,20 +589,15 @@ class Trainer:
         2. τ = g_s + B_s f_d → f; Δf = f − f₀;
         3. (13.5)–(13.7) with τ → B_s f_d, v → Δf (B lives in the lattice's A).
         """
-        lat, sn = self.lattice, self.config.sensor_noise
+        lat = self.lattice
         g_s = self._guard(lat.hold_torque(theta))  # (E, n)
-        f0 = (Q @ g_s.unsqueeze(-1)).squeeze(-1) - c
-        if noise is not None:
-            f0 = f0 + sn * noise[:, 1]
-        f0 = self._guard(f0)
+        read = self.plant._read  # the sensor's noise on f = Q τ − c, the contact plant's affine form
+        f0 = self._guard(read((Q @ g_s.unsqueeze(-1)).squeeze(-1) - c, None if noise is None else noise[:, 1]))
         if self.config.learn_gravity:
             p = self._frozen(par)
             lat.update_gravity_(theta, f0, hold_time=1.0, eps_out=p["eps_out"], sigma_out=p["sigma_out"])
         tau_d = self._guard(lat(theta, f_d))  # B_s f_d
-        f = (Q @ (g_s + tau_d).unsqueeze(-1)).squeeze(-1) - c
-        if noise is not None:
-            f = f + sn * noise[:, 0]
-        f = self._guard(f)
+        f = self._guard(read((Q @ (g_s + tau_d).unsqueeze(-1)).squeeze(-1) - c, None if noise is None else noise[:, 0]))
         skipped = lat.update_(theta, f_d, tau_d, f - f0, **self._frozen(par))
         return f, skipped
 
@@ -652,23 +652,18 @@ class Trainer:
         return v, skipped
 
     def _record(self, ev: Evaluation) -> None:
-        tve = ev.train_velocity_error
+        def listed(x):
+            return None if x is None else x.tolist()
+
         self.history.append(
             {
                 "trial": ev.trial,
-                "velocity_error": None if ev.velocity_error is None else ev.velocity_error.tolist(),
-                "force_error": None if ev.force_error is None else ev.force_error.tolist(),
-                "zero_force_error": None if ev.zero_force_error is None else ev.zero_force_error.tolist(),
-                "path_forces": None if ev.path_forces is None else ev.path_forces.tolist(),
+                **{name: listed(getattr(ev, name)) for name in Evaluation.MEASURES},
+                "path_forces": listed(ev.path_forces),
                 "site_error_mean": ev.site_errors.mean(-1).tolist(),
                 "site_error_max": ev.site_errors.amax(-1).tolist(),
-                "train_velocity_error": None if tve is None else tve.tolist(),
+                "train_velocity_error": listed(ev.train_velocity_error),
                 "skipped": ev.skipped.tolist(),
-                "quantization_error": None if ev.quantization_error is None else ev.quantization_error.tolist(),
-                "topographic_error": None if ev.topographic_error is None else ev.topographic_error.tolist(),
-                "gravity_error": None if ev.gravity_error is None else ev.gravity_error.tolist(),
-                "drift": None if ev.drift is None else ev.drift.tolist(),
-                "plant_velocity_error": None if ev.plant_velocity_error is None else ev.plant_velocity_error.tolist(),
             }
         )
 
