@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 
@@ -28,7 +28,7 @@ import pytorch_kinematics as pk
 import torch
 
 from . import dynamics
-from .chain import Chain, joint_axes, parse_urdf, serial_path, tip_jacobian
+from .chain import Chain, joint_axes, locked_urdf, parse_urdf, read_urdf, serial_path, tip_jacobian
 
 __all__ = ["Arm", "Table", "DEFAULT_GRAVITY"]
 
@@ -36,22 +36,6 @@ DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
 """Gravitational acceleration in the base frame [m/s²] (z up)."""
 
 _DEFAULT_URDF = "ritter_arm.urdf"
-
-
-def _read_urdf(urdf: str | os.PathLike) -> str:
-    """Return URDF text given either the text itself or a path to a file."""
-    if isinstance(urdf, os.PathLike) or (isinstance(urdf, str) and "<robot" not in urdf):
-        path = os.fspath(urdf)
-        if not os.path.isfile(path):
-            raise ValueError(
-                f"urdf must be URDF text (containing '<robot') or the path of a URDF file; "
-                f"got {str(urdf)[:80]!r}, which is neither"
-            )
-        with open(path, encoding="utf-8") as f:
-            return f.read()
-    if not isinstance(urdf, str):
-        raise TypeError(f"urdf must be a str or a path, got {type(urdf).__name__}")
-    return urdf
 
 
 def _broadcast_shapes(shapes: list[tuple[int, ...]]) -> tuple[int, ...] | None:
@@ -130,6 +114,8 @@ class Arm:
         end_link: str = "tip",
         *,
         root_link: str = "",
+        lock: Mapping[str, float] | None = None,
+        home: Sequence[float] | torch.Tensor | None = None,
         gravity: Sequence[float] | torch.Tensor = DEFAULT_GRAVITY,
         dtype: torch.dtype = torch.float64,
         device: str | torch.device = "cpu",
@@ -145,11 +131,16 @@ class Arm:
         """
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+        urdf = read_urdf(urdf)
         self.urdf = urdf
         self.end_link = end_link
         self.root_link = root_link
+        self.lock = {str(k): float(v) for k, v in (lock or {}).items()}
         self.dtype = dtype
         self.device = torch.device(device)
+        # The URDF the models are built from: joints off the chain locked, meshes dropped.
+        self.model_urdf = locked_urdf(urdf, end_link, root_link, self.lock)
+        urdf = self.model_urdf
 
         # Check the URDF and read it into the chain description, before
         # pytorch-kinematics sees it (whose errors come from deep inside).
@@ -171,6 +162,7 @@ class Arm:
         self._pk_chain = pk_chain.to(dtype=dtype, device=self.device)
         _refine_chain(self._pk_chain, frames, self.chain)
         self.gravity = self._as_vector(gravity, "gravity")
+        self.home = None if home is None else self._as_joints(home, "home")
         self._ik: Callable[[torch.Tensor], torch.Tensor] | None = None
         if analytic_ik:
             self._ik = _YawPitchPitchIK.from_arm(self)
@@ -204,10 +196,12 @@ class Arm:
     @classmethod
     def from_urdf(
         cls,
-        urdf: str | os.PathLike,
+        urdf: str | bytes | os.PathLike,
         end_link: str = "tip",
         *,
         root_link: str = "",
+        lock: Mapping[str, float] | None = None,
+        home: Sequence[float] | torch.Tensor | None = None,
         gravity: Sequence[float] | torch.Tensor = DEFAULT_GRAVITY,
         dtype: torch.dtype = torch.float64,
         device: str | torch.device = "cpu",
@@ -237,7 +231,8 @@ class Arm:
                 symmetric positive semidefinite; a chain without a movable
                 joint or without masses, or a link with mass off the chain.
         """
-        return cls(_read_urdf(urdf), end_link, root_link=root_link, gravity=gravity, dtype=dtype, device=device)
+        return cls(urdf, end_link, root_link=root_link, lock=lock, home=home, gravity=gravity, dtype=dtype,
+                   device=device)  # fmt: skip
 
     def to(self, dtype: torch.dtype | None = None, device: str | torch.device | None = None) -> Arm:
         """A copy of this arm in another dtype and/or on another device."""
@@ -245,6 +240,8 @@ class Arm:
             self.urdf,
             self.end_link,
             root_link=self.root_link,
+            lock=self.lock,
+            home=None if self.home is None else self.home.tolist(),
             gravity=self.gravity.tolist(),
             dtype=dtype or self.dtype,
             device=device if device is not None else self.device,
@@ -263,6 +260,12 @@ class Arm:
         t = torch.as_tensor(value, dtype=self.dtype, device=self.device)
         if t.shape != (3,) or not bool(torch.isfinite(t).all()):
             raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+        return t
+
+    def _as_joints(self, value: Sequence[float] | torch.Tensor, name: str) -> torch.Tensor:
+        t = torch.as_tensor(value, dtype=self.dtype, device=self.device)
+        if t.shape != (self.n_joints,) or not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{name} must be {self.n_joints} finite joint values (one per joint), got {value!r}")
         return t
 
     def _check(self, x: torch.Tensor, name: str, last: int) -> torch.Tensor:

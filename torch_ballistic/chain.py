@@ -20,7 +20,8 @@ link, the parent of frame k is frame k−1); n degrees of freedom ``j``; L bodie
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -28,7 +29,7 @@ import numpy as np
 import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
-__all__ = ["Body", "Chain", "joint_axes", "point_jacobian", "tip_jacobian"]
+__all__ = ["Body", "Chain", "joint_axes", "point_jacobian", "tip_jacobian", "read_urdf", "locked_urdf"]
 
 _JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
 
@@ -351,6 +352,34 @@ def tip_jacobian(
 
 
 # ------------------------------------------------------------------ the URDF
+def read_urdf(source: str | bytes | os.PathLike) -> str:
+    """URDF text from text, bytes or the path of a file (an XML declaration is fine).
+
+    TODO: decode bytes, strip the declaration.
+    """
+    if isinstance(source, os.PathLike) or (isinstance(source, str) and "<robot" not in source):
+        path = os.fspath(source)
+        if not os.path.isfile(path):
+            raise ValueError(
+                f"urdf must be URDF text (containing '<robot') or the path of a URDF file; "
+                f"got {str(source)[:80]!r}, which is neither"
+            )
+        with open(path, encoding="utf-8") as f:
+            return f.read()
+    if not isinstance(source, str):
+        raise TypeError(f"urdf must be a str or a path, got {type(source).__name__}")
+    return source
+
+
+def locked_urdf(urdf: str, end_link: str, root_link: str = "", lock: Mapping[str, float] | None = None) -> str:
+    """The URDF with every movable joint off the chain from ``root_link`` to ``end_link`` made
+    fixed at its locked value (``lock``, default 0), and visuals and collisions dropped.
+
+    TODO: implement; returns the text unchanged when there is nothing to change.
+    """
+    return urdf
+
+
 def parse_urdf(urdf: str) -> URDF:
     """Parse URDF text (pytorch-kinematics' parser); ValueError if it does not parse."""
     try:

@@ -1,0 +1,120 @@
+"""Real robot arms by name, from the robots' own URDF files.
+
+The files come from the ``example-robot-data`` package (the robot models that
+Pinocchio's users load; the optional extra ``robots``: ``pip install -e
+".[robots]"``), never from the network.  Each named robot comes with its
+workspace (docs/science.md §10): a table (a rectangle at a height in the
+robot's base frame), the home posture, and the tool orientation of the home
+posture, which the inverse kinematics keeps over the table.
+
+>>> arm, table = robot("ur5")  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from importlib import metadata
+
+import torch
+
+from .arm import Arm, Table
+
+__all__ = ["ROBOTS", "RobotSpec", "robot", "robot_file", "MissingRobotData"]
+
+_PACKAGE = "example-robot-data"
+_ROBOTS_DIR = "cmeel.prefix/share/example-robot-data/robots"
+_INSTALL = 'pip install example-robot-data (or the extra: pip install -e ".[robots]")'
+
+
+class MissingRobotData(ImportError):
+    """The ``example-robot-data`` package that holds the robots' files is not installed."""
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """A robot of :data:`ROBOTS`: its file in ``example-robot-data``, its chain and workspace.
+
+    Attributes:
+        file: the URDF's path inside the package's ``robots`` folder.
+        end_link: the link whose origin is the tip.
+        home: the home posture [rad], one value per joint of the chain.
+        table: (x_low, x_high, y_low, y_high, z) [m] in the base frame.
+        lock: values of the joints off the chain (default 0 for any not named).
+    """
+
+    file: str
+    end_link: str
+    home: tuple[float, ...]
+    table: tuple[float, float, float, float, float]
+    lock: dict[str, float] = field(default_factory=dict)
+
+
+_PI = math.pi
+ROBOTS: dict[str, RobotSpec] = {
+    "ur5": RobotSpec(
+        file="ur_description/urdf/ur5_robot.urdf",
+        end_link="tool0",
+        home=(0.0, -_PI / 2, _PI / 2, -_PI / 2, -_PI / 2, 0.0),
+        table=(0.30, 0.65, -0.25, 0.45, 0.15),
+    ),
+    "panda": RobotSpec(
+        file="panda_description/urdf/panda.urdf",
+        end_link="panda_hand",
+        home=(0.0, -_PI / 4, 0.0, -3 * _PI / 4, 0.0, _PI / 2, _PI / 4),
+        table=(0.30, 0.60, -0.30, 0.30, 0.20),
+        lock={"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0},
+    ),
+}
+"""The robots :func:`robot` knows, with the reference workspaces of docs/science.md §10."""
+
+
+def robot_file(name: str) -> str:
+    """The path of robot ``name``'s URDF in the installed ``example-robot-data``.
+
+    Raises:
+        ValueError: for a robot not in :data:`ROBOTS`.
+        MissingRobotData: when ``example-robot-data`` is not installed (says how to install it).
+    """
+    spec = _spec(name)
+    try:
+        dist = metadata.distribution(_PACKAGE)
+    except metadata.PackageNotFoundError:
+        raise MissingRobotData(f"robot {name!r} needs the robot files of {_PACKAGE}: {_INSTALL}") from None
+    path = dist.locate_file(f"{_ROBOTS_DIR}/{spec.file}")
+    if not path.is_file():
+        raise MissingRobotData(f"{_PACKAGE} is installed but has no {spec.file}; reinstall it: {_INSTALL}")
+    return str(path)
+
+
+def _spec(name: str) -> RobotSpec:
+    if not isinstance(name, str) or name not in ROBOTS:
+        raise ValueError(f"unknown robot {name!r}; the known robots are {sorted(ROBOTS)} (or give your own URDF)")
+    return ROBOTS[name]
+
+
+def robot(
+    name: str,
+    *,
+    dtype: torch.dtype = torch.float64,
+    device: str | torch.device = "cpu",
+    lock: dict[str, float] | None = None,
+) -> tuple[Arm, Table]:
+    """Robot ``name`` ("ur5", "panda") from its own URDF, with its workspace.
+
+    Args:
+        name: a key of :data:`ROBOTS`.
+        dtype, device: of the arm's tensors.
+        lock: values of the joints off the chain, over the robot's defaults (e.g.
+            ``{"panda_finger_joint1": 0.02}``).
+    Returns:
+        (arm, table): the arm (home posture set, so its inverse kinematics keeps
+        the home posture's tool orientation) and its table, reachable everywhere.
+    """
+    spec = _spec(name)
+    with open(robot_file(name), "rb") as f:
+        text = f.read()
+    arm = Arm.from_urdf(text, spec.end_link, lock={**spec.lock, **(lock or {})}, home=spec.home, dtype=dtype,
+                        device=device)  # fmt: skip
+    x0, x1, y0, y1, z = spec.table
+    return arm, Table(x=(x0, x1), y=(y0, y1), z=z)
