@@ -14,7 +14,10 @@ Runs the three presets with their default seed and writes PNGs to
 - ``compliant`` (torques ↔ contact force): the force errors against trials, the test
   forces after 10 000 trials and the forces along the compliant path;
 - the README's example sweep (σ′_i × α × 4 seeds, 60 lattices as one ensemble): its
-  phase diagram.
+  phase diagram;
+- real arms (needs the extra ``robots``): the UR5 and the Panda on the ``ballistic``
+  schedules, their velocity errors against trials in one plot, and the test movements
+  and lattice map of each after 10 000 trials (``--robots-only`` makes just these).
 """
 
 from __future__ import annotations
@@ -52,9 +55,12 @@ def snapshot(trainer: Trainer, out: str, prefix: str, what: tuple[str, ...]) -> 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default=os.path.join(HERE, "figures"))
+    p.add_argument("--robots-only", action="store_true", help="only the real arms' figures")
     args = p.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     everything = ("lattice_map", "test_movements", "error_surface")
+    if args.robots_only:
+        return robot_figures(args.out)
 
     tr = Trainer(config_for("ballistic", figures_at=()))
     for until in (0, 500, 10_000):
@@ -123,6 +129,19 @@ def main(argv=None) -> int:
     tr = Trainer(config_for("ballistic", sweep=sweep, seeds=4, eval_every=10_000, figures_at=())).run()
     path = os.path.join(args.out, "sweep_sigma_out_i_alpha.png")
     plots.save_figure(sweep_figure(tr), path)
+    print("wrote", os.path.relpath(path))
+    return robot_figures(args.out)
+
+
+def robot_figures(out: str) -> int:
+    curves = {}
+    for name, label in (("ur5", "UR5 (6 joints)"), ("panda", "Franka Panda (7 joints)")):
+        tr = Trainer(config_for("ballistic", robot=name, figures_at=())).run()
+        snapshot(tr, out, name, ("lattice_map", "test_movements"))
+        curves[label] = ([h["trial"] for h in tr.history], [h["velocity_error"][0] for h in tr.history])
+    fig = plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ on real arms (ballistic schedules)")
+    path = os.path.join(out, "robots_velocity_error.png")
+    plots.save_figure(fig, path)
     print("wrote", os.path.relpath(path))
     return 0
 

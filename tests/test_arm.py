@@ -222,7 +222,7 @@ def test_impulse_matrix_needs_three_joints():
     arm = tb.Arm.from_urdf(two, "tip")
     assert arm.n_joints == 1
     assert arm.mass_matrix(torch.zeros(1, dtype=F64)).shape == (1, 1)
-    with pytest.raises(ValueError, match="impulse_matrix needs an arm with 3 joints"):
+    with pytest.raises(ValueError, match="impulse_matrix needs an arm with at least 3 joints"):
         arm.impulse_matrix(torch.zeros(1, dtype=F64))
 
 

@@ -22,6 +22,8 @@ from .plants import ImpulsePlant as ImpulsePlant
 from .plants import MujocoPlant as MujocoPlant
 from .plants import PulsePlant as PulsePlant
 from .plants import make_plant as make_plant
+from .robots import ROBOTS as ROBOTS
+from .robots import robot as robot
 from .schedules import ExponentialSchedule as ExponentialSchedule
 from .training import PRESETS as PRESETS
 from .training import TrainConfig as TrainConfig

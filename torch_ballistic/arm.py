@@ -28,7 +28,7 @@ import pytorch_kinematics as pk
 import torch
 
 from . import dynamics
-from .chain import Chain, joint_axes, locked_urdf, parse_urdf, read_urdf, serial_path, tip_jacobian
+from .chain import Chain, joint_axes, locked_urdf, parse_urdf, quiet_parser, read_urdf, serial_path, tip_jacobian
 
 __all__ = ["Arm", "Table", "DEFAULT_GRAVITY"]
 
@@ -152,7 +152,8 @@ class Arm:
 
         # pytorch-kinematics parses URDF numbers in float32 and cannot build a
         # SerialChain from a chain already moved to float64: build, then move.
-        pk_chain = pk.build_serial_chain_from_urdf(urdf, end_link, root_link)
+        with quiet_parser():
+            pk_chain = pk.build_serial_chain_from_urdf(urdf, end_link, root_link)
         frames = pk_chain._serial_frames
         if [f.name.strip("\n") for f in frames] != list(self.chain.frame_names):
             raise RuntimeError(
@@ -163,6 +164,9 @@ class Arm:
         _refine_chain(self._pk_chain, frames, self.chain)
         self.gravity = self._as_vector(gravity, "gravity")
         self.home = None if home is None else self._as_joints(home, "home")
+        self.tool_orientation: torch.Tensor | None = None  # (3, 3) the end link's orientation at home
+        if self.home is not None:
+            self.tool_orientation = self.frames(self.home[None])[0][self.chain.tip_frame, 0]
         self._ik: Callable[[torch.Tensor], torch.Tensor] | None = None
         if analytic_ik:
             self._ik = _YawPitchPitchIK.from_arm(self)
@@ -350,24 +354,32 @@ class Arm:
         R, o = self.frames(th)
         return dynamics.mass_matrix_from_frames(self.chain, R, o).reshape(*batch, self.n_joints, self.n_joints)
 
-    def _require_square(self, what: str) -> None:
-        if self.n_joints != 3:
-            raise ValueError(f"{what} needs an arm with 3 joints (J must be square), this arm has {self.n_joints}")
-
     def impulse_matrix(self, theta: torch.Tensor) -> torch.Tensor:
-        """A(θ) = M(θ) J(θ)⁻¹ of equation (13.3): the torque pulse τ = A v that gives
-        the tip, at rest at θ, the velocity v.
+        """The torque pulse per tip velocity, τ = A(θ) v, for the tip at rest at θ.
 
-        Args: theta: (..., 3).
-        Returns: (..., 3, 3) [kg·m]: N·m·s of torque pulse per m/s of tip velocity.
+        For n = 3 joints, A(θ) = M(θ) J(θ)⁻¹ of equation (13.3).  For n > 3 the
+        pulses that give the tip the velocity v form an affine space; A(θ) =
+        Jᵀ (J M⁻¹ Jᵀ)⁻¹ picks the one of least kinetic energy ½ τᵀ M⁻¹ τ
+        (the dynamically consistent inverse; J M⁻¹ Jᵀ is the inverse of the
+        operational-space inertia), which equals M J⁻¹ for n = 3.
+
+        Args: theta: (..., n).
+        Returns: (..., n, 3) [kg·m]: N·m·s of torque pulse per m/s of tip velocity.
         """
-        self._require_square("impulse_matrix")
-        batch, (th,) = self._broadcast((theta, "theta", self.n_joints))
+        n = self.n_joints
+        if n < 3:
+            raise ValueError(f"impulse_matrix needs an arm with at least 3 joints (J of rank 3), this one has {n}")
+        batch, (th,) = self._broadcast((theta, "theta", n))
         R, o = self.frames(th)
         J, M = self._jacobian_and_mass(R, o)
-        # A = M J⁻¹  ⇔  Jᵀ Aᵀ = Mᵀ = M
-        A = torch.linalg.solve(J.transpose(-1, -2), M).transpose(-1, -2)
-        return A.reshape(*batch, 3, 3)
+        if n == 3:
+            # A = M J⁻¹  ⇔  Jᵀ Aᵀ = Mᵀ = M
+            A = torch.linalg.solve(J.transpose(-1, -2), M).transpose(-1, -2)
+        else:
+            X = torch.linalg.solve(M, J.transpose(-1, -2))  # (B, n, 3) M⁻¹ Jᵀ
+            L = J @ X  # (B, 3, 3) J M⁻¹ Jᵀ, symmetric positive definite
+            A = torch.linalg.solve(L, J).transpose(-1, -2)  # Jᵀ L⁻¹ (L symmetric)
+        return A.reshape(*batch, n, 3)
 
     def pulse_matrix(self, theta: torch.Tensor) -> torch.Tensor:
         """P(θ) = J(θ) M(θ)⁻¹: the tip velocity per unit torque pulse, v = P τ.
@@ -500,8 +512,14 @@ class Arm:
     ) -> torch.Tensor:
         """Joint values that put the tip at the given points.
 
-        Closed form for the default arm (elbow up, θ3 < 0); damped Newton
-        (Levenberg–Marquardt) from ``initial`` (default: the zero pose) otherwise.
+        Closed form for the default arm (elbow up, θ3 < 0).  For an arm with a
+        home posture (:attr:`home`, e.g. a robot of :mod:`torch_ballistic.robots`):
+        damped least squares from the home posture on the tip position and, for
+        n ≥ 6 joints, the tool orientation of the home posture
+        (:attr:`tool_orientation`), a posture term toward home in the null space,
+        steps limited to 0.2 rad, the URDF's joint limits enforced: the table
+        maps to one smooth branch of solutions.  Otherwise damped Newton
+        (Levenberg–Marquardt) on the position from ``initial`` (default: the zero pose).
 
         Args:
             points: (..., 3) tip positions in the base frame [m].
@@ -519,6 +537,10 @@ class Arm:
         if self._ik is not None:
             theta, ok = self._ik(pts)
             why = "are out of the arm's reach"
+        elif self.home is not None:
+            theta, ok = self._posture_ik(pts, tol, max(max_iter, 400))
+            what = "position and tool orientation" if self.n_joints >= 6 else "position"
+            why = f"were not reached ({what}, from the home posture, within the joint limits)"
         else:
             if initial is not None:
                 _, (initial,) = self._broadcast((initial, "initial", self.n_joints))
@@ -566,6 +588,60 @@ class Arm:
                 lam = torch.where(better[:, None, None], lam * 0.3, lam * 10.0).clamp(1e-12, 1e6)
             _, o = self.frames(theta)
             ok = (pts - o[tip]).norm(dim=-1) < tol
+        return theta, ok
+
+    def _posture_ik(self, pts: torch.Tensor, tol: float | None, max_iter: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Damped least squares from home on position (+ orientation for n ≥ 6), posture in the null space."""
+        chain, n, tip = self.chain, self.n_joints, self.chain.tip_frame
+        f64 = self.dtype == torch.float64
+        if tol is None:
+            tol = 1e-10 if f64 else 1e-5
+        settle = 1e-9 if f64 else 1e-5  # [rad] a step this small ends the posture's descent
+        kw = dict(dtype=self.dtype, device=self.device)
+        lower = torch.tensor(chain.lower, **kw) if getattr(chain, "lower", ()) else torch.full((n,), -math.inf, **kw)
+        upper = torch.tensor(chain.upper, **kw) if getattr(chain, "upper", ()) else torch.full((n,), math.inf, **kw)
+        full = n >= 6
+        m = 6 if full else 3
+        B = pts.shape[0]
+        home = self.home.expand(B, n)
+        Rd = self.tool_orientation.expand(B, 3, 3)
+        eye_m = torch.eye(m, **kw)
+        eye_n = torch.eye(n, **kw)
+        damping = 1e-6 if f64 else 1e-4  # λ² of the damped pseudo-inverse
+        theta = home.clone()
+        rot = torch.tensor([bool(r) for r in chain.revolute], device=self.device)
+        done = torch.zeros(B, dtype=torch.bool, device=self.device)
+        with torch.no_grad():
+            for _ in range(max_iter):
+                R, o = self.frames(theta)
+                zs, ps = joint_axes(chain, R, o)
+                Jp = tip_jacobian(chain, R, o, axes=(zs, ps))  # (B, 3, n)
+                e = pts - o[tip]
+                if full:
+                    Rt = R[tip]
+                    eo = 0.5 * torch.linalg.cross(Rt, Rd, dim=-2).sum(-1)  # (B, 3) ½ Σ_i r_i × r_d,i
+                    Jo = torch.stack(zs, dim=-1) * rot  # (B, 3, n) angular Jacobian (0 for prismatic)
+                    J, e = torch.cat([Jp, Jo], dim=-2), torch.cat([e, eo], dim=-1)
+                else:
+                    J = Jp
+                JJt = J @ J.mT
+                pinv = J.mT @ torch.linalg.inv(JJt + damping * eye_m)  # (B, n, m) damped
+                step = (pinv @ e.unsqueeze(-1)).squeeze(-1)
+                if n > m:  # the posture term, projected on the null space of the task (undamped: exact)
+                    null = eye_n - J.mT @ torch.linalg.solve(JJt, J)
+                    step = step + (null @ (home - theta).unsqueeze(-1)).squeeze(-1)
+                big = step.abs().amax(-1, keepdim=True)
+                step = step * (0.2 / big.clamp(min=0.2))
+                reached = e.norm(dim=-1) < tol
+                done = reached & (big.squeeze(-1) < settle)
+                if bool(done.all()):
+                    break
+                theta = torch.where(done[:, None], theta, torch.minimum(torch.maximum(theta + step, lower), upper))
+            R, o = self.frames(theta)
+            err = (pts - o[tip]).norm(dim=-1)
+            if full:
+                err = torch.maximum(err, (0.5 * torch.linalg.cross(R[tip], Rd, dim=-2).sum(-1)).norm(dim=-1))
+            ok = err < tol
         return theta, ok
 
 

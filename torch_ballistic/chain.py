@@ -11,6 +11,11 @@
 - :meth:`Chain.from_urdf`: a chain from URDF text, refusing with a
   ``ValueError`` that names the problem and the element a URDF that does not
   describe a serial chain with finite numbers and masses >= 0.
+- :func:`read_urdf`: URDF text from text, bytes or a file (decoded, without
+  its XML declaration); :func:`locked_urdf`: the URDF with the joints off the
+  chain made fixed at their locked values (a gripper's fingers, say) and
+  without visuals and collisions.  The links with mass that hang from a chain
+  link through fixed joints are that link's rigid payload.
 
 Indices: F frames ``k = 0 … F−1`` (frame 0 is the root link, frame F−1 the end
 link, the parent of frame k is frame k−1); n degrees of freedom ``j``; L bodies
@@ -19,8 +24,12 @@ link, the parent of frame k is frame k−1); n degrees of freedom ``j``; L bodie
 
 from __future__ import annotations
 
+import codecs
+import contextlib
 import math
 import os
+import re
+import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -31,11 +40,18 @@ from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
 __all__ = ["Body", "Chain", "joint_axes", "point_jacobian", "tip_jacobian", "read_urdf", "locked_urdf"]
 
-_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
+_JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
+_MOVABLE = ("revolute", "continuous", "prismatic")
+_FREE = ("floating", "planar")
 
 
 class Body(NamedTuple):
     """Mass data of one link, in its own frame, as read from the URDF (float64).
+
+    A chain link from which links with mass hang through fixed joints carries
+    them as rigid payload: its body is then the composite rigid body of the
+    link and its payload (total mass, their centre of mass, the inertia tensor
+    of all of them about it).
 
     Attributes:
         frame: index k of the link's frame in the chain.
@@ -43,7 +59,7 @@ class Body(NamedTuple):
         com: (3,) centre of mass in the link frame [m].
         inertia: (3, 3) inertia tensor about the centre of mass, in link-frame
             axes [kg·m²] (the URDF's ``<inertial><origin rpy>`` applied).
-        link: the link's name.
+        link: the link's name (the chain link's, for a body with payload).
     """
 
     frame: int
@@ -70,11 +86,18 @@ class Chain:
         dof_frames: (n,) the frame each movable joint moves, increasing.
         revolute: (n,) True for a revolute or continuous joint, False for a prismatic one.
         axes: (n, 3) unit joint axes in the frame they move (the URDF's ``<axis>``, normalized).
-        bodies: (L,) the links with mass, exact float64 values (:class:`Body`), in URDF order.
+        bodies: (L,) the links of the chain with mass or payload, exact float64
+            values (:class:`Body`), in URDF order.
         body_mass: (L,) their masses [kg].
         body_com: (L, 3) their centres of mass in their own frames [m].
         body_inertia: (L, 3, 3) their inertia tensors about the centre of mass,
             link-frame axes [kg·m²].
+        effort: (n,) the joints' effort limits, ``<limit effort>`` [N·m, or N
+            for a prismatic joint]; inf for a joint without ``<limit>``.
+        lower, upper: (n,) the joints' position limits, ``<limit lower/upper>``
+            [rad, or m]; −inf and inf for a continuous joint and where the URDF
+            gives none.  The three default to ``()``: no limits (filled in with
+            inf, −inf and inf).
 
     Derived: ``frame_dof`` (F,) the movable joint j of frame k, −1 for a frame
     moved by a fixed joint (and the root); ``axis_columns`` (n,) ``(c, ±1.0)``
@@ -96,6 +119,9 @@ class Chain:
     body_mass: torch.Tensor
     body_com: torch.Tensor
     body_inertia: torch.Tensor
+    effort: tuple[float, ...] = ()
+    lower: tuple[float, ...] = ()
+    upper: tuple[float, ...] = ()
     frame_dof: tuple[int, ...] = field(init=False)
     axis_columns: tuple[tuple[int | None, float], ...] = field(init=False, repr=False)
     has_rotational_inertia: bool = field(init=False, repr=False)
@@ -126,6 +152,17 @@ class Chain:
             )
         if not all(0 <= b.frame < F for b in self.bodies):
             raise ValueError(f"Chain: body frames must lie within 0 … {F - 1}, got {[b.frame for b in self.bodies]}")
+        for name, fill in (("effort", math.inf), ("lower", -math.inf), ("upper", math.inf)):
+            given = getattr(self, name)
+            values = tuple(float(v) for v in given) if len(given) else (fill,) * n
+            if len(values) != n or any(math.isnan(v) for v in values):
+                raise ValueError(f"Chain: {name} needs {n} numbers, not nan (or () for no limits), got {given}")
+            object.__setattr__(self, name, values)
+        if any(e < 0 for e in self.effort) or any(lo > hi for lo, hi in zip(self.lower, self.upper, strict=True)):
+            raise ValueError(
+                f"Chain: effort limits must be >= 0 and lower <= upper; got effort {self.effort}, lower "
+                f"{self.lower}, upper {self.upper}"
+            )
         frame_dof = [-1] * F
         for j, k in enumerate(self.dof_frames):
             frame_dof[k] = j
@@ -187,32 +224,45 @@ class Chain:
         end_link: str = "tip",
         *,
         root_link: str = "",
+        lock: Mapping[str, float] | None = None,
         dtype: torch.dtype = torch.float64,
         device: str | torch.device = "cpu",
     ) -> Chain:
         """The chain from ``root_link`` (default: the URDF's root) to ``end_link`` of URDF text.
 
+        The movable joints off the chain are locked first (:func:`locked_urdf`,
+        at the values of ``lock``, default 0); the links with mass they carry
+        are payload of the chain link they hang from.
+
         Raises:
             ValueError: naming the problem and the element, for URDF text that
                 does not parse; a missing end or root link; an unsupported
-                joint type; a joint whose parent or child link is missing; a
-                link that is the child of two joints; a cycle; an end link not
-                reached from the root link; a non-finite number in an
-                ``<origin xyz/rpy>``, ``<axis>``, ``<mass>`` or ``<inertia>``; a
-                negative mass; a zero axis; an inertia tensor that is not
-                symmetric positive semidefinite; a chain without a movable
-                joint or without masses, or a link with mass off the chain.
+                joint type, or a floating, planar or mimic joint on the chain; a
+                joint whose parent or child link is missing; a link that is the
+                child of two joints; a cycle; an end link not reached from the
+                root link; a non-finite number in an ``<origin xyz/rpy>``,
+                ``<axis>``, ``<mass>`` or ``<inertia>``; a negative mass; a zero
+                axis; an inertia tensor that is not symmetric positive
+                semidefinite; a nan, negative effort or lower > upper in a chain
+                joint's ``<limit>``; a ``lock`` that names no joint off the
+                chain; a chain without a movable joint or without masses.
         """
-        robot = parse_urdf(urdf)
+        robot = parse_urdf(locked_urdf(urdf, end_link, root_link, lock))
         return cls._from_robot(robot, serial_path(robot, end_link, root_link), dtype=dtype, device=device)
 
     @classmethod
     def _from_robot(cls, robot: URDF, links: Sequence[str], *, dtype: torch.dtype, device: str | torch.device) -> Chain:
-        """The chain along ``links`` (root to end link, from :func:`serial_path`) of a checked URDF."""
+        """The chain along ``links`` (root to end link, from :func:`serial_path`) of a checked URDF.
+
+        Links with mass off the chain must hang from a chain link through fixed
+        joints (as after :func:`locked_urdf`); they are its payload.  Links that
+        hang from no chain link (above ``links[0]``) are fixed in the base frame
+        and play no part.
+        """
         joint_into = {joint.child: joint for joint in robot.joints}
         frame_joints = [""] + [joint_into[link].name for link in links[1:]]
         origins = [np.eye(4)] + [urdf_origin(joint_into[link]) for link in links[1:]]
-        dof_frames, revolute, axes, names = [], [], [], []
+        dof_frames, revolute, axes, names, limits = [], [], [], [], []
         for k, link in enumerate(links[1:], start=1):
             joint = joint_into[link]
             if joint.type != "fixed":
@@ -220,39 +270,56 @@ class Chain:
                 revolute.append(joint.type != "prismatic")
                 axes.append(urdf_axis(joint))
                 names.append(joint.name)
+                limits.append(_joint_limits(joint))
         if not dof_frames:
             raise ValueError(f"the chain from the root to {links[-1]!r} has no movable joint")
 
-        # Bodies: links on the chain that carry mass.
-        on_chain = list(links)
+        # Payload: links with mass off the chain, with their pose in the chain link they hang from.
+        frame_of = {link: k for k, link in enumerate(links)}
+        payload: dict[str, list[tuple[float, np.ndarray, np.ndarray]]] = {}
+        for link in robot.links:
+            if link.name in frame_of:
+                continue
+            mass_data = _link_mass(link)
+            if mass_data is None:
+                continue
+            path, name = [], link.name
+            while name not in frame_of and name in joint_into:
+                path.append(joint_into[name])
+                name = joint_into[name].parent
+            if name not in frame_of:
+                continue
+            T = np.eye(4)
+            for joint in reversed(path):  # from the chain link down
+                if joint.type != "fixed":
+                    raise ValueError(
+                        f"link {link.name!r} carries mass and hangs from chain link {name!r} through the "
+                        f"{joint.type} joint {joint.name!r}, which is not on the chain from the root to "
+                        f"{links[-1]!r}; lock it (locked_urdf, or the arm's lock) to make it fixed"
+                    )
+                T = T @ urdf_origin(joint)
+            mass, com, inertia = mass_data
+            rot = T[:3, :3]
+            payload.setdefault(name, []).append((mass, rot @ com + T[:3, 3], rot @ inertia @ rot.T))
+
+        # Bodies: links on the chain that carry mass or payload.
         bodies: list[Body] = []
         for link in robot.links:
-            inertial = link.inertial
-            if inertial is None or inertial.mass is None or float(inertial.mass) == 0.0:
+            if link.name not in frame_of:
                 continue
-            if link.name not in on_chain:
-                raise ValueError(
-                    f"link {link.name!r} carries mass but is not on the chain from the root to "
-                    f"{links[-1]!r}; only serial chains are supported"
-                )
-            xyz = inertial.origin.xyz if inertial.origin is not None and inertial.origin.xyz else [0, 0, 0]
-            rpy = inertial.origin.rpy if inertial.origin is not None and inertial.origin.rpy else [0, 0, 0]
-            inertia = np.array(inertial.inertia.to_matrix() if inertial.inertia else np.zeros((3, 3)), dtype=float)
-            if not (
-                np.allclose(inertia, inertia.T)
-                and np.linalg.eigvalsh(inertia).min() >= -1e-12 * max(1.0, abs(inertia).max())
-            ):
-                raise ValueError(
-                    f"link {link.name!r} has an inertia tensor that is not symmetric positive semidefinite: "
-                    f"{inertia.tolist()}"
-                )
-            rot = rpy_matrix(rpy)
+            mass_data = _link_mass(link)
+            parts = payload.get(link.name, [])
+            if parts:
+                mass_data = _composite(([] if mass_data is None else [mass_data]) + parts)
+            if mass_data is None:
+                continue
+            mass, com, inertia = mass_data
             bodies.append(
                 Body(
-                    frame=on_chain.index(link.name),
-                    mass=float(inertial.mass),
-                    com=tuple(float(v) for v in np.asarray(xyz, dtype=float)),
-                    inertia=tuple(tuple(row) for row in (rot @ inertia @ rot.T).tolist()),
+                    frame=frame_of[link.name],
+                    mass=mass,
+                    com=tuple(float(v) for v in com),
+                    inertia=tuple(tuple(row) for row in inertia.tolist()),
                     link=link.name,
                 )
             )
@@ -262,6 +329,7 @@ class Chain:
             )
 
         kw = dict(dtype=dtype, device=torch.device(device))
+        effort, lower, upper = zip(*limits, strict=True)
         return cls(
             frame_names=tuple(links),
             frame_joints=tuple(frame_joints),
@@ -274,7 +342,60 @@ class Chain:
             body_mass=torch.tensor([b.mass for b in bodies], **kw),
             body_com=torch.tensor([b.com for b in bodies], **kw),
             body_inertia=torch.tensor([b.inertia for b in bodies], **kw),
+            effort=effort,
+            lower=lower,
+            upper=upper,
         )
+
+
+def _link_mass(link) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """(mass [kg], com (3,) [m], inertia (3, 3) about the com in link axes [kg·m²]) of a link; None without mass.
+
+    ValueError for an inertia tensor that is not symmetric positive semidefinite.
+    """
+    inertial = link.inertial
+    if inertial is None or inertial.mass is None or float(inertial.mass) == 0.0:
+        return None
+    xyz = inertial.origin.xyz if inertial.origin is not None and inertial.origin.xyz else [0, 0, 0]
+    rpy = inertial.origin.rpy if inertial.origin is not None and inertial.origin.rpy else [0, 0, 0]
+    inertia = np.array(inertial.inertia.to_matrix() if inertial.inertia else np.zeros((3, 3)), dtype=float)
+    if not (
+        np.allclose(inertia, inertia.T) and np.linalg.eigvalsh(inertia).min() >= -1e-12 * max(1.0, abs(inertia).max())
+    ):
+        raise ValueError(
+            f"link {link.name!r} has an inertia tensor that is not symmetric positive semidefinite: {inertia.tolist()}"
+        )
+    rot = rpy_matrix(rpy)
+    return float(inertial.mass), np.asarray(xyz, dtype=float), rot @ inertia @ rot.T
+
+
+def _composite(parts: Sequence[tuple[float, np.ndarray, np.ndarray]]) -> tuple[float, np.ndarray, np.ndarray]:
+    """The rigid body of several (mass, com, inertia about the com) in one frame: total mass, centre of
+    mass, and the inertia tensor about it (each part's shifted by the parallel-axis theorem)."""
+    mass = sum(m for m, _, _ in parts)
+    com = sum(m * c for m, c, _ in parts) / mass
+    inertia = np.zeros((3, 3))
+    for m, c, i in parts:
+        d = c - com
+        inertia = inertia + i + m * (float(d @ d) * np.eye(3) - np.outer(d, d))
+    return mass, com, inertia
+
+
+def _joint_limits(joint) -> tuple[float, float, float]:
+    """(effort, lower, upper) of a movable joint's ``<limit>``: inf, −inf, inf where not given (and for a
+    continuous joint's position); ValueError for a nan, a negative effort or lower > upper."""
+    limit = joint.limit
+    effort = math.inf if limit is None or limit.effort is None else float(limit.effort)
+    lower, upper = -math.inf, math.inf
+    if limit is not None and joint.type != "continuous":
+        lower = -math.inf if limit.lower is None else float(limit.lower)
+        upper = math.inf if limit.upper is None else float(limit.upper)
+    if math.isnan(effort) or math.isnan(lower) or math.isnan(upper) or effort < 0 or lower > upper:
+        raise ValueError(
+            f"joint {joint.name!r} has <limit effort={effort} lower={lower} upper={upper}>; the effort must be >= 0 "
+            "and lower <= upper"
+        )
+    return effort, lower, upper
 
 
 def _nonzero(values) -> bool:
@@ -352,40 +473,265 @@ def tip_jacobian(
 
 
 # ------------------------------------------------------------------ the URDF
-def read_urdf(source: str | bytes | os.PathLike) -> str:
-    """URDF text from text, bytes or the path of a file (an XML declaration is fine).
+_DECLARATION = re.compile(r"\A\ufeff?\s*<\?xml\b[^>]*\?>")
+_DECLARED_ENCODING = re.compile(rb"\A\s*<\?xml\b[^>]*?\bencoding\s*=\s*([\"'])([A-Za-z][A-Za-z0-9._-]*)\1")
+_BOMS = (  # UTF-32 first: its little-endian mark begins with UTF-16's
+    (codecs.BOM_UTF32_LE, "utf-32"),
+    (codecs.BOM_UTF32_BE, "utf-32"),
+    (codecs.BOM_UTF8, "utf-8-sig"),
+    (codecs.BOM_UTF16_LE, "utf-16"),
+    (codecs.BOM_UTF16_BE, "utf-16"),
+)
 
-    TODO: decode bytes, strip the declaration.
+
+def read_urdf(source: str | bytes | os.PathLike) -> str:
+    """URDF text from text, bytes or the path of a file, without its XML declaration.
+
+    Bytes (and a file's contents) are decoded as the byte-order mark or the XML
+    declaration's ``encoding`` says, else as UTF-8.  The declaration is
+    dropped (pytorch-kinematics' parser refuses text that declares an
+    encoding); the rest of the text is kept as it is.
+
+    Args:
+        source: URDF text (a str containing ``<robot``), its bytes, or the path
+            (str or ``os.PathLike``) of a URDF file.
+    Raises:
+        ValueError: for a str that is neither URDF text nor the path of a file,
+            bytes without ``<robot``, or bytes that do not decode.
+        TypeError: for anything else.
     """
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        text = _decode(bytes(source), "the URDF bytes")
+        if "<robot" not in text:
+            raise ValueError(f"urdf bytes must be URDF text (containing '<robot'); got {bytes(source)[:80]!r}")
+        return _without_declaration(text)
     if isinstance(source, os.PathLike) or (isinstance(source, str) and "<robot" not in source):
         path = os.fspath(source)
-        if not os.path.isfile(path):
+        if not isinstance(path, str) or not os.path.isfile(path):
             raise ValueError(
                 f"urdf must be URDF text (containing '<robot') or the path of a URDF file; "
                 f"got {str(source)[:80]!r}, which is neither"
             )
-        with open(path, encoding="utf-8") as f:
-            return f.read()
+        with open(path, "rb") as f:
+            return _without_declaration(_decode(f.read(), f"the URDF file {path!r}"))
     if not isinstance(source, str):
-        raise TypeError(f"urdf must be a str or a path, got {type(source).__name__}")
-    return source
+        raise TypeError(f"urdf must be a str, bytes or a path, got {type(source).__name__}")
+    return _without_declaration(source)
+
+
+def _decode(data: bytes, what: str) -> str:
+    """Text of XML bytes: the encoding of their byte-order mark, else of their declaration, else UTF-8."""
+    encoding = next((name for bom, name in _BOMS if data.startswith(bom)), None)
+    if encoding is None:
+        declared = _DECLARED_ENCODING.match(data)
+        encoding = declared.group(2).decode("ascii") if declared else "utf-8"
+        try:
+            codecs.lookup(encoding)
+        except LookupError:
+            raise ValueError(f"{what}: the XML declaration names the encoding {encoding!r}, unknown here") from None
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{what}: not {encoding} text ({exc})") from None
+
+
+def _without_declaration(text: str) -> str:
+    """The text without a leading XML declaration (and byte-order mark)."""
+    return _DECLARATION.sub("", text, count=1).lstrip("\ufeff")
 
 
 def locked_urdf(urdf: str, end_link: str, root_link: str = "", lock: Mapping[str, float] | None = None) -> str:
     """The URDF with every movable joint off the chain from ``root_link`` to ``end_link`` made
-    fixed at its locked value (``lock``, default 0), and visuals and collisions dropped.
+    fixed at its locked value, and visuals and collisions dropped.
 
-    TODO: implement; returns the text unchanged when there is nothing to change.
+    A revolute or continuous joint locked at θ gets the origin rotation
+    R·Rot(axis, θ), a prismatic one locked at d the origin translation
+    p + R·axis·d (numbers written to full float64 precision); floating and
+    planar joints off the chain are fixed at their zero pose.  A joint off the
+    chain that ``lock`` does not name is locked at 0, or, if it mimics another
+    locked joint, at ``multiplier · value + offset`` of that joint (defaults 1
+    and 0).  The links with mass below a locked joint are then payload of the
+    chain link they hang from (:meth:`Chain.from_urdf`).  Meshes are never
+    opened.  The text comes back unchanged when there is nothing to change;
+    otherwise rewritten, without its XML declaration and comments outside
+    ``<robot>``.
+
+    Args:
+        urdf: URDF text.
+        end_link, root_link: the chain, as for :meth:`Chain.from_urdf` (``""``:
+            the URDF's root).
+        lock: joint name → value [rad, or m] for revolute, continuous and
+            prismatic joints off the chain.
+    Raises:
+        ValueError: for a URDF that :func:`serial_path` refuses (naming the
+            URDF's own joints and links); a ``lock`` key that is no such joint
+            (the message lists them) or a non-finite value; a mimic joint off
+            the chain whose master is not a locked joint (unless ``lock`` names
+            it), or mimic joints that mimic each other in a cycle.
     """
-    return urdf
+    robot = parse_urdf(urdf)
+    links = serial_path(robot, end_link, root_link)
+    joints = {joint.name: joint for joint in robot.joints}
+    joint_into = {joint.child: joint for joint in robot.joints}
+    on_chain = {joint_into[link].name for link in links[1:]}
+    values = _lock_values(robot, on_chain, end_link, lock)
+    locked = set(values) | {j.name for j in robot.joints if j.type in _FREE and j.name not in on_chain}
+    if not locked and not any(link.visuals or link.collisions for link in robot.links):
+        return urdf
+
+    root = _xml(urdf)
+    changed = False
+    for element in list(root):
+        if element.tag == "link":
+            for item in [child for child in element if child.tag in ("visual", "collision")]:
+                element.remove(item)
+                changed = True
+        elif element.tag == "joint" and element.get("name") in locked:
+            name = element.get("name")
+            _lock_joint(element, joints[name], values.get(name, 0.0))
+            changed = True
+    return ET.tostring(root, encoding="unicode") if changed else urdf
+
+
+def _lock_values(robot: URDF, on_chain: set[str], end_link: str, lock: Mapping[str, float] | None) -> dict[str, float]:
+    """The value of every revolute, continuous and prismatic joint off the chain: ``lock``'s, its master's
+    through ``<mimic>``, or 0."""
+    joints = {joint.name: joint for joint in robot.joints}
+    lockable = [j.name for j in robot.joints if j.type in _MOVABLE and j.name not in on_chain]
+    given: dict[str, float] = {}
+    for key, value in (lock or {}).items():
+        if key not in lockable:
+            if key not in joints:
+                why = "not a joint of the URDF"
+            elif key in on_chain and joints[key].type != "fixed":
+                why = f"a joint of the chain from the root to {end_link!r}"
+            elif joints[key].type in _FREE:
+                why = f"a {joints[key].type} joint, which is locked at its zero pose"
+            else:
+                why = f"a {joints[key].type} joint"
+            raise ValueError(
+                f"lock names {key!r}, which is {why}; the joints that can be locked (the revolute, continuous "
+                f"and prismatic joints off the chain from the root to {end_link!r}) are {lockable}"
+            )
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"lock value of joint {key!r} must be a number, got {value!r}") from None
+        if not math.isfinite(number):
+            raise ValueError(f"lock value of joint {key!r} is {number}; it must be finite")
+        given[key] = number
+
+    values: dict[str, float] = {}
+
+    def value_of(name: str, below: tuple[str, ...]) -> float:
+        if name in values:
+            return values[name]
+        mimic = joints[name].mimic
+        if name in given:
+            value = given[name]
+        elif mimic is None:
+            value = 0.0
+        else:
+            master = mimic.joint
+            if master in below or master == name:
+                cycle = [*below[below.index(master) :], name, master] if master in below else [name, name]
+                raise ValueError(f"the joints {' -> '.join(cycle)} mimic each other in a cycle (joint -> its master)")
+            if master not in lockable:
+                if master not in joints:
+                    where = "not a joint of the URDF"
+                elif master in on_chain:
+                    where = f"on the chain from the root to {end_link!r}"
+                else:
+                    where = f"a {joints[master].type} joint"
+                raise ValueError(
+                    f"joint {name!r} (off the chain, locked) mimics joint {master!r}, which is {where}; give its "
+                    "value in lock"
+                )
+            multiplier = 1.0 if mimic.multiplier is None else float(mimic.multiplier)
+            offset = 0.0 if mimic.offset is None else float(mimic.offset)
+            value = multiplier * value_of(master, (*below, name)) + offset
+            if not math.isfinite(value):
+                raise ValueError(
+                    f"joint {name!r} mimics {master!r} with multiplier {multiplier} and offset {offset}: its locked "
+                    f"value {value} is not finite"
+                )
+        values[name] = value
+        return value
+
+    for name in lockable:
+        value_of(name, ())
+    return values
+
+
+def _lock_joint(element: ET.Element, joint, value: float) -> None:
+    """Make a ``<joint>`` element fixed at ``value``, folded into its ``<origin>``; drop its ``<mimic>``."""
+    element.set("type", "fixed")
+    for mimic in [child for child in element if child.tag == "mimic"]:
+        element.remove(mimic)
+    if value == 0.0 or joint.type in _FREE:
+        return
+    T, axis = urdf_origin(joint), urdf_axis(joint)
+    origin = element.find("origin")
+    if origin is None:
+        origin = ET.SubElement(element, "origin")
+    if joint.type == "prismatic":
+        origin.set("xyz", _numbers(T[:3, 3] + T[:3, :3] @ (axis * value)))
+    else:
+        origin.set("rpy", _numbers(matrix_rpy(T[:3, :3] @ axis_rotation(axis, value))))
+
+
+def _numbers(values) -> str:
+    """Numbers as URDF attribute text, each to full float64 precision (``repr``)."""
+    return " ".join(repr(float(v)) for v in values)
+
+
+def _xml(urdf: str) -> ET.Element:
+    """The ``<robot>`` element of URDF text (comments kept); ValueError if it does not parse."""
+    parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
+    try:
+        return ET.fromstring(_without_declaration(urdf), parser=parser)
+    except ET.ParseError as exc:
+        raise ValueError(f"could not parse the URDF: {exc}") from exc
+
+
+@contextlib.contextmanager
+def quiet_parser():
+    """Within it, pytorch-kinematics' URDF parser does not print its notes on elements and
+    attributes it does not know (real robot files carry many: ``<dynamics D=…>``,
+    ``<safety_controller>``, …); they describe nothing this project models."""
+    from pytorch_kinematics.urdf_parser_py.xml_reflection import core
+
+    saved = core.on_error
+    core.on_error = lambda message: None
+    try:
+        yield
+    finally:
+        core.on_error = saved
 
 
 def parse_urdf(urdf: str) -> URDF:
-    """Parse URDF text (pytorch-kinematics' parser); ValueError if it does not parse."""
+    """Parse URDF text (pytorch-kinematics' parser); ValueError if it does not parse.
+
+    An XML declaration is dropped first.  A ``<limit>`` without ``lower`` or
+    ``upper`` has that attribute None (the parser's default would be 0).
+    """
+    text = _without_declaration(urdf)
     try:
-        return URDF.from_xml_string(urdf)
+        with quiet_parser():
+            robot = URDF.from_xml_string(text)
     except Exception as exc:  # the parser raises many kinds of errors
         raise ValueError(f"could not parse the URDF: {exc}") from exc
+    given = {}
+    for element in _xml(text):
+        limit = element.find("limit") if element.tag == "joint" else None
+        if limit is not None:
+            given[element.get("name")] = limit.attrib
+    for joint in robot.joints:
+        if joint.limit is not None:
+            for key in ("lower", "upper"):
+                if key not in given.get(joint.name, {}):
+                    setattr(joint.limit, key, None)
+    return robot
 
 
 def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
@@ -396,6 +742,26 @@ def rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
     ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
     rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
     return rz @ ry @ rx
+
+
+def matrix_rpy(R: np.ndarray) -> tuple[float, float, float]:
+    """URDF roll-pitch-yaw [rad] of a (3, 3) rotation matrix, the inverse of :func:`rpy_matrix`.
+
+    Yaw from the first column, then pitch and roll from Rz(yaw)ᵀ·R = Ry(pitch)·Rx(roll), which stays
+    accurate near pitch ±π/2 (where yaw and roll are not determined one by one).
+    """
+    R = np.asarray(R, dtype=float)
+    yaw = math.atan2(R[1, 0], R[0, 0])
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    M = np.array([[cy, sy, 0.0], [-sy, cy, 0.0], [0.0, 0.0, 1.0]]) @ R
+    return math.atan2(-M[1, 2], M[1, 1]), math.atan2(-M[2, 0], M[0, 0]), yaw
+
+
+def axis_rotation(axis: Sequence[float], angle: float) -> np.ndarray:
+    """(3, 3) float64 rotation by ``angle`` [rad] about a unit ``axis`` (Rodrigues' formula)."""
+    x, y, z = (float(a) for a in axis)
+    K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
 def urdf_axis(joint) -> np.ndarray:
@@ -467,7 +833,8 @@ def serial_path(robot: URDF, end_link: str, root_link: str = "") -> list[str]:
 
     The URDF must be a tree of known joint types whose joints name existing
     links, with finite numbers and masses >= 0, and ``end_link`` must hang
-    below ``root_link``.  The root (``root_link == ""``) is the one
+    below ``root_link``; the chain's joints must be revolute, continuous,
+    prismatic or fixed, and none may mimic another.  The root (``root_link == ""``) is the one
     pytorch-kinematics builds from: the parent of the first joint whose parent
     is no joint's child.
 
@@ -485,8 +852,8 @@ def serial_path(robot: URDF, end_link: str, root_link: str = "") -> list[str]:
     for joint in robot.joints:
         if joint.type not in _JOINT_TYPES:
             raise ValueError(
-                f"joint {joint.name!r} is of type {joint.type!r}; only revolute, continuous, "
-                "prismatic and fixed joints are supported"
+                f"joint {joint.name!r} is of type {joint.type!r}; only revolute, continuous, prismatic and fixed "
+                "joints are supported (and, off the chain, floating and planar ones, which are locked)"
             )
     if not robot.joints:
         raise ValueError(f"the URDF has no joints; the chain from the root to {end_link!r} has no movable joint")
@@ -544,5 +911,19 @@ def serial_path(robot: URDF, end_link: str, root_link: str = "") -> list[str]:
             f"the URDF is not one tree: its joints hang from several root links {roots}; end_link {end_link!r} "
             f"is below {top!r}, but only the first root's tree ({roots[0]!r}) is built"
         )
+    for link in up[:-1]:
+        joint = parent_joint[link]
+        if joint.type in _FREE:
+            raise ValueError(
+                f"joint {joint.name!r} on the chain from the root to {end_link!r} is of type {joint.type!r}; the "
+                f"chain's joints must be revolute, continuous, prismatic or fixed (a {joint.type} joint off the "
+                "chain is locked at its zero pose)"
+            )
+        if joint.type != "fixed" and joint.mimic is not None:
+            raise ValueError(
+                f"joint {joint.name!r} on the chain from the root to {end_link!r} mimics joint "
+                f"{joint.mimic.joint!r}; the chain's joints must be independent (a mimic joint off the chain is "
+                "locked, following its master)"
+            )
     _check_numbers(robot)
     return up[::-1]

@@ -126,6 +126,8 @@ def load_checkpoint(path: str | os.PathLike, arm=None, table=None):
                 spec["urdf"],
                 spec["end_link"],
                 root_link=spec["root_link"],
+                lock=spec.get("lock"),
+                home=spec.get("home"),
                 gravity=spec["gravity"],
                 dtype=dtype,
                 device=config.device,

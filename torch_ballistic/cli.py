@@ -66,6 +66,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="what executes the trials: impulse (the chapter's ideal pulse), pulse (equations of motion in "
         "torch), mujoco (MuJoCo), contact (forces on a handle: compliant motion) (default: the preset's)",
     )
+    p.add_argument(
+        "--robot",
+        default=None,
+        help="a real arm from its own URDF, with its workspace: ur5 or panda (needs the extra: pip install -e "
+        '".[robots]"); default: the chapter\'s three-link arm',
+    )
+    p.add_argument("--urdf", default=None, metavar="PATH", help="your own arm: the path of its URDF file")
+    p.add_argument("--end-link", default=None, metavar="NAME", help="with --urdf: the link whose origin is the tip")
+    p.add_argument(
+        "--home",
+        default=None,
+        metavar="Q1,Q2,...",
+        help="with --urdf: the home posture [rad], where the inverse kinematics starts and whose tool orientation "
+        "it keeps (default: all zeros)",
+    )
+    p.add_argument(
+        "--table",
+        default=None,
+        metavar="X0,X1,Y0,Y1,Z",
+        help="the working area [m] in the arm's base frame: x in [X0, X1], y in [Y0, Y1], at height Z",
+    )
     p.add_argument("--trials", type=int, default=None, help="number of trial movements t_max (default: 10000)")
     p.add_argument("--seeds", type=int, default=1, help="seeds per setting, run together as one ensemble")
     p.add_argument("--seed", type=int, default=0, help="seed of the first member (members use seed, seed+1, ...)")
@@ -129,12 +150,25 @@ def _overrides(parser: argparse.ArgumentParser, items: Sequence[str]) -> dict[st
         if key == "preset":
             parser.error("--set preset=... would only relabel the run; choose the experiment with --preset")
         v = _parse_value(value.strip())
-        if key in ("shape", "figures_at") and isinstance(v, int):
+        if key in ("shape", "figures_at", "home") and isinstance(v, (int, float)):
             v = (v,)
-        if key in ("shape", "figures_at", "sigma_out_i") and isinstance(v, list):
+        if key in ("shape", "figures_at", "sigma_out_i", "home", "table") and isinstance(v, list):
             v = tuple(v)
         out[key] = v
     return out
+
+
+def _numbers(parser: argparse.ArgumentParser, option: str, text: str | None, count: int | None = None):
+    """A comma-separated option of numbers as a tuple (None if not given)."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        parser.error(f"{option} expects numbers separated by commas, got {text!r}")
+    if count is not None and len(values) != count:
+        parser.error(f"{option} expects {count} numbers separated by commas, got {len(values)} in {text!r}")
+    return values
 
 
 def _sweeps(parser: argparse.ArgumentParser, items: Sequence[str]) -> tuple[tuple[str, tuple[float, ...]], ...]:
@@ -244,7 +278,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
         t_imported = time.perf_counter()
         if args.resume:
             run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every",
-                           "set", "sweep", "plant")  # fmt: skip
+                           "set", "sweep", "plant", "robot", "urdf", "end_link", "home", "table")  # fmt: skip
             given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
             if not os.path.isfile(args.resume):
                 parser.error(f"--resume: no such checkpoint file {args.resume!r}")
@@ -270,6 +304,11 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
                 dtype=args.dtype,
                 eval_every=args.eval_every,
                 plant=args.plant,
+                robot=args.robot,
+                urdf=args.urdf,
+                end_link=args.end_link,
+                home=_numbers(parser, "--home", args.home),
+                table=_numbers(parser, "--table", args.table, 5),
             )
             fields = {k: v for k, v in fields.items() if v is not None}
             settings = _overrides(parser, args.set)
@@ -285,8 +324,12 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
                 config = TrainConfig.from_dict(over).validate()
             except (ValueError, TypeError) as exc:
                 parser.error(str(exc))
-            name = args.name or f"{args.preset}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
-            trainer = Trainer(config)
+            label = args.preset + (f"-{config.robot}" if config.robot else "")
+            name = args.name or f"{label}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+            try:
+                trainer = Trainer(config)
+            except (ValueError, ImportError) as exc:  # a bad URDF, an unreachable table, a missing extra
+                parser.error(" ".join(str(exc).split()))
             run_dir, lock = new_run_folder(args.logdir, name, trainer.run_id)
         return _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger)
     finally:

@@ -73,6 +73,11 @@ class TrainConfig:
     dtype: str = "float64"
     device: str = "cpu"
     figures_at: tuple[int, ...] = (0, 500)  # trials at which figures are drawn (and at the end)
+    robot: str = ""  # a robot of torch_ballistic.robots ("ur5", "panda") with its workspace; "": the chapter's arm
+    urdf: str = ""  # or the path of your own arm's URDF (its text goes into checkpoints)
+    end_link: str = ""  # the URDF's link whose origin is the tip (default "tip")
+    home: tuple[float, ...] = ()  # your own arm's home posture [rad]: IK starts there, keeps its tool orientation
+    table: tuple[float, ...] = ()  # (x_low, x_high, y_low, y_high, z) [m]: the working area (default: the arm's)
     sweep: tuple[tuple[str, tuple[float, ...]], ...] = ()  # ((field, values), …): one member per setting and seed
 
     def sweeps(self) -> list[tuple[str, tuple[float, ...]]]:
@@ -167,6 +172,26 @@ class TrainConfig:
         need(number(self.force_max) and self.force_max > 0, "force_max", "a finite number > 0 [N]")
         need(isinstance(self.learn_gravity, bool), "learn_gravity", "True or False")
         need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
+        from .robots import ROBOTS
+
+        need(self.robot == "" or self.robot in ROBOTS, "robot", "'' or one of " + ", ".join(map(repr, sorted(ROBOTS))))
+        need(isinstance(self.urdf, str), "urdf", "the path of a URDF file (a str)")
+        need(isinstance(self.end_link, str), "end_link", "a link name (a str)")
+        need(not (self.robot and self.urdf), "urdf", f"'' when robot is given (robot={self.robot!r})")
+        need(not (self.robot and (self.end_link or self.home)), "robot",
+             "'' when end_link or home is given (a named robot brings its own)")  # fmt: skip
+        need(not ((self.end_link or self.home) and not self.urdf), "urdf",
+             "the path of a URDF file when end_link or home is given")  # fmt: skip
+        need(isinstance(self.home, tuple) and all(number(v) for v in self.home), "home",
+             "a tuple of finite joint values [rad]")  # fmt: skip
+        need(
+            isinstance(self.table, tuple)
+            and len(self.table) in (0, 5)
+            and all(number(v) for v in self.table)
+            and (not self.table or (self.table[0] < self.table[1] and self.table[2] < self.table[3])),
+            "table",
+            "(x_low, x_high, y_low, y_high, z) [m] with x_low < x_high and y_low < y_high",
+        )
         need(
             isinstance(self.figures_at, tuple) and all(isinstance(t, int) and t >= 0 for t in self.figures_at),
             "figures_at",
@@ -251,7 +276,7 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"unknown configuration keys {unknown}; valid keys are {sorted(names)}")
         d = dict(d)
-        for key in ("shape", "figures_at"):
+        for key in ("shape", "figures_at", "home", "table"):
             if isinstance(d.get(key), list):
                 d[key] = tuple(d[key])
         if isinstance(d.get("sigma_out_i"), list):

@@ -211,6 +211,8 @@ class TensorBoardLogger:
             if ev.train_velocity_error is not None:
                 wr.add_scalar(f"train/{key}", float(ev.train_velocity_error[k]), t)
             wr.add_scalar("train/skipped", int(ev.skipped[k]), t)
+            if ev.saturated is not None:
+                wr.add_scalar("train/saturated", float(ev.saturated[k]), t)
             for name, values in ev.schedule.items():
                 wr.add_scalar(f"schedule/{name}", float(values[k]), t)
             if ev.quantization_error is not None:

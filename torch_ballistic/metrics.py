@@ -92,13 +92,14 @@ def _check(lattice, arm, what: str) -> tuple[torch.dtype, torch.device]:
 
 
 def _impulse(impulse, w: Tensor, name: str) -> Tensor:
-    """A given A(w_r) of shape (E, R, 3, 3) (or (R, 3, 3) for a single lattice), cast like w (E', R, n)."""
+    """A given A(w_r) of shape (E, R, n, 3) (or (R, n, 3) for a single lattice), cast like w (E', R, n)."""
     if isinstance(impulse, Tensor) and impulse.ndim == 3 and w.shape[0] == 1:
         impulse = impulse.unsqueeze(0)
-    if not isinstance(impulse, Tensor) or tuple(impulse.shape) != (*w.shape[:2], 3, 3):
+    n = w.shape[-1]
+    if not isinstance(impulse, Tensor) or tuple(impulse.shape) != (*w.shape[:2], n, 3):
         got = tuple(impulse.shape) if isinstance(impulse, Tensor) else type(impulse).__name__
         raise ValueError(
-            f"{name}: impulse must be A(w_r) of shape {(*w.shape[:2], 3, 3)} (members, sites, 3, 3); got {got}"
+            f"{name}: impulse must be A(w_r) of shape {(*w.shape[:2], n, 3)} (members, sites, {n}, 3); got {got}"
         )
     return impulse.to(device=w.device, dtype=w.dtype)
 
@@ -106,10 +107,10 @@ def _impulse(impulse, w: Tensor, name: str) -> Tensor:
 @torch.no_grad()
 def impulse_matrices(lattice: ExtendedKohonenMap, arm) -> Tensor:
     """A(w_r) = ``arm.impulse_matrix(w_r)`` for every member and site, in batches of
-    members: (E, R, 3, 3) in the arm's dtype and on its device. Pass it as ``impulse=``
+    members: (E, R, n, 3) in the arm's dtype and on its device. Pass it as ``impulse=``
     to :func:`velocity_error` and :func:`site_errors` to evaluate the arm once for both."""
     dtype, device = _check(lattice, arm, "impulse_matrices")
-    w = lattice.members_view()[0].to(device=device, dtype=dtype)  # (E, R, 3)
+    w = lattice.members_view()[0].to(device=device, dtype=dtype)  # (E, R, n)
     chunk = max(1, ARM_BATCH // w.shape[1])
     out = torch.cat([arm.impulse_matrix(w[e0 : e0 + chunk]) for e0 in range(0, w.shape[0], chunk)])
     return _members_out(lattice, out)
@@ -129,14 +130,15 @@ def velocity_error(
     The pulse response of an arm at rest is linear in τ (v = J M⁻¹ τ), so it is
     evaluated once per site for the unit pulses e_j, giving P(w_r) = J M⁻¹, and
     v = P(w_r) A_r u for all directions from that: 3 instead of ``n_directions``
-    arm evaluations per site.
+    arm evaluations per site.  For an arm of n > 3 joints v = P(w_r) A_r u with
+    P = J M⁻¹ (3 × n), whatever ``impulse`` says: A(w_r) has no inverse there.
 
     Args:
         lattice: the map; its buffers are cast to the arm's dtype and device.
-        arm: provides ``n_joints`` (= 3), ``pulse_response(theta (..., 3), tau
-            (..., 3)) -> (..., 3)`` and optionally ``dtype``, ``device``.
+        arm: provides ``n_joints``, ``pulse_matrix(theta (..., n)) -> (..., 3, n)``
+            or ``pulse_response(theta (..., n), tau (..., n)) -> (..., 3)`` and optionally ``dtype``, ``device``.
         n_directions: the number of unit directions u (at least 64 are recommended).
-        impulse: optionally A(w_r) = ``arm.impulse_matrix(lattice.w)``, (E, R, 3, 3),
+        impulse: optionally A(w_r) = ``arm.impulse_matrix(lattice.w)``, (E, R, n, 3),
             computed already (e.g. for :func:`site_errors` too): then v = A(w_r)⁻¹ A_r u
             by a solve, and the arm is not evaluated again.
 
@@ -163,10 +165,10 @@ def velocity_error(
     means = []
     for e0 in range(0, w.shape[0], chunk):
         w_c, A_c = w[e0 : e0 + chunk], A[e0 : e0 + chunk]
-        if impulse is not None:
+        if impulse is not None and lattice.out_features == 3:
             PA = torch.linalg.solve(impulse[e0 : e0 + chunk], A_c)  # (c, R, 3, 3) A(w_r)⁻¹ A_r
         elif hasattr(arm, "pulse_matrix"):
-            PA = arm.pulse_matrix(w_c) @ A_c  # (c, R, 3, 3) J M⁻¹ A_r
+            PA = arm.pulse_matrix(w_c) @ A_c  # (c, R, 3, 3) J M⁻¹ A_r (A_r: n × 3)
         else:
             PA = arm.pulse_response(w_c[:, :, None, :], pulses).mT @ A_c  # column j of P = P e_j
         D = PA - torch.eye(3, dtype=dtype, device=device)  # (c, R, 3, 3) P A_r − I
@@ -182,9 +184,9 @@ def site_errors(lattice: ExtendedKohonenMap, arm, *, impulse: Tensor | None = No
 
     Args:
         lattice: the map; its buffers are cast to the arm's dtype and device.
-        arm: provides ``n_joints`` (= 3), ``impulse_matrix(theta (..., 3)) ->
-            (..., 3, 3)`` A(θ) = M J⁻¹ and optionally ``dtype``, ``device``.
-        impulse: optionally A(w_r), (E, R, 3, 3), computed already.
+        arm: provides ``n_joints``, ``impulse_matrix(theta (..., n)) ->
+            (..., n, 3)`` A(θ) (M J⁻¹ for n = 3; Jᵀ (J M⁻¹ Jᵀ)⁻¹ for n > 3) and optionally ``dtype``, ``device``.
+        impulse: optionally A(w_r), (E, R, n, 3), computed already.
 
     Returns:
         (E, R) e_r of every member and site ((R,) for a single lattice) [units of A],

@@ -100,8 +100,11 @@ class _Base:
     ) -> None:
         if not isinstance(arm, Arm):
             raise TypeError(f"arm must be a torch_ballistic.Arm, got {type(arm).__name__}")
-        if arm.n_joints != 3:
-            raise ValueError(f"a plant needs an arm of 3 joints (τ = A v with A 3 × 3); this one has {arm.n_joints}")
+        if arm.n_joints < 3:
+            raise ValueError(
+                f"a plant needs an arm of at least 3 joints (the tip velocity has 3 components); this one has "
+                f"{arm.n_joints}"
+            )
         self.arm = arm
         self.pulse_duration = _positive(pulse_duration, "pulse_duration")
         self.hold_time = self.pulse_duration if hold_time is None else _positive(hold_time, "hold_time")
@@ -122,14 +125,47 @@ class _Base:
             f"sensor_noise={self.sensor_noise:g} m/s)"
         )
 
+    saturates = False  # whether the URDF's effort limits bound the commands (the simulated plants)
+    compensates_gravity = False  # whether the robot's own model gravity compensation acts (n > 3)
+
+    @property
+    def effort(self) -> Tensor | None:
+        """(n,) the joints' effort limits [N·m, N] that bound every command's torque, or None
+        (the impulse plant's pulse is instantaneous; an arm whose URDF gives no limits)."""
+        if not hasattr(self, "_effort"):
+            limits = tuple(getattr(self.arm.chain, "effort", ()))
+            bounded = self.saturates and limits and not all(math.isinf(e) for e in limits)
+            self._effort = torch.tensor(limits, dtype=self.arm.dtype, device=self.arm.device) if bounded else None
+            self._effort_np = None if self._effort is None else self._effort.cpu().double().numpy()
+        return self._effort
+
+    def saturated(self, tau: Tensor, tau_hold: Tensor | None = None) -> Tensor:
+        """(...,) whether the pulse's torque τ/Δt + τ_hold exceeds the effort limit of any joint."""
+        effort = self.effort
+        torque = tau / self.pulse_duration + (0.0 if tau_hold is None else tau_hold)
+        if effort is None:
+            return torch.zeros(torque.shape[:-1], dtype=torch.bool, device=torque.device)
+        return (torque.abs() > effort).any(-1)
+
+    def _limited(self, ta: Tensor, hold: Tensor) -> tuple[Tensor, Tensor]:
+        """The pulse and holding torque as the actuators deliver them: τ/Δt + τ_hold and
+        τ_hold clipped to ± the effort limits (unchanged without limits)."""
+        effort = self.effort
+        if effort is None:
+            return ta, hold
+        hold = torch.minimum(torch.maximum(hold, -effort), effort)
+        total = torch.minimum(torch.maximum(ta / self.pulse_duration + hold, -effort), effort)
+        return (total - hold) * self.pulse_duration, hold
+
     def _inputs(self, theta, tau, tau_hold):
-        arm = self.arm
-        named = [(theta, "theta", 3), (tau, "tau", 3)]
+        arm, n = self.arm, self.arm.n_joints
+        named = [(theta, "theta", n), (tau, "tau", n)]
         if tau_hold is not None:
-            named.append((tau_hold, "tau_hold", 3))
+            named.append((tau_hold, "tau_hold", n))
         batch, flat = arm._broadcast(*named)
         th, ta = flat[0], flat[1]
         hold = flat[2] if tau_hold is not None else torch.zeros_like(th)
+        ta, hold = self._limited(ta, hold)
         return batch, th, ta, hold
 
     def _read(self, v: Tensor, noise: Tensor | None) -> Tensor:
@@ -150,10 +186,13 @@ class _Base:
     ) -> Tensor:
         """The tip velocity [m/s] read after a torque pulse.
 
+        The simulated plants clip the torque τ/Δt + τ_hold to the URDF's effort
+        limits (:attr:`effort`).
+
         Args:
-            theta: (..., 3) the configuration the arm rests at [rad].
-            tau: (..., 3) the pulse [N·m·s] (its impulse; torque τ/Δt for Δt).
-            tau_hold: (..., 3) the holding torque during the pulse [N·m] (default 0).
+            theta: (..., n) the configuration the arm rests at [rad].
+            tau: (..., n) the pulse [N·m·s] (its impulse; torque τ/Δt for Δt).
+            tau_hold: (..., n) the holding torque during the pulse [N·m] (default 0).
             noise: standard normal numbers of the reading's shape (see the module).
         Returns:
             (..., 3) the reading; batch shapes broadcast.
@@ -165,7 +204,7 @@ class _Base:
         """The tip velocity [m/s] read after holding τ_hold for T_h from rest.
 
         Args:
-            theta: (..., 3) [rad]; tau_hold: (..., 3) [N·m] (None: no torque).
+            theta: (..., n) [rad]; tau_hold: (..., n) [N·m] (None: no torque).
         Returns:
             (..., 3) the drift reading v_h.
         """
@@ -194,7 +233,7 @@ class ImpulsePlant(_Base):
         return self.arm.pulse_response(th, ta)
 
     def _hold(self, th, hold):
-        return torch.zeros_like(th)
+        return torch.zeros(th.shape[0], 3, dtype=th.dtype, device=th.device)
 
 
 class PulsePlant(_Base):
@@ -204,17 +243,28 @@ class PulsePlant(_Base):
     """
 
     name = "pulse"
+    saturates = True
 
     def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
                  sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:  # fmt: skip
         super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
+        self.compensates_gravity = arm.n_joints > 3
+
+    def _holding(self, hold: Tensor):
+        """τ_hold, plus the model's g(θ) at every stage where the robot compensates gravity."""
+        if not self.compensates_gravity:
+            return hold
+        arm = self.arm
+        return lambda q: hold + arm.gravity_torque(q)
 
     def _pulse(self, th, ta, hold):
-        traj = self.arm.simulate(th, ta, self.pulse_duration, steps_per_pulse=STEPS_PER_PHASE, hold=hold)
+        traj = self.arm.simulate(th, ta, self.pulse_duration, steps_per_pulse=STEPS_PER_PHASE,
+                                 hold=self._holding(hold))  # fmt: skip
         return traj.tip_velocity[traj.pulse_index]
 
     def _hold(self, th, hold):
-        traj = self.arm.simulate(th, torch.zeros_like(th), self.hold_time, steps_per_pulse=STEPS_PER_PHASE, hold=hold)
+        traj = self.arm.simulate(th, torch.zeros_like(th), self.hold_time, steps_per_pulse=STEPS_PER_PHASE,
+                                 hold=self._holding(hold))  # fmt: skip
         return traj.tip_velocity[traj.pulse_index]
 
 
@@ -228,26 +278,28 @@ def _urdf_root(urdf: str) -> str:
     return roots[0] if roots else ""
 
 
-def mujoco_model(arm: Arm, timestep: float):
+def mujoco_model(arm: Arm, timestep: float, compensate_gravity: bool = False):
     """A MuJoCo model of the arm, built by MuJoCo from the arm's URDF.
 
     Bodies without mass or inertia get :data:`NEGLIGIBLE` ones; geoms are dropped,
     joint damping, friction, armature and stiffness set to 0 (the torch model has
     none), and contacts and joint limits disabled (the arm moves freely through the air);
     gravity is the arm's; RK4 with the given step; a site at the end link's origin
-    carries a velocity sensor (``framelinvel``, world frame). Returns
+    carries a velocity sensor (``framelinvel``, world frame). With ``compensate_gravity``
+    every body's weight is cancelled by MuJoCo's gravity compensation (``gravcomp``), as a
+    robot's own controller adds g(θ) to every command. Returns
     (model, qpos addresses, dof addresses) with the addresses in the arm's joint order.
     """
     import mujoco
 
-    root = _urdf_root(arm.urdf)
+    root = _urdf_root(arm.model_urdf)
     if arm.root_link not in ("", root):
         raise ValueError(
             f"the MuJoCo plant simulates the whole URDF from its root link {root!r}, in that link's frame; this "
             f"arm's chain starts at {arm.root_link!r}: give the arm the URDF's root (root_link={root!r}) or a URDF "
             "of the chain alone"
         )
-    spec = mujoco.MjSpec.from_string(arm.urdf)
+    spec = mujoco.MjSpec.from_string(arm.model_urdf)
     for joint in spec.joints:  # the torch model has none of these: neither may MuJoCo
         joint.damping = np.zeros_like(np.asarray(joint.damping, dtype=float))
         joint.stiffness = np.zeros_like(np.asarray(joint.stiffness, dtype=float))
@@ -268,6 +320,8 @@ def mujoco_model(arm: Arm, timestep: float):
             full = np.array(body.fullinertia, dtype=float)
             full[:3] = np.maximum(full[:3], NEGLIGIBLE)
             body.fullinertia = full
+        if compensate_gravity:
+            body.gravcomp = 1.0  # the robot's model compensation: each body's weight cancelled at every step
         if body.name == arm.end_link:
             end = body
     if end is None:
@@ -307,6 +361,7 @@ class MujocoPlant(_Base):
 
     name = "mujoco"
     batch_threshold = 64
+    saturates = True
 
     def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
                  sensor_noise: float = 0.0, generator: torch.Generator | None = None,
@@ -317,7 +372,9 @@ class MujocoPlant(_Base):
         except ImportError as exc:  # pragma: no cover - mujoco is a dependency
             raise ImportError("the 'mujoco' plant needs the mujoco package: pip install mujoco") from exc
         self._mj = mujoco
-        self.model, self._qadr, self._dadr = mujoco_model(arm, self.pulse_duration / STEPS_PER_PHASE)
+        self.compensates_gravity = arm.n_joints > 3
+        self.model, self._qadr, self._dadr = mujoco_model(arm, self.pulse_duration / STEPS_PER_PHASE,
+                                                          compensate_gravity=self.compensates_gravity)  # fmt: skip
         self._data = mujoco.MjData(self.model)
         if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
             raise ValueError(f"threads must be an int >= 1 or None, got {threads!r}")
@@ -383,11 +440,14 @@ class MujocoPlant(_Base):
                 return None
             arrays.append(x.numpy())
         shape = arrays[0].shape
-        if len(shape) != 2 or shape[1] != 3 or shape[0] >= self.batch_threshold or self.arm.dtype is not torch.float64:
+        n = self.arm.n_joints
+        if len(shape) != 2 or shape[1] != n or shape[0] >= self.batch_threshold or self.arm.dtype is not torch.float64:
             return None
         if any(a.shape != shape for a in arrays) or not all(np.isfinite(a).all() for a in arrays):
             return None  # the general path broadcasts, or says what is wrong
         f = arrays[1] / self.pulse_duration + arrays[2] if len(arrays) == 3 else arrays[1]
+        if self.effort is not None:
+            f = np.clip(f, -self._effort_np, self._effort_np)
         return self._read(torch.from_numpy(self._simulate(arrays[0], f, duration)), noise)
 
     def _step_and_read(self, d) -> np.ndarray:

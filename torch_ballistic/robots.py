@@ -118,3 +118,36 @@ def robot(
                         device=device)  # fmt: skip
     x0, x1, y0, y1, z = spec.table
     return arm, Table(x=(x0, x1), y=(y0, y1), z=z)
+
+
+def arm_and_table(config) -> tuple[Arm, Table]:
+    """The arm and table a :class:`~torch_ballistic.config.TrainConfig` names.
+
+    ``robot`` gives a robot of :data:`ROBOTS` with its workspace; ``urdf`` (with
+    ``end_link``, ``home``) your own arm; neither the chapter's arm.  ``table``
+    (x_low, x_high, y_low, y_high, z), if given, replaces the working area; it is
+    refused unless every point of it is within reach.
+
+    Raises:
+        ValueError: for a bad URDF or an unreachable table (saying what was wrong).
+        MissingRobotData: for a named robot without ``example-robot-data``.
+    """
+    dtype, device = getattr(torch, config.dtype), config.device
+    if config.robot:
+        arm, table = robot(config.robot, dtype=dtype, device=device)
+    elif config.urdf:
+        arm = Arm.from_urdf(config.urdf, config.end_link or "tip", dtype=dtype, device=device)
+        home = config.home or ((0.0,) * arm.n_joints if arm.n_joints > 3 else ())
+        if home:
+            arm = Arm(arm.urdf, arm.end_link, home=home, dtype=dtype, device=device)
+        table = None
+    else:
+        arm, table = Arm.default(dtype=dtype, device=device), Table()
+    if config.table:
+        x0, x1, y0, y1, z = config.table
+        table = Table(x=(x0, x1), y=(y0, y1), z=z)
+    if table is None:
+        raise ValueError("an arm of your own needs its working area: table=(x_low, x_high, y_low, y_high, z) [m]")
+    if config.robot or config.urdf or config.table:
+        table = Table(x=table.x, y=table.y, z=table.z, arm=arm)  # refuses a table not all within reach
+    return arm, table

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from .arm import Arm, Table
+from .chain import read_urdf
 from .checkpoints import load_checkpoint, save_checkpoint, write_json_atomic
 from .config import PRESETS, TrainConfig, config_for
 from .lattice import ExtendedKohonenMap
@@ -153,6 +154,8 @@ class Evaluation:
     force_error: torch.Tensor | None = None  # (E,) ⟨‖f − f_d‖⟩ / F_max
     zero_force_error: torch.Tensor | None = None  # (E,) ⟨‖f₀‖⟩ [N] holding g_r
     path_forces: torch.Tensor | None = None  # (E, P, 3) forces along the compliant path [N] (figure trials)
+    saturated: torch.Tensor | None = None  # (E,) fraction of the trials since the last one whose command hit an
+    # effort limit (a simulated plant on an arm whose URDF gives limits; else None)
 
     MEASURES: ClassVar[tuple[str, ...]] = (
         "velocity_error", "force_error", "zero_force_error", "quantization_error", "topographic_error",
@@ -200,6 +203,8 @@ def _arm_spec(arm: Arm) -> dict[str, Any]:
         "urdf": arm.urdf,
         "end_link": arm.end_link,
         "root_link": arm.root_link,
+        "lock": dict(arm.lock),
+        "home": None if arm.home is None else [float(x) for x in arm.home.tolist()],
         "gravity": [float(g) for g in arm.gravity.tolist()],
         "analytic_ik": arm._ik is not None,
     }
@@ -226,6 +231,7 @@ class _Statistics:
     since_eval: torch.Tensor  # (E,) Σ ‖v − u‖ since the last evaluation
     since_count: int = 0  # … over this many trials
     counted_until: int = 0
+    since_saturated: torch.Tensor | None = None  # (E,) trials since the last evaluation whose command saturated
 
 
 class Trainer:
@@ -261,7 +267,12 @@ class Trainer:
         config = self.config
         self.dtype = getattr(torch, config.dtype)
         self.device = torch.device(config.device)
-        self.arm = arm if arm is not None else Arm.default(dtype=self.dtype, device=self.device)
+        if arm is None:
+            from .robots import arm_and_table
+
+            arm, default_table = arm_and_table(config)
+            table = table if table is not None else default_table
+        self.arm = arm
         if self.arm.dtype != self.dtype or self.arm.device != self.device:
             raise ValueError(
                 f"the arm is {self.arm.dtype} on {self.arm.device} but the configuration asks for "
@@ -270,6 +281,12 @@ class Trainer:
         self.table = table if table is not None else Table()
         self.plant = make_plant(config.plant, self.arm, pulse_duration=config.pulse_duration,
                                 hold_time=config.hold_time, sensor_noise=config.sensor_noise)  # fmt: skip
+        if config.learn_gravity and self.arm.n_joints != 3:
+            raise ValueError(
+                f"learn_gravity needs an arm of 3 joints: the tip's drift shows only 3 of the {self.arm.n_joints} "
+                "holding-torque components (an arm of more joints is held by its own model compensation on the "
+                "simulated plants)"
+            )
         self.linear = config.plant == "impulse" and config.sensor_noise == 0  # v = P τ: trials in compiled stretches
         self.contact = config.plant == "contact"  # the compliant-motion task: B_r ≈ Jᵀ, forces
         self.error_key = "force_error" if self.contact else "velocity_error"  # the main measure's history key
@@ -296,6 +313,9 @@ class Trainer:
             skipped=torch.zeros(E, dtype=torch.long, device=self.device),
             since_eval=torch.zeros(E, dtype=self.dtype, device=self.device),
         )
+        self.saturating = getattr(self.plant, "effort", None) is not None  # commands clipped to effort limits
+        if self.saturating:
+            self._stats.since_saturated = torch.zeros(E, dtype=self.dtype, device=self.device)
         self._pending_eval = False  # an evaluation is due at this trial
         self.diverged = torch.zeros(E, dtype=torch.bool, device=self.device)  # members whose lattice blew up
         self._any_diverged = False
@@ -367,7 +387,10 @@ class Trainer:
             return
         k0, k1 = st.counted_until - b.start, self.trial - b.start
         scale = 1.0 / self.config.force_max if self.contact else 1.0
-        st.since_eval += (b.data["v"][k0:k1] - b.data["u"][k0:k1]).norm(dim=-1).sum(0) * scale
+        errors = (b.data["v"][k0:k1] - b.data["u"][k0:k1]).norm(dim=-1) * scale  # (k, E)
+        # added trial after trial (a sequential scan), so that the sum does not depend on where a
+        # checkpoint split the block: a resumed run's statistics equal the uninterrupted run's
+        st.since_eval = torch.cat([st.since_eval[None], errors]).cumsum(0)[-1]
         st.since_count += k1 - k0
         st.skipped += (b.data["skipped"][k0:k1] & ~self.diverged).sum(0)  # a frozen member's trials are no skips
         st.counted_until = self.trial
@@ -559,6 +582,9 @@ class Trainer:
             ev.train_velocity_error = None if first else st.since_eval / max(st.since_count, 1)
             if ev.train_velocity_error is not None and self._any_diverged:
                 ev.train_velocity_error = ev.train_velocity_error.masked_fill(self.diverged, float("nan"))
+            if self.saturating:
+                ev.saturated = None if first else st.since_saturated / max(st.since_count, 1)
+                st.since_saturated = torch.zeros_like(st.since_saturated)
             st.since_eval, st.since_count = torch.zeros_like(st.since_eval), 0
             self._record(ev)
             self._pending_eval = False
@@ -647,6 +673,8 @@ class Trainer:
             lat.update_gravity_(theta, v_h, hold_time=plant.hold_time, eps_out=p["eps_out"],
                                 sigma_out=p["sigma_out"])  # fmt: skip
         tau = self._guard(lat(theta, u))
+        if self.saturating:
+            self._stats.since_saturated += plant.saturated(tau, tau_hold)
         v = self._guard(plant.pulse(theta, tau, tau_hold, noise=None if noise is None else noise[:, 0]))
         skipped = lat.update_(theta, u, tau, v, **self._frozen(par))  # validates the reading
         return v, skipped
@@ -663,6 +691,7 @@ class Trainer:
                 "site_error_mean": ev.site_errors.mean(-1).tolist(),
                 "site_error_max": ev.site_errors.amax(-1).tolist(),
                 "train_velocity_error": listed(ev.train_velocity_error),
+                "saturated": listed(ev.saturated),
                 "skipped": ev.skipped.tolist(),
             }
         )
@@ -689,6 +718,7 @@ class Trainer:
             "skipped": st.skipped.clone(),
             "since_eval": st.since_eval.clone(),
             "since_count": st.since_count,
+            "since_saturated": None if st.since_saturated is None else st.since_saturated.clone(),
             "pending_eval": self._pending_eval,
             "history": [dict(h) for h in self.history],
             "diverged": self.diverged.clone(),
@@ -702,8 +732,14 @@ class Trainer:
             raise ValueError(f"not a torch_ballistic trainer state: missing {missing}")
         if TrainConfig.from_dict(state["config"]) != self.config:
             raise ValueError("the state was saved with another configuration than this trainer's")
-        for what, spec in (("arm", _arm_spec(self.arm)), ("table", _table_spec(self.table))):
-            if state[what] != spec:
+        saved_arm = state["arm"]
+        if isinstance(saved_arm, dict):  # states of arms without lock or home, URDF text with its declaration
+            saved_arm = {"lock": {}, "home": None, **saved_arm}
+            if isinstance(saved_arm.get("urdf"), str):
+                saved_arm["urdf"] = read_urdf(saved_arm["urdf"])
+        for what, saved, spec in (("arm", saved_arm, _arm_spec(self.arm)),
+                                  ("table", state["table"], _table_spec(self.table))):  # fmt: skip
+            if saved != spec:
                 raise ValueError(f"the state was saved with another {what} than this trainer's")
         trial = int(state["trial"])
         if not 0 <= trial <= self.config.trials:
@@ -741,6 +777,11 @@ class Trainer:
             since_count=int(state["since_count"]),
             counted_until=trial,
         )
+        if self.saturating:
+            sat = state.get("since_saturated")
+            ok = isinstance(sat, torch.Tensor) and tuple(sat.shape) == (E,)
+            self._stats.since_saturated = (sat.to(self.device, self.dtype).clone() if ok
+                                           else torch.zeros(E, dtype=self.dtype, device=self.device))  # fmt: skip
         self._pending_eval = bool(state["pending_eval"])
         diverged = state.get("diverged")
         self.diverged = torch.zeros(E, dtype=torch.bool, device=self.device)
