@@ -47,3 +47,23 @@ def test_bench_training_rows():
     ).stdout  # fmt: skip
     row = json.loads(out.strip().splitlines()[-1])
     assert row["us_per_trial"] > 0 and row["equals_dry_run"]
+
+
+@pytest.mark.slow
+def test_bench_robots_reports_ratios():
+    from torch_ballistic import robots
+
+    try:
+        robots.robot_file("ur5")
+    except robots.MissingRobotData:
+        pytest.skip("example-robot-data is not installed")
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "bench" / "bench_robots.py"), "--json", "--repeat", "1", "--trials", "300",
+         "--arms", "chapter,ur5"],
+        capture_output=True, text=True, check=True, cwd=ROOT,
+    ).stdout  # fmt: skip
+    summary = json.loads(out)["summary"]
+    assert summary["chapter"]["joints"] == 3 and summary["ur5"]["joints"] == 6
+    assert summary["chapter"]["loop_ratio"] == 1.0
+    ur5 = summary["ur5"]
+    assert ur5["loop_ratio"] == ur5["loop_us_per_trial"] / summary["chapter"]["loop_us_per_trial"] > 0

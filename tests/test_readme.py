@@ -31,6 +31,7 @@ def test_two_setup_commands():
     assert commands[1].endswith("python -m pytest")
     ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
     assert "pip install --quiet torch==2.13.0" in ci and "python -m pytest" in ci
+    assert '".[test,robots' in commands[1] and '".[test,robots' in ci  # the robots' tests run in CI too
 
 
 def test_plant_example_runs(capsys):
@@ -43,3 +44,23 @@ def test_plant_example_runs(capsys):
     assert namespace["v"].shape == (3,)
     out = capsys.readouterr().out
     assert "tensor(" in out
+
+
+def test_your_own_arm_example_runs(capsys):
+    import pytest
+
+    from torch_ballistic import robots
+
+    try:
+        robots.robot_file("panda")
+    except robots.MissingRobotData:
+        pytest.skip("example-robot-data is not installed")
+    blocks = re.findall(r"```python\n(.*?)```", README, re.S)
+    code = next(b for b in blocks if "tb.robot(" in b)
+    namespace: dict = {}
+    exec(compile(code, "README your-own-arm example", "exec"), namespace)
+    assert namespace["A"].shape == (4, 7, 3)
+    trainer = namespace["trainer"]
+    assert trainer.lattice.A.shape == (1, 360, 6, 3)
+    assert trainer.history[-1]["velocity_error"][0] < trainer.history[0]["velocity_error"][0] / 5
+    assert "tensor(" in capsys.readouterr().out
