@@ -130,7 +130,7 @@ def test_robot_by_name_and_errors(monkeypatch):
         raise robots.metadata.PackageNotFoundError(name)
 
     monkeypatch.setattr(robots.metadata, "distribution", missing)
-    with pytest.raises(robots.MissingRobotData, match=r"pip install example-robot-data.*\[robots\]"):
+    with pytest.raises(robots.MissingRobotData, match=r'pip install example-robot-data \(the extra "robots"'):
         tb.robot("ur5")
 
 
@@ -222,8 +222,8 @@ def test_train_py_with_a_robot_and_with_bad_arms(tmp_path, capsys):
     for argv, message in (
         (["--robot", "kuka"], "one of 'panda', 'ur5', got 'kuka'"),
         (["--robot", "ur5", "--table", "0.3,2.5,-0.2,0.2,0.15"], "not all within reach"),
-        (["--urdf", str(tmp_path / "none.urdf")], "neither"),
-        (["--robot", "ur5", "--home", "0,0,0,0,0,0"], "robot must be"),
+        (["--robot", "ur5", "--home", "0,0,0,0,0,0"], "brings its own URDF, end link and home posture"),
+        (["--urdf", str(tmp_path / "none.urdf"), "--table", "0,1,0,1,0"], "urdf: no such file"),
     ):
         capsys.readouterr()
         with pytest.raises(SystemExit) as exc:

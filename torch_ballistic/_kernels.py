@@ -365,8 +365,8 @@ def update_scalars(w, A, theta, u, tau, v, eps, eps_out, sigma, sigma_out, shape
 @jit
 def forward(w, A, theta, u, tau_out):
     """τ = A_s u (13.4) for theta (E|1, B, n), u (E|1, B|1, k) into tau_out (E, B, m);
-    returns False (and writes nothing) if θ is not finite."""
-    if not all_finite(theta):
+    returns False (and writes nothing) if θ or u is not finite."""
+    if not (all_finite(theta) and all_finite(u)):
         return False
     E, B, m = tau_out.shape
     k = u.shape[2]

@@ -28,7 +28,18 @@ import pytorch_kinematics as pk
 import torch
 
 from . import dynamics
-from .chain import Chain, joint_axes, locked_urdf, parse_urdf, quiet_parser, read_urdf, serial_path, tip_jacobian
+from .chain import (
+    Chain,
+    joint_axes,
+    locked_urdf,
+    parse_urdf,
+    quiet_parser,
+    read_urdf,
+    serial_path,
+    serial_urdf,
+    tip_jacobian,
+)
+from .lattice import available_device
 
 __all__ = ["Arm", "Table", "DEFAULT_GRAVITY"]
 
@@ -98,6 +109,10 @@ class Arm:
 
     Attributes:
         urdf: the URDF text the arm was built from.
+        model_urdf: the URDF every model of the arm is built from (this one's
+            kinematics, the MuJoCo plant's model): ``urdf`` with the joints off
+            the chain locked, visuals and collisions dropped, internal entities
+            expanded and any DOCTYPE dropped (:func:`~torch_ballistic.chain.locked_urdf`).
         end_link: name of the link whose origin is the end effector ("tip").
         root_link: name of the chain's first link ("" for the URDF's root).
         chain: the chain description from ``root_link`` to ``end_link``, in
@@ -127,17 +142,19 @@ class Arm:
             ValueError: naming the problem and the offending link or joint, for a
                 URDF that does not describe a serial chain from ``root_link`` to
                 ``end_link`` with finite numbers and masses (see
-                :meth:`Chain.from_urdf <torch_ballistic.chain.Chain.from_urdf>`).
+                :meth:`Chain.from_urdf <torch_ballistic.chain.Chain.from_urdf>`);
+                a ``device`` this machine does not have (the message says which
+                it has), before any tensor is made.
         """
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+        self.device = available_device(device)
         urdf = read_urdf(urdf)
         self.urdf = urdf
         self.end_link = end_link
         self.root_link = root_link
         self.lock = {str(k): float(v) for k, v in (lock or {}).items()}
         self.dtype = dtype
-        self.device = torch.device(device)
         # The URDF the models are built from: joints off the chain locked, meshes dropped.
         self.model_urdf = locked_urdf(urdf, end_link, root_link, self.lock)
         urdf = self.model_urdf
@@ -152,8 +169,9 @@ class Arm:
 
         # pytorch-kinematics parses URDF numbers in float32 and cannot build a
         # SerialChain from a chain already moved to float64: build, then move.
+        # It is given the chain alone: it copies every link below each chain frame.
         with quiet_parser():
-            pk_chain = pk.build_serial_chain_from_urdf(urdf, end_link, root_link)
+            pk_chain = pk.build_serial_chain_from_urdf(serial_urdf(urdf, links), end_link, root_link)
         frames = pk_chain._serial_frames
         if [f.name.strip("\n") for f in frames] != list(self.chain.frame_names):
             raise RuntimeError(
@@ -217,7 +235,8 @@ class Arm:
             end_link: the link whose frame origin is the end effector.
             root_link: first link of the chain (default: the URDF's root).
             gravity: (3,) [m/s²] in the root frame; ``(0, 0, 0)`` switches it off.
-            dtype, device: of all tensors.  pytorch-kinematics reads URDF
+            dtype, device: of all tensors; the device is the CPU or, where CUDA
+                is available, a CUDA device.  pytorch-kinematics reads URDF
                 numbers in float32; the arm rebuilds the joint origins and axes
                 from the URDF text in its own dtype, so a float64 arm is exact
                 (for the pytorch-kinematics layouts it knows; otherwise the
@@ -232,8 +251,14 @@ class Arm:
                 ``root_link``; a non-finite number (nan, inf) in an
                 ``<origin xyz/rpy>``, ``<axis>``, ``<mass>`` or ``<inertia>``;
                 a negative mass; a zero axis; an inertia tensor that is not
-                symmetric positive semidefinite; a chain without a movable
-                joint or without masses, or a link with mass off the chain.
+                symmetric positive semidefinite, or whose principal moments
+                break the triangle inequality; a chain without a movable joint
+                or without masses, or a link with mass off the chain; an
+                external DTD or entity; a URDF beyond the size limits
+                (:data:`~torch_ballistic.chain.MAX_URDF_SIZE`,
+                :data:`~torch_ballistic.chain.MAX_URDF_LINKS`,
+                :data:`~torch_ballistic.chain.MAX_CHAIN_LINKS`); a ``device``
+                this machine does not have.
         """
         return cls(urdf, end_link, root_link=root_link, lock=lock, home=home, gravity=gravity, dtype=dtype,
                    device=device)  # fmt: skip

@@ -16,6 +16,12 @@
   chain made fixed at their locked values (a gripper's fingers, say) and
   without visuals and collisions.  The links with mass that hang from a chain
   link through fixed joints are that link's rigid payload.
+- A URDF with a ``<!DOCTYPE>`` is read with its internal entities expanded
+  (``<!ENTITY len "0.75">`` and ``&len;``) and its DOCTYPE dropped, the text
+  every model is built from; external entities and DTDs (``SYSTEM``,
+  ``PUBLIC``) are refused, never opened.  A URDF is at most
+  :data:`MAX_URDF_SIZE` long with at most :data:`MAX_URDF_LINKS` links and as
+  many joints, and a chain of at most :data:`MAX_CHAIN_LINKS` links.
 
 Indices: F frames ``k = 0 … F−1`` (frame 0 is the root link, frame F−1 the end
 link, the parent of frame k is frame k−1); n degrees of freedom ``j``; L bodies
@@ -30,6 +36,7 @@ import math
 import os
 import re
 import xml.etree.ElementTree as ET
+import xml.parsers.expat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -38,11 +45,36 @@ import numpy as np
 import torch
 from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
-__all__ = ["Body", "Chain", "joint_axes", "point_jacobian", "tip_jacobian", "read_urdf", "locked_urdf"]
+__all__ = [
+    "Body",
+    "Chain",
+    "joint_axes",
+    "point_jacobian",
+    "tip_jacobian",
+    "read_urdf",
+    "locked_urdf",
+    "MAX_URDF_SIZE",
+    "MAX_URDF_LINKS",
+    "MAX_CHAIN_LINKS",
+]
+
+MAX_URDF_SIZE = 10_000_000
+"""The largest URDF read: bytes of a file or of bytes, characters of text (after its entities
+are expanded). Robot files are a few hundred kB at most."""
+
+MAX_URDF_LINKS = 1000
+"""The most links, and the most joints, of a URDF (the Panda's has 12 links).  Reading a URDF
+takes time that grows faster than its number of links: pytorch-kinematics took 90 s for 20 000."""
+
+MAX_CHAIN_LINKS = 100
+"""The most links of the chain from the root to the end link, both included (the Panda's has 10).
+pytorch-kinematics builds a chain in time quadratic in its length (seconds for 100 links) and
+fails beyond about 170."""
 
 _JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed", "floating", "planar")
 _MOVABLE = ("revolute", "continuous", "prismatic")
 _FREE = ("floating", "planar")
+_TRIANGLE_TOLERANCE = 1e-9  # of the largest principal moment: room for the rounding of eigvalsh and of URDF numbers
 
 
 class Body(NamedTuple):
@@ -243,9 +275,14 @@ class Chain:
                 root link; a non-finite number in an ``<origin xyz/rpy>``,
                 ``<axis>``, ``<mass>`` or ``<inertia>``; a negative mass; a zero
                 axis; an inertia tensor that is not symmetric positive
-                semidefinite; a nan, negative effort or lower > upper in a chain
-                joint's ``<limit>``; a ``lock`` that names no joint off the
-                chain; a chain without a movable joint or without masses.
+                semidefinite, or whose principal moments break the triangle
+                inequality (I1 + I2 >= I3); a nan, negative effort or lower >
+                upper in a chain joint's ``<limit>``; a ``lock`` that names no
+                joint off the chain; a chain without a movable joint or without
+                masses; an external DTD or entity (never opened); text longer
+                than :data:`MAX_URDF_SIZE`, more than :data:`MAX_URDF_LINKS`
+                links or joints, or a chain of more than
+                :data:`MAX_CHAIN_LINKS` links.
         """
         robot = parse_urdf(locked_urdf(urdf, end_link, root_link, lock))
         return cls._from_robot(robot, serial_path(robot, end_link, root_link), dtype=dtype, device=device)
@@ -351,7 +388,8 @@ class Chain:
 def _link_mass(link) -> tuple[float, np.ndarray, np.ndarray] | None:
     """(mass [kg], com (3,) [m], inertia (3, 3) about the com in link axes [kg·m²]) of a link; None without mass.
 
-    ValueError for an inertia tensor that is not symmetric positive semidefinite.
+    ValueError for an inertia tensor that is not symmetric positive semidefinite, or whose principal moments
+    break the triangle inequality (I1 + I2 >= I3, to :data:`_TRIANGLE_TOLERANCE` of the largest).
     """
     inertial = link.inertial
     if inertial is None or inertial.mass is None or float(inertial.mass) == 0.0:
@@ -359,11 +397,16 @@ def _link_mass(link) -> tuple[float, np.ndarray, np.ndarray] | None:
     xyz = inertial.origin.xyz if inertial.origin is not None and inertial.origin.xyz else [0, 0, 0]
     rpy = inertial.origin.rpy if inertial.origin is not None and inertial.origin.rpy else [0, 0, 0]
     inertia = np.array(inertial.inertia.to_matrix() if inertial.inertia else np.zeros((3, 3)), dtype=float)
-    if not (
-        np.allclose(inertia, inertia.T) and np.linalg.eigvalsh(inertia).min() >= -1e-12 * max(1.0, abs(inertia).max())
-    ):
+    low, mid, high = (float(v) for v in np.linalg.eigvalsh(inertia))
+    if not (np.allclose(inertia, inertia.T) and low >= -1e-12 * max(1.0, abs(inertia).max())):
         raise ValueError(
             f"link {link.name!r} has an inertia tensor that is not symmetric positive semidefinite: {inertia.tolist()}"
+        )
+    if low + mid < high - _TRIANGLE_TOLERANCE * high:
+        raise ValueError(
+            f"link {link.name!r} has an inertia tensor whose principal moments {low:.6g}, {mid:.6g}, {high:.6g} "
+            f"[kg·m²] break the triangle inequality: {low:.6g} + {mid:.6g} < {high:.6g}; the moments of a rigid "
+            f"body satisfy I1 + I2 >= I3 for each of them (MuJoCo refuses such a body): {inertia.tolist()}"
         )
     rot = rpy_matrix(rpy)
     return float(inertial.mass), np.asarray(xyz, dtype=float), rot @ inertia @ rot.T
@@ -497,10 +540,13 @@ def read_urdf(source: str | bytes | os.PathLike) -> str:
             (str or ``os.PathLike``) of a URDF file.
     Raises:
         ValueError: for a str that is neither URDF text nor the path of a file,
-            bytes without ``<robot``, or bytes that do not decode.
+            bytes without ``<robot``, bytes that do not decode, or a URDF
+            longer than :data:`MAX_URDF_SIZE` (a file's size is checked before
+            it is read).
         TypeError: for anything else.
     """
     if isinstance(source, (bytes, bytearray, memoryview)):
+        _check_size(len(source), "the URDF bytes", "bytes")
         text = _decode(bytes(source), "the URDF bytes")
         if "<robot" not in text:
             raise ValueError(f"urdf bytes must be URDF text (containing '<robot'); got {bytes(source)[:80]!r}")
@@ -512,11 +558,22 @@ def read_urdf(source: str | bytes | os.PathLike) -> str:
                 f"urdf must be URDF text (containing '<robot') or the path of a URDF file; "
                 f"got {str(source)[:80]!r}, which is neither"
             )
+        _check_size(os.path.getsize(path), f"the URDF file {path!r}", "bytes")
         with open(path, "rb") as f:
-            return _without_declaration(_decode(f.read(), f"the URDF file {path!r}"))
+            return _without_declaration(_decode(f.read(MAX_URDF_SIZE + 1), f"the URDF file {path!r}"))
     if not isinstance(source, str):
         raise TypeError(f"urdf must be a str, bytes or a path, got {type(source).__name__}")
+    _check_size(len(source), "the URDF text", "characters")
     return _without_declaration(source)
+
+
+def _check_size(size: int, what: str, unit: str) -> None:
+    """ValueError for a URDF longer than :data:`MAX_URDF_SIZE`."""
+    if size > MAX_URDF_SIZE:
+        raise ValueError(
+            f"{what}: {size} {unit}, more than the {MAX_URDF_SIZE} a URDF may have (MAX_URDF_SIZE; robot files are "
+            "a few hundred kB at most)"
+        )
 
 
 def _decode(data: bytes, what: str) -> str:
@@ -540,6 +597,102 @@ def _without_declaration(text: str) -> str:
     return _DECLARATION.sub("", text, count=1).lstrip("\ufeff")
 
 
+def _scan(text: str, count: bool) -> None:
+    """One expat pass over URDF text, reading nothing outside it: ValueError for a DOCTYPE that names an
+    external DTD, or an entity that is not given in the text (``SYSTEM``/``PUBLIC`` ids, unparsed entities);
+    with ``count``, for more than :data:`MAX_URDF_LINKS` links or joints (the pass stops at the first one
+    over, so that a huge URDF is refused at once)."""
+
+    def doctype(name, system_id, public_id, has_internal_subset):
+        if system_id is not None or public_id is not None:
+            ids = _external_ids(public_id, system_id)
+            raise ValueError(
+                f"the URDF's <!DOCTYPE {name}> names the external DTD {ids}; only entities given in the URDF "
+                'itself (<!DOCTYPE robot [<!ENTITY name "value">]>) are expanded, no file or address is opened'
+            )
+
+    def entity(name, is_parameter, value, base, system_id, public_id, notation):
+        if value is None:
+            ids = _external_ids(public_id, system_id)
+            raise ValueError(
+                f"the URDF declares the external {'parameter ' if is_parameter else ''}entity {name!r} ({ids}); only "
+                'entities given in the URDF itself (<!ENTITY name "value">) are expanded, no file or address is '
+                "opened"
+            )
+
+    depth = 0
+    counts = {"link": 0, "joint": 0}
+
+    def start(tag, attributes):
+        nonlocal depth
+        depth += 1
+        if depth == 2 and tag in counts:
+            counts[tag] += 1
+            if counts[tag] > MAX_URDF_LINKS:
+                raise ValueError(
+                    f"the URDF has more than {MAX_URDF_LINKS} {tag}s; at most {MAX_URDF_LINKS} links and "
+                    f"{MAX_URDF_LINKS} joints (MAX_URDF_LINKS) are read"
+                )
+
+    def end(tag):
+        nonlocal depth
+        depth -= 1
+
+    parser = xml.parsers.expat.ParserCreate()
+    parser.StartDoctypeDeclHandler = doctype
+    parser.EntityDeclHandler = entity
+    if count:
+        parser.StartElementHandler = start
+        parser.EndElementHandler = end
+    parser.SetParamEntityParsing(xml.parsers.expat.XML_PARAM_ENTITY_PARSING_NEVER)
+    try:
+        parser.Parse(text, True)
+    except xml.parsers.expat.ExpatError as exc:
+        raise ValueError(f"could not parse the URDF: {exc}") from exc
+
+
+def _external_ids(public_id: str | None, system_id: str | None) -> str:
+    """``PUBLIC '…' SYSTEM '…'`` of an external DTD or entity, as far as given."""
+    return " ".join(f"{kind} {value!r}" for kind, value in (("PUBLIC", public_id), ("SYSTEM", system_id)) if value)
+
+
+def _resolved(urdf: str) -> str:
+    """URDF text with its internal entities expanded and its DOCTYPE dropped (the text itself when it has no
+    DOCTYPE): what pytorch-kinematics and MuJoCo, which read no DTD, are given."""
+    if "<!DOCTYPE" not in urdf:
+        return urdf
+    text = ET.tostring(_xml(urdf, count=True), encoding="unicode")
+    _check_size(len(text), "the URDF text with its entities expanded", "characters")
+    return text
+
+
+def serial_urdf(urdf: str, links: Sequence[str]) -> str:
+    """The URDF of the chain ``links`` alone (from :func:`serial_path`): their ``<link>`` elements and the
+    joints between them, nothing else; the text itself when it has no other link or joint.
+
+    What pytorch-kinematics builds the arm's kinematics from: it copies every link below each frame of the
+    chain, in time that grows with the product of the chain's length and the links below it.
+    """
+    root = _xml(urdf)
+    on_chain = set(links)
+    kept = [
+        element
+        for element in root
+        if (element.tag == "link" and element.get("name") in on_chain)
+        or (element.tag == "joint" and _child_link(element) in on_chain and _child_link(element) != links[0])
+    ]
+    if len(kept) == sum(1 for element in root if element.tag in ("link", "joint")):
+        return urdf
+    serial = ET.Element(root.tag, root.attrib)
+    serial.extend(kept)
+    return ET.tostring(serial, encoding="unicode")
+
+
+def _child_link(joint: ET.Element) -> str | None:
+    child = joint.find("child")
+    return None if child is None else child.get("link")
+
+
 def locked_urdf(urdf: str, end_link: str, root_link: str = "", lock: Mapping[str, float] | None = None) -> str:
     """The URDF with every movable joint off the chain from ``root_link`` to ``end_link`` made
     fixed at its locked value, and visuals and collisions dropped.
@@ -554,7 +707,9 @@ def locked_urdf(urdf: str, end_link: str, root_link: str = "", lock: Mapping[str
     chain link they hang from (:meth:`Chain.from_urdf`).  Meshes are never
     opened.  The text comes back unchanged when there is nothing to change;
     otherwise rewritten, without its XML declaration and comments outside
-    ``<robot>``.
+    ``<robot>``.  Text with a ``<!DOCTYPE>`` always comes back rewritten: its
+    internal entities expanded, the DOCTYPE dropped (external DTDs and
+    entities are refused).
 
     Args:
         urdf: URDF text.
@@ -569,6 +724,7 @@ def locked_urdf(urdf: str, end_link: str, root_link: str = "", lock: Mapping[str
             the chain whose master is not a locked joint (unless ``lock`` names
             it), or mimic joints that mimic each other in a cycle.
     """
+    urdf = _resolved(urdf)
     robot = parse_urdf(urdf)
     links = serial_path(robot, end_link, root_link)
     joints = {joint.name: joint for joint in robot.joints}
@@ -685,11 +841,16 @@ def _numbers(values) -> str:
     return " ".join(repr(float(v)) for v in values)
 
 
-def _xml(urdf: str) -> ET.Element:
-    """The ``<robot>`` element of URDF text (comments kept); ValueError if it does not parse."""
+def _xml(urdf: str, *, count: bool = False) -> ET.Element:
+    """The ``<robot>`` element of URDF text (comments kept, internal entities expanded); ValueError if it does
+    not parse, or if it names an external DTD or entity; with ``count``, if it has more than
+    :data:`MAX_URDF_LINKS` links or joints."""
+    text = _without_declaration(urdf)
+    if count or "<!DOCTYPE" in text:
+        _scan(text, count)
     parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
     try:
-        return ET.fromstring(_without_declaration(urdf), parser=parser)
+        return ET.fromstring(text, parser=parser)
     except ET.ParseError as exc:
         raise ValueError(f"could not parse the URDF: {exc}") from exc
 
@@ -712,17 +873,26 @@ def quiet_parser():
 def parse_urdf(urdf: str) -> URDF:
     """Parse URDF text (pytorch-kinematics' parser); ValueError if it does not parse.
 
-    An XML declaration is dropped first.  A ``<limit>`` without ``lower`` or
-    ``upper`` has that attribute None (the parser's default would be 0).
+    An XML declaration is dropped first, internal entities are expanded (and
+    the DOCTYPE dropped).  A ``<limit>`` without ``lower`` or ``upper`` has
+    that attribute None (the parser's default would be 0).
+
+    Raises:
+        ValueError: for text that does not parse; an external DTD or entity
+            (never opened); text longer than :data:`MAX_URDF_SIZE`, or more
+            than :data:`MAX_URDF_LINKS` links or joints (checked before
+            pytorch-kinematics parses it).
     """
-    text = _without_declaration(urdf)
+    _check_size(len(urdf), "the URDF text", "characters")
+    text = _resolved(_without_declaration(urdf))
+    root = _xml(text, count=True)
     try:
         with quiet_parser():
             robot = URDF.from_xml_string(text)
     except Exception as exc:  # the parser raises many kinds of errors
         raise ValueError(f"could not parse the URDF: {exc}") from exc
     given = {}
-    for element in _xml(text):
+    for element in root:
         limit = element.find("limit") if element.tag == "joint" else None
         if limit is not None:
             given[element.get("name")] = limit.attrib
@@ -833,8 +1003,9 @@ def serial_path(robot: URDF, end_link: str, root_link: str = "") -> list[str]:
 
     The URDF must be a tree of known joint types whose joints name existing
     links, with finite numbers and masses >= 0, and ``end_link`` must hang
-    below ``root_link``; the chain's joints must be revolute, continuous,
-    prismatic or fixed, and none may mimic another.  The root (``root_link == ""``) is the one
+    below ``root_link`` on a chain of at most :data:`MAX_CHAIN_LINKS` links;
+    the chain's joints must be revolute, continuous, prismatic or fixed, and
+    none may mimic another.  The root (``root_link == ""``) is the one
     pytorch-kinematics builds from: the parent of the first joint whose parent
     is no joint's child.
 
@@ -910,6 +1081,11 @@ def serial_path(robot: URDF, end_link: str, root_link: str = "") -> list[str]:
         raise ValueError(
             f"the URDF is not one tree: its joints hang from several root links {roots}; end_link {end_link!r} "
             f"is below {top!r}, but only the first root's tree ({roots[0]!r}) is built"
+        )
+    if len(up) > MAX_CHAIN_LINKS:
+        raise ValueError(
+            f"the chain from the root to {end_link!r} has {len(up)} links; at most {MAX_CHAIN_LINKS} "
+            "(MAX_CHAIN_LINKS) are supported: pytorch-kinematics builds a chain in time quadratic in its length"
         )
     for link in up[:-1]:
         joint = parent_joint[link]

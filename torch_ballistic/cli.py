@@ -116,6 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="write checkpoint.pt every N trials (0: only at the end and on Ctrl-C)",
     )
+    p.add_argument(
+        "--checkpoint-seconds",
+        type=float,
+        default=60.0,
+        help="also write checkpoint.pt whenever this many seconds passed since the last one (0: never by the clock)",
+    )
     p.add_argument("--resume", default=None, metavar="PATH", help="continue from a checkpoint.pt")
     p.add_argument("--save-png", action="store_true", help="also save the figures as PNG in the run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -218,6 +224,28 @@ def _process_age() -> float | None:
 
 
 _SIGNAL_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
+if hasattr(signal, "SIGHUP"):  # a closed terminal or a lost ssh session: checkpoint like SIGTERM
+    _SIGNAL_STATUS[signal.SIGHUP] = 129
+
+
+def _say(*args: Any, **kwargs: Any) -> None:
+    """print, for a reader that may have gone: a closed stdout (``train.py … | head``) is the
+    reader's choice, not a failure of the run, so later lines go nowhere."""
+    try:
+        print(*args, **kwargs)
+    except BrokenPipeError:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's last flush must not fail either
+        os.close(devnull)
+
+
+class _Interrupted(Exception):
+    """Raised by the signal handler inside work that can be abandoned (set-up, a block's
+    physics, an evaluation), so that a run stops within a second of the signal."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
 
 
 def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> int:
@@ -238,6 +266,7 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         startup = None
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     for name in ("trials", "seeds", "eval_every"):
         v = getattr(args, name)
         if v is not None and v <= 0:
@@ -246,8 +275,13 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         parser.error(f"--seed must be >= 0, got {args.seed}")
     if args.checkpoint_every < 0:
         parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
-    if args.threads is not None and args.threads <= 0:
-        parser.error(f"--threads must be > 0, got {args.threads}")
+    if not (math.isfinite(args.checkpoint_seconds) and args.checkpoint_seconds >= 0):
+        parser.error(f"--checkpoint-seconds must be a finite number >= 0, got {args.checkpoint_seconds}")
+    most = 4 * (os.cpu_count() or 1)
+    if args.threads is not None and not 0 < args.threads <= most:
+        parser.error(f"--threads must be in 1 … {most} (4 per CPU of this machine), got {args.threads}")
+    if not args.logdir.strip():
+        parser.error("--logdir needs a folder, got an empty path")
     if args.name is not None:
         try:
             safe_name(args.name)
@@ -269,98 +303,178 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
 
     from .dashboard import TensorBoardLogger
 
-    # SIGINT and SIGTERM are recorded from before a run folder is taken until after it is
-    # released: the run stops at the next stretch (or before its first), checkpoints, exits.
+    # SIGINT, SIGTERM and SIGHUP are recorded from before a run folder is taken until after it
+    # is released: the run stops at the next stretch (or before its first), checkpoints, exits.
+    # Work that can be abandoned unchanged (set-up, a block's physics, an evaluation that is
+    # not the last) is abandoned at once, so that the run stops within about a second.
     received: list[int] = []
-    old = {sig: signal.signal(sig, lambda signum, frame: received.append(signum)) for sig in _SIGNAL_STATUS}
+    phase: dict[str, Any] = {"setup": True, "trainer": None}
+
+    def on_signal(signum, frame):
+        received.append(signum)
+        tr = phase["trainer"]
+        if phase["setup"] or (tr is not None and tr.interruptible and tr.trial < tr.config.trials):
+            raise _Interrupted(signum)
+
+    old = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_STATUS}
     lock = None
     try:
-        t_imported = time.perf_counter()
-        if args.resume:
-            run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every",
-                           "set", "sweep", "plant", "robot", "urdf", "end_link", "home", "table")  # fmt: skip
-            given = [f"--{k.replace('_', '-')}" for k in run_options if getattr(args, k) != parser.get_default(k)]
-            if not os.path.isfile(args.resume):
-                parser.error(f"--resume: no such checkpoint file {args.resume!r}")
-            if given:
-                parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
-            try:
-                state = read_checkpoint(args.resume)
-            except ValueError as exc:
-                parser.error(f"--resume: {exc}")
-            run_dir, lock = check_resume(args.resume, state.get("run_id"))
-            try:
-                trainer = load_checkpoint(args.resume)
-            except ValueError as exc:
-                parser.error(f"--resume: {exc}")
-            if folder_run_id(run_dir) is None:  # a folder of an older version: it is this run's from now on
-                write_json_atomic(os.path.join(run_dir, MARKER_NAME), {"run_id": trainer.run_id})
-        else:
-            fields = dict(
-                trials=args.trials,
-                seeds=args.seeds,
-                seed=args.seed,
-                device=args.device,
-                dtype=args.dtype,
-                eval_every=args.eval_every,
-                plant=args.plant,
-                robot=args.robot,
-                urdf=args.urdf,
-                end_link=args.end_link,
-                home=_numbers(parser, "--home", args.home),
-                table=_numbers(parser, "--table", args.table, 5),
-            )
-            fields = {k: v for k, v in fields.items() if v is not None}
-            settings = _overrides(parser, args.set)
-            over = preset_fields(args.preset, {**fields, **settings})  # a --set field leaves the preset's sweep
-            if args.sweep:
-                given = _sweeps(parser, args.sweep)
-                both = [f for f, _ in given if f in settings]
-                if both:
-                    parser.error(f"--set {both[0]}=... and --sweep {both[0]}=... give the same field: choose one")
-                kept = tuple((f, v) for f, v in tuple(over.get("sweep", ())) if f not in dict(given))
-                over["sweep"] = kept + given  # a --sweep field replaces the preset's sweep of it
-            try:
-                config = TrainConfig.from_dict(over).validate()
-            except (ValueError, TypeError) as exc:
-                parser.error(str(exc))
-            label = args.preset + (f"-{config.robot}" if config.robot else "")
-            name = args.name or f"{label}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
-            try:
-                trainer = Trainer(config)
-            except (ValueError, ImportError) as exc:  # a bad URDF, an unreachable table, a missing extra
-                parser.error(" ".join(str(exc).split()))
-            run_dir, lock = new_run_folder(args.logdir, name, trainer.run_id)
-        return _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger)
+        try:
+            trainer, run_dir, lock = _start(parser, args, phase)
+        except _Interrupted as exc:
+            name = signal.Signals(exc.signum).name
+            _say(f"interrupted ({name}) during set-up, before the first trial; nothing was written", flush=True)
+            return _SIGNAL_STATUS[exc.signum]
+        finally:
+            phase["setup"] = False
+        lock = lock if lock is not None else phase.get("lock")
+        phase["trainer"] = trainer
+        return _train(args, trainer, run_dir, received, t_main, phase["t_imported"], startup, started, tqdm,
+                      TensorBoardLogger)  # fmt: skip
     finally:
+        lock = lock if lock is not None else phase.get("lock")
         if lock is not None:
             lock.release()
         for sig, handler in old.items():
             signal.signal(sig, handler)
+        if "threads_before" in phase:
+            torch.set_num_threads(phase["threads_before"])
+
+
+def _given_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> set[str]:
+    """The destinations of the options given on the command line, whatever their values."""
+
+    class Unset(list):  # a list, so that append options can add to it; each default its own object
+        pass
+
+    probe = build_parser()
+    defaults = {}
+    for action in probe._actions:
+        action.default = defaults[action.dest] = Unset()
+    given = probe.parse_args(argv)
+    return {k for k, v in vars(given).items() if v is not defaults.get(k)}
+
+
+def _start(parser: argparse.ArgumentParser, args: argparse.Namespace, phase: dict):
+    """The trainer and its run folder (taken and locked): a new run, or a resumed one."""
+    phase["t_imported"] = time.perf_counter()
+    if args.resume is not None:
+        run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every",
+                       "set", "sweep", "plant", "robot", "urdf", "end_link", "home", "table")  # fmt: skip
+        named = _given_options(parser, args.argv)
+        given = [f"--{k.replace('_', '-')}" for k in run_options if k in named]
+        if not args.resume.strip():
+            parser.error("--resume needs the path of a checkpoint.pt, got an empty path")
+        if not os.path.isfile(args.resume):
+            parser.error(f"--resume: no such checkpoint file {args.resume!r}")
+        if given:
+            parser.error(f"--resume continues a run with its own configuration; it takes no {', '.join(given)}")
+        try:
+            state = read_checkpoint(args.resume)
+            _set_threads(args, TrainConfig.from_dict(state["config"]), phase)
+        except (ValueError, TypeError) as exc:
+            parser.error(f"--resume: {exc}")
+        phase["setup"] = False  # taking the folder's lock is not abandoned half-way
+        run_dir, lock = check_resume(args.resume, state.get("run_id"))
+        phase["lock"] = lock
+        phase["setup"] = True
+        try:
+            trainer = load_checkpoint(args.resume)
+        except ValueError as exc:
+            parser.error(f"--resume: {exc}")
+        if folder_run_id(run_dir) is None:  # a folder of an older version: it is this run's from now on
+            write_json_atomic(os.path.join(run_dir, MARKER_NAME), {"run_id": trainer.run_id})
+    else:
+        fields = dict(
+            trials=args.trials,
+            seeds=args.seeds,
+            seed=args.seed,
+            device=args.device,
+            dtype=args.dtype,
+            eval_every=args.eval_every,
+            plant=args.plant,
+            robot=args.robot,
+            urdf=args.urdf,
+            end_link=args.end_link,
+            home=_numbers(parser, "--home", args.home),
+            table=_numbers(parser, "--table", args.table, 5),
+        )
+        fields = {k: v for k, v in fields.items() if v is not None}
+        settings = _overrides(parser, args.set)
+        over = preset_fields(args.preset, {**fields, **settings})  # a --set field leaves the preset's sweep
+        if args.sweep:
+            given = _sweeps(parser, args.sweep)
+            both = [f for f, _ in given if f in settings]
+            if both:
+                parser.error(f"--set {both[0]}=... and --sweep {both[0]}=... give the same field: choose one")
+            kept = tuple((f, v) for f, v in tuple(over.get("sweep", ())) if f not in dict(given))
+            over["sweep"] = kept + given  # a --sweep field replaces the preset's sweep of it
+        try:
+            config = TrainConfig.from_dict(over).validate()
+        except (ValueError, TypeError) as exc:
+            parser.error(str(exc))
+        label = args.preset + (f"-{config.robot}" if config.robot else "")
+        _set_threads(args, config, phase)
+        if config.ensemble >= 256:  # set-up takes a while: say so
+            _say(f"torch_ballistic: setting up {config.ensemble} lattices of {config.shape} …", flush=True)
+        try:
+            trainer = Trainer(config)
+        except (ValueError, ImportError) as exc:  # a bad URDF, an unreachable table, a missing extra
+            parser.error(" ".join(str(exc).split()))
+        phase["setup"] = False  # taking the folder is not abandoned half-way
+        if args.name:
+            run_dir, lock = new_run_folder(args.logdir, args.name, trainer.run_id)
+        else:
+            run_dir, lock = _new_auto_folder(args.logdir, label, trainer.run_id)
+        phase["lock"] = lock
+    return trainer, run_dir, lock
+
+
+def _new_auto_folder(logdir: str, label: str, run_id: str):
+    """A new run folder named ``<label>-<timestamp>``, with a suffix -2, -3, … when a run
+    started in the same second already took that name."""
+    base = f"{label}-{_dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    for k in range(1, 1000):
+        name = base if k == 1 else f"{base}-{k}"
+        if os.path.lexists(os.path.join(logdir, name)):
+            continue
+        try:
+            return new_run_folder(logdir, name, run_id)
+        except RunFolderError:
+            if not os.path.isdir(os.path.join(logdir, name)):
+                raise  # not a name taken meanwhile: say what is wrong
+    raise RunFolderError(f"--logdir {logdir!r} already holds 999 runs named {base}-…; pick a --name")
+
+
+def _set_threads(args, config: TrainConfig, phase: dict) -> None:
+    """torch's CPU threads for the run, from its set-up on (restored when the command ends)."""
+    threads = args.threads or (1 if config.ensemble < 16 else None)
+    if threads is not None and config.device == "cpu":
+        phase.setdefault("threads_before", torch.get_num_threads())
+        torch.set_num_threads(threads)
 
 
 def _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger) -> int:
     t_ready = time.perf_counter()
-    config = trainer.config
-    threads = args.threads or (1 if config.ensemble < 16 else None)
-    threads_before = torch.get_num_threads()
-    if threads is not None and config.device == "cpu":
-        torch.set_num_threads(threads)
-    try:
-        return _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
-                          TensorBoardLogger)  # fmt: skip
-    finally:
-        torch.set_num_threads(threads_before)
+    return _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
+                      TensorBoardLogger)  # fmt: skip
 
 
 def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
                TensorBoardLogger) -> int:  # fmt: skip
     config = trainer.config
-    kernels_s = (
-        compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)
-        if config.device == "cpu"
-        else 0.0
-    )
+    if trainer.trial >= config.trials and not trainer._pending_eval:
+        _say(f"the run in {run_dir} is complete ({trainer.trial} of {config.trials} trials); nothing to do")
+        return 0
+    kernels_s = 0.0
+    if config.device == "cpu":
+        trainer.interruptible = True  # loading (or compiling) the kernels may be abandoned: nothing ran yet
+        try:
+            kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)
+        except _Interrupted:
+            pass  # the signal is recorded: the run checkpoints at trial 0 below
+        finally:
+            trainer.interruptible = False
     write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
     ckpt = os.path.join(run_dir, "checkpoint.pt")
     logger = TensorBoardLogger(
@@ -369,7 +483,7 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
         purge_step=trainer.trial + 1 if args.resume else None,
     )
-    print(
+    _say(
         f"torch_ballistic: preset {config.preset!r}, {config.ensemble} lattice(s) of {config.shape}, "
         f"{config.trials} trials, {config.dtype} on {config.device}\nrun folder: {run_dir}",
         flush=True,
@@ -380,19 +494,32 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
     )
     closed = False
     try:
-        every = args.checkpoint_every
+        every, seconds = args.checkpoint_every, args.checkpoint_seconds
+        last = [time.monotonic(), trainer.trial]  # the last checkpoint: when, at which trial
+
+        def clock_due() -> bool:  # a checkpoint due by the clock (after some progress since the last)
+            return seconds > 0 and trainer.trial > last[1] and time.monotonic() - last[0] >= seconds
+
+        def should_stop() -> bool:  # a signal, or a checkpoint due
+            return bool(received) or clock_due()
+
         while trainer.trial < config.trials and not received:
             until = config.trials if not every else min(config.trials, (trainer.trial // every + 1) * every)
-            trainer.run(until=until, callback=logger, progress=bar, should_stop=lambda: bool(received))
-            if every and trainer.trial % every == 0 and trainer.trial < config.trials:
+            try:
+                trainer.run(until=until, callback=logger, progress=bar, should_stop=should_stop)
+            except _Interrupted:
+                break  # physics or an evaluation abandoned, the trainer unchanged: checkpoint below
+            due = clock_due()
+            if (every and trainer.trial % every == 0 or due) and trainer.trial < config.trials and not received:
                 save_checkpoint(ckpt, trainer)
+                last[:] = [time.monotonic(), trainer.trial]
         bar.close()
         save_checkpoint(ckpt, trainer)
         if received and trainer.trial < config.trials:
             closed = True  # once, even if it fails
             logger.close(trainer)
             name = signal.Signals(received[0]).name
-            print(
+            _say(
                 f"interrupted ({name}) at trial {trainer.trial}; checkpoint written to {ckpt}\n"
                 f"continue with: python train.py --resume {ckpt}"
             )
@@ -407,13 +534,13 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
             logger.close(trainer)
 
     if config.sweeps():
-        print(_table(_sweep_rows(trainer)))
+        _say(_table(_sweep_rows(trainer)))
     else:
-        print(_table(_member_rows(trainer)))
+        _say(_table(_member_rows(trainer)))
     if bool(trainer.diverged.any()):
         labels = [lab for lab, d in zip(config.member_labels(), trainer.diverged.tolist(), strict=True) if d]
         more = f" and {len(labels) - 8} more" if len(labels) > 8 else ""
-        print(f"diverged (frozen from then on, errors nan): {', '.join(labels[:8])}{more}")
+        _say(f"diverged (frozen from then on, errors nan): {', '.join(labels[:8])}{more}")
     tm = trainer.timing
     now = time.perf_counter()
     parts = [
@@ -437,8 +564,8 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         if started is not None
         else "since main() started"
     )
-    print(f"wall time {total:.1f} s ({scope}): " + ", ".join(f"{name} {x:.2f} s" for name, x in parts))
-    print(f"TensorBoard: tensorboard --logdir {args.logdir if not args.resume else os.path.dirname(run_dir)}")
+    _say(f"wall time {total:.1f} s ({scope}): " + ", ".join(f"{name} {x:.2f} s" for name, x in parts))
+    _say(f"TensorBoard: tensorboard --logdir {args.logdir if not args.resume else os.path.dirname(run_dir)}")
     return 0
 
 

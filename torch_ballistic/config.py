@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,6 +26,11 @@ SWEEPABLE = ("alpha", "eps_i", "eps_f", "eps_out_i", "eps_out_f", "sigma_i", "si
 """The fields that can differ between the members of one ensemble (a sweep): α of (13.8) and
 the ends of the four schedules (the lattice takes every learning parameter per member)."""
 _SWEEPABLE = ", ".join(SWEEPABLE)
+
+MAX_SEED = 2**63 - 1
+"""The largest member seed (torch generators take 64-bit seeds)."""
+MAX_ALPHA = 1000.0
+"""The largest α of (13.8): A_r starts within α ‖A(w_r)‖_F of A(w_r); beyond this it is noise alone."""
 
 DEVICE_TYPES = ("cpu", "cuda")
 """Devices a run can use."""
@@ -95,7 +101,7 @@ class TrainConfig:
 
     @property
     def ensemble(self) -> int:
-        return len(self.settings()) * self.seeds
+        return math.prod(len(v) for _, v in self.sweeps()) * self.seeds
 
     def member_settings(self) -> list[dict[str, float]]:
         """The setting of each member (settings in order, ``seeds`` members each)."""
@@ -142,13 +148,20 @@ class TrainConfig:
         for name in ("trials", "seeds", "eval_every", "n_directions", "block", "map_every", "plant_every",
                      "plant_directions"):  # fmt: skip
             pos_int(name)
-        need(isinstance(self.seed, int) and not isinstance(self.seed, bool) and self.seed >= 0, "seed", "an int >= 0")
+        seed_ok = isinstance(self.seed, int) and not isinstance(self.seed, bool)
+        need(seed_ok and 0 <= self.seed <= MAX_SEED - self.seeds, "seed",
+             f"an int >= 0 and at most {MAX_SEED} - seeds (the members' seeds seed, seed+1, … are 64-bit)")  # fmt: skip
         try:
             ok = isinstance(self.shape, tuple) and lattice_shape(self.shape) == self.shape
         except ValueError:
             ok = False
         need(ok, "shape", "1 to 3 positive ints, e.g. (15, 24)")
+        need(math.prod(self.shape) >= 2, "shape", "a lattice of at least 2 sites (a map needs neighbours)")
         self._validate_sweep(number)
+        s = self.sigma_out_i
+        if isinstance(s, (list, tuple)) and len(set(s)) != len(s):
+            raise ValueError(f"sigma_out_i: the values of the shorthand repeat: {tuple(s)!r}")
+        check_memory(self)  # before anything per setting: a huge sweep is refused at once
         # numbers here; their ranges below, as every member sees them (a swept field's own value is no member's)
         for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f"):
             need(number(getattr(self, name)), name, "a finite number >= 0")
@@ -174,14 +187,19 @@ class TrainConfig:
         need(self.dtype in ("float32", "float64"), "dtype", "'float32' or 'float64'")
         from .robots import ROBOTS
 
-        need(self.robot == "" or self.robot in ROBOTS, "robot", "'' or one of " + ", ".join(map(repr, sorted(ROBOTS))))
+        names = ", ".join(map(repr, sorted(ROBOTS)))
+        need(self.robot == "" or self.robot in ROBOTS, "robot",
+             f"one of {names} (lower case; --robot), or '' for the chapter's arm")  # fmt: skip
         need(isinstance(self.urdf, str), "urdf", "the path of a URDF file (a str)")
         need(isinstance(self.end_link, str), "end_link", "a link name (a str)")
-        need(not (self.robot and self.urdf), "urdf", f"'' when robot is given (robot={self.robot!r})")
-        need(not (self.robot and (self.end_link or self.home)), "robot",
-             "'' when end_link or home is given (a named robot brings its own)")  # fmt: skip
+        if self.robot and (self.urdf or self.end_link or self.home):
+            given = [f for f in ("urdf", "end_link", "home") if getattr(self, f)]
+            raise ValueError(
+                f"robot {self.robot!r} (--robot) brings its own URDF, end link and home posture: give either it or "
+                f"your own arm's {', '.join(given)} (--{', --'.join(g.replace('_', '-') for g in given)}), not both"
+            )
         need(not ((self.end_link or self.home) and not self.urdf), "urdf",
-             "the path of a URDF file when end_link or home is given")  # fmt: skip
+             "the path of your arm's URDF file (--urdf) when end_link or home is given")  # fmt: skip
         need(isinstance(self.home, tuple) and all(number(v) for v in self.home), "home",
              "a tuple of finite joint values [rad]")  # fmt: skip
         need(
@@ -190,7 +208,8 @@ class TrainConfig:
             and all(number(v) for v in self.table)
             and (not self.table or (self.table[0] < self.table[1] and self.table[2] < self.table[3])),
             "table",
-            "(x_low, x_high, y_low, y_high, z) [m] with x_low < x_high and y_low < y_high",
+            "5 finite numbers (x_low, x_high, y_low, y_high, z) [m] with x_low < x_high and y_low < y_high "
+            "(--table X0,X1,Y0,Y1,Z)",
         )
         need(
             isinstance(self.figures_at, tuple) and all(isinstance(t, int) and t >= 0 for t in self.figures_at),
@@ -208,21 +227,28 @@ class TrainConfig:
             need(torch.cuda.is_available(), "device", "available (CUDA is not, on this machine)")
             count = torch.cuda.device_count()
             need(device.index is None or device.index < count, "device", f"one of the {count} CUDA devices here")
-        # schedules refuse x_i = 0 with x_f != 0 and the like; build them to check
-        for setting in self.settings():
-            member = dataclasses.replace(self, sweep=(), **setting)  # the tuple shorthand is in the setting too
-            where = f" (sweep setting {self.setting_label(setting)})" if setting else ""
-            for name in ("eps_i", "eps_f"):
-                v = getattr(member, name)
+        # every value a member sees, field by field (a sweep's values, else the field's own), and the
+        # schedules of every (initial, final) pair: as many checks as values, not as settings
+        swept = dict(self.sweeps())
+
+        def values(name: str) -> list[tuple[float, str]]:
+            if name in swept:
+                return [(v, f" (sweep setting {self.setting_label({name: v})})") for v in swept[name]]
+            return [(getattr(self, name), "")]
+
+        for name in ("eps_i", "eps_f"):
+            for v, where in values(name):
                 if not 0 <= v <= 1:
                     raise ValueError(f"{name} must be a number in [0, 1], got {v!r}{where}")
-            for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f"):
-                v = getattr(member, name)
-                if not v >= 0:
-                    raise ValueError(f"{name} must be a finite number >= 0, got {v!r}{where}")
-            pairs = [("eps", member.eps_i, member.eps_f), ("eps_out", member.eps_out_i, member.eps_out_f)]
-            pairs += [("sigma", member.sigma_i, member.sigma_f), ("sigma_out", member.sigma_out_i, member.sigma_out_f)]
-            for name, initial, final in pairs:
+        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f"):
+            top = MAX_ALPHA if name == "alpha" else math.inf
+            for v, where in values(name):
+                if not 0 <= v <= top:
+                    valid = f"in [0, {top:g}]" if name == "alpha" else ">= 0"
+                    raise ValueError(f"{name} must be a finite number {valid}, got {v!r}{where}")
+        for name in ("eps", "eps_out", "sigma", "sigma_out"):
+            for (initial, w_i), (final, w_f) in itertools.product(values(f"{name}_i"), values(f"{name}_f")):
+                where = " ".join(w for w in (w_i, w_f) if w).replace(") (sweep setting ", " ")
                 try:
                     ExponentialSchedule(initial, final, self.trials)
                 except ValueError as exc:
@@ -259,6 +285,14 @@ class TrainConfig:
                 raise ValueError(f"sweep: the values of {field!r} repeat: {values!r}")
         # normalized, so that a configuration equals itself after a trip through config.json
         self.sweep = tuple((str(f), tuple(float(v) for v in values)) for f, values in sweep)
+        # every member gets a TensorBoard folder named after its label: it must fit a file name
+        longest = sum(max(len(f"{f}={_short(v)} ") for v in vs) for f, vs in self.sweeps())
+        longest += len(f"seed{self.seed + self.seeds - 1}") if isinstance(self.seed, int) else 0
+        if longest > 255:
+            raise ValueError(
+                f"sweep: the members' folder names (e.g. '{self.member_labels()[-1]}') would be up to {longest} "
+                "characters long, more than the 255 a file name may have; sweep fewer fields or shorter values"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -326,3 +360,55 @@ def preset_fields(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
 def config_for(preset: str, **overrides: Any) -> TrainConfig:
     """The configuration of a preset, with fields overridden (see :func:`preset_fields`)."""
     return TrainConfig.from_dict(preset_fields(preset, overrides)).validate()
+
+
+def memory_estimate(config: TrainConfig, n_joints: int = 3, frames: int = 5) -> dict[str, int]:
+    """Bytes that a run of ``config`` allocates at once, by what (a lower bound of its peak):
+    the lattices' buffers, a block of trials with its physics, an evaluation's largest
+    arrays, and a measurement on a simulated plant (for ``n_joints``, ``frames`` of the arm)."""
+    E, R, n, d = config.ensemble, math.prod(config.shape), n_joints, len(config.shape)
+    item = 4 if config.dtype == "float32" else 8
+    N = config.block
+    out = {
+        "lattice buffers": E * R * (n + 3 * n + n + d) * item,
+        "a block of trials": E * N * (2 + 3 + 1 + (6 if config.sensor_noise > 0 else 0)) * 8
+        + E * N * (n + 3 + 3 + 3 * n) * item,
+        # A(w_r) of every member, one member's velocities for every direction, the arm at R sites
+        "an evaluation": E * R * (3 * n + 2) * item
+        + 2 * R * config.n_directions * 3 * item
+        + min(R, 16_384) * frames * 16 * 8 * 4,
+    }
+    if config.plant in ("pulse", "mujoco"):
+        out["a measurement on the plant"] = R * config.plant_directions * (2 * n + 6) * 8
+    return out
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux: MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(config: TrainConfig, n_joints: int = 3, frames: int = 5) -> None:
+    """ValueError, with the estimate, for a configuration that needs more memory than this
+    machine has available (:func:`memory_estimate`)."""
+    parts = memory_estimate(config, n_joints, frames)
+    need = sum(parts.values())
+    have = _available_memory()
+    if have is not None and need > have:
+        gib = 2**30
+        biggest = max(parts, key=parts.get)
+        raise ValueError(
+            f"this configuration needs at least {need / gib:.1f} GiB of memory ({biggest}: "
+            f"{parts[biggest] / gib:.1f} GiB; {config.ensemble} lattice(s) of {math.prod(config.shape)} sites, "
+            f"blocks of {config.block} trials), more than the {have / gib:.1f} GiB available here"
+        )

@@ -29,6 +29,7 @@ plus the configuration as hparams and as text.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import math
 import os
@@ -37,6 +38,8 @@ import warnings
 from typing import Any
 
 import torch
+from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+from tensorboard.summary.writer.record_writer import RecordWriter
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
@@ -148,6 +151,72 @@ def sweep_figure(trainer: Trainer):
     return plots.sweep_figure(cfg.sweeps(), errors, title=title, **kw)
 
 
+class _EventFile:
+    """The event file of one SummaryWriter, written in the caller's thread.
+
+    TensorBoard's own writer appends every event from a thread of its own, which prints a
+    traceback there when a write fails (a full disk, a deleted run folder). Here the events
+    are held in memory and appended at :meth:`flush`, so that a failure is an OSError raised
+    to the caller, naming the file.
+    """
+
+    def __init__(self, file, path: str) -> None:
+        self.path = path
+        self._file = file  # tensorboard's GFile: write(bytes) appends, close()
+        self._buffer = io.BytesIO()
+        self._records = RecordWriter(self._buffer)
+        self.closed = False
+
+    def write(self, event: bytes) -> None:
+        if self.closed:
+            raise OSError(f"the event file {self.path!r} is closed")
+        self._records.write(event)
+
+    def flush(self) -> None:
+        if self.closed:
+            return
+        data = self._buffer.getvalue()
+        if data:
+            try:
+                self._file.write(data)
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror or str(exc), exc.filename or self.path) from exc
+            self._buffer = io.BytesIO()
+            self._records = RecordWriter(self._buffer)
+
+    def close(self) -> None:
+        if not self.closed:
+            try:
+                self.flush()
+            finally:
+                self.discard()
+
+    def discard(self) -> None:
+        """Close without writing what is held."""
+        self.closed = True
+        self._buffer = io.BytesIO()
+        with contextlib.suppress(Exception):
+            self._file.close()
+
+
+def _summary_writer(logdir: str, purge_step: int | None) -> SummaryWriter:
+    """A SummaryWriter whose events are written in the caller's thread (:class:`_EventFile`), where
+    this version of tensorboard lets its writer be replaced; with ``purge_step`` as SummaryWriter's own."""
+    writer = SummaryWriter(logdir)
+    events = getattr(writer.file_writer, "event_writer", None)
+    queue = getattr(events, "_async_writer", None)
+    file = getattr(getattr(queue, "_writer", None), "_writer", None)
+    worker = getattr(queue, "_worker", None)
+    if file is not None and callable(getattr(file, "write", None)) and callable(getattr(worker, "stop", None)):
+        queue.flush()  # the file's first event, written when it was created
+        worker.stop()
+        events._async_writer = _EventFile(file, getattr(events, "_file_name", logdir))
+    if purge_step is not None:  # what SummaryWriter(logdir, purge_step=...) writes first
+        writer.file_writer.add_event(Event(step=purge_step, file_version="brain.Event:2"))
+        writer.file_writer.add_event(Event(step=purge_step, session_log=SessionLog(status=SessionLog.START)))
+    return writer
+
+
 class TensorBoardLogger:
     """A :meth:`Trainer.run` callback that writes the tags of docs/science.md §5.
 
@@ -161,6 +230,11 @@ class TensorBoardLogger:
         png_dir: if given, figures are also saved there as PNG.
         purge_step: when continuing a run, the first step to (re)write: TensorBoard
             drops events from this step on that an interrupted process left behind.
+
+    The events are written in the calling thread, at the end of each call and at
+    :meth:`close`. The first write that fails (a full disk, a deleted run folder) raises
+    an OSError naming the file; the logger then writes nothing more, and :meth:`close`
+    only releases its files.
     """
 
     def __init__(
@@ -176,14 +250,14 @@ class TensorBoardLogger:
         self.logdir = logdir
         self.labels = cfg.member_labels()
         E = cfg.ensemble
+        self.failed: OSError | None = None  # the write that failed; nothing is written after it
         if E == 1:
-            self.writers = [SummaryWriter(logdir, purge_step=purge_step)]
+            self.writers = [_summary_writer(logdir, purge_step)]
             self.root = self.writers[0]
         else:
-            self.writers = [
-                SummaryWriter(os.path.join(logdir, member_folder(lab)), purge_step=purge_step) for lab in self.labels
-            ]
-            self.root = SummaryWriter(logdir, purge_step=purge_step)
+            folders = [os.path.join(logdir, member_folder(lab)) for lab in self.labels]
+            self.writers = [_summary_writer(folder, purge_step) for folder in folders]
+            self.root = _summary_writer(logdir, purge_step)
         if figure_members is None:  # the first seed of every setting; of the first setting only in a large sweep
             settings = len(cfg.settings())
             figure_members = list(range(0, E, cfg.seeds)) if settings <= MAX_FIGURE_SETTINGS else [0]
@@ -191,11 +265,43 @@ class TensorBoardLogger:
         self.png_dir = png_dir
         self.figure_at = set(cfg.figures_at) | {cfg.trials}
         config_json = json.dumps(cfg.to_dict(), indent=2)
-        if purge_step is None:
-            for k, wr in enumerate(self.writers):
-                wr.add_text("config", f"member: {self.labels[k]}\n\n```\n{config_json}\n```", 0)
+        with self._writing():
+            if purge_step is None:
+                for k, wr in enumerate(self.writers):
+                    wr.add_text("config", f"member: {self.labels[k]}\n\n```\n{config_json}\n```", 0)
+            self._flush()
+
+    def _all_writers(self) -> list[SummaryWriter]:
+        return list({id(w): w for w in [*self.writers, self.root]}.values())
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """An OSError inside is the logger's failure: reported once (raised), the files released."""
+        try:
+            yield
+        except OSError as exc:
+            self.failed = exc
+            for wr in self._all_writers():
+                events = getattr(wr.file_writer, "event_writer", None) if wr.file_writer is not None else None
+                own = getattr(events, "_async_writer", None)
+                if isinstance(own, _EventFile):
+                    own.discard()
+                with contextlib.suppress(Exception):
+                    wr.close()
+            raise
+
+    def _flush(self) -> None:
+        for wr in self._all_writers():
+            wr.flush()
 
     def __call__(self, trainer: Trainer, ev: Evaluation) -> None:
+        if self.failed is not None:
+            return
+        with self._writing():
+            self._log(trainer, ev)
+            self._flush()
+
+    def _log(self, trainer: Trainer, ev: Evaluation) -> None:
         t = ev.trial
         se_mean = ev.site_errors.mean(-1)
         se_max = ev.site_errors.amax(-1)
@@ -223,11 +329,18 @@ class TensorBoardLogger:
                 if value is not None:
                     wr.add_scalar(f"eval/{name}", float(value[k]), t)
         if t in self.figure_at:
-            self.figures(trainer, t, ev.site_errors)
+            self._figures(trainer, t, ev.site_errors)
 
     def figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None = None) -> None:
         """Lattice map, test movements and error surface of the figure members at trial t
         (the lattice map and error surface only for 1- and 2-dimensional lattices)."""
+        if self.failed is not None:
+            return
+        with self._writing():
+            self._figures(trainer, t, site_errors)
+            self._flush()
+
+    def _figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None = None) -> None:
         cfg = trainer.config
         if trainer.contact:
             self._contact_figures(trainer, t, site_errors)
@@ -330,7 +443,14 @@ class TensorBoardLogger:
         return plots.velocity_error_curves(curves, title=title)
 
     def close(self, trainer: Trainer) -> None:
-        """hparams with the final metrics, the Fig. 13.10 curves, then flush and close."""
+        """hparams with the final metrics, the Fig. 13.10 curves, then flush and close (after a
+        failed write: nothing more is written)."""
+        if self.failed is not None:
+            return
+        with self._writing():
+            self._close(trainer)
+
+    def _close(self, trainer: Trainer) -> None:
         cfg = trainer.config
         if trainer.history and trainer.trial == cfg.trials:  # once, for the finished run
             last = trainer.history[-1]
@@ -364,8 +484,8 @@ class TensorBoardLogger:
             )
             if self.png_dir:
                 plots.save_figure(fig, os.path.join(self.png_dir, f"{trainer.error_key}_curves.png"))
-        for wr in {id(w): w for w in [*self.writers, self.root]}.values():
-            wr.flush()
+        self._flush()
+        for wr in self._all_writers():
             wr.close()
 
 

@@ -84,6 +84,46 @@ def lattice_shape(shape, dims: tuple[int, ...] = (1, 2, 3)) -> tuple[int, ...]:
     return tuple(int(n) for n in shape)
 
 
+def available_device(device, name: str = "device") -> torch.device:
+    """``device`` (a torch.device or its string) as a device of this machine: the CPU, or a CUDA device where
+    CUDA is available; a bare ``"cuda"`` means the current CUDA device. ValueError otherwise, saying what is
+    available (before any tensor is made there). The one check of devices in this package's classes."""
+    if isinstance(device, torch.device):
+        dev = device
+    elif isinstance(device, str):
+        try:
+            dev = torch.device(device)
+        except RuntimeError:
+            dev = None
+    else:
+        raise TypeError(f"{name} must be a torch.device or a str such as 'cpu' or 'cuda'; got {type(device).__name__}")
+    cuda = torch.cuda.is_available()
+    count = torch.cuda.device_count() if cuda else 0
+    here = ", ".join(repr(d) for d in ["cpu", *(f"cuda:{i}" for i in range(count))])
+    use = "use 'cpu'" if not cuda else f"use one of {here}"
+    if dev is None:
+        raise ValueError(f"{name} {device!r} is not a torch device; {use}")
+    if dev.type == "cpu":
+        if dev.index not in (None, 0):
+            raise ValueError(f"{name} {device!r} is not available here (the CPU has no index {dev.index}); use 'cpu'")
+        return torch.device("cpu")
+    if dev.type != "cuda":
+        raise ValueError(
+            f"{name} {device!r} is not available here: this package runs on the CPU and on CUDA devices; {use}"
+        )
+    if not cuda:
+        raise ValueError(f"{name} {device!r} is not available here (CUDA is not); use 'cpu'")
+    index = torch.cuda.current_device() if dev.index is None else dev.index
+    if index >= count:
+        raise ValueError(f"{name} {device!r} is not available here (this machine has {count} CUDA devices); {use}")
+    return torch.device("cuda", index)
+
+
+def _broadcasts(a: tuple[int, ...], b: tuple[int, ...]) -> bool:
+    """Whether two batch shapes broadcast (numpy's rules: aligned at the end, each pair equal or one 1)."""
+    return all(x == y or x == 1 or y == 1 for x, y in zip(reversed(a), reversed(b), strict=False))
+
+
 def _param_table(np, params: tuple) -> object:
     """The kernels' (E|1, 4) float64 array of ε, ε′, σ, σ′ from floats or (E|1, 1) tensors."""
     if all(isinstance(p, float) for p in params):
@@ -109,7 +149,8 @@ class ExtendedKohonenMap(nn.Module):
         out_features: components of τ (joint torques).
         velocity_features: components of u and v (end-effector velocity).
         ensemble: the number E of independent members.
-        dtype, device: of the floating buffers.
+        dtype, device: of the floating buffers (device: the CPU, or a CUDA device where CUDA is
+            available; default torch's default device).
 
     Buffers:
         w: (E, R, in_features) joint configurations w_r [rad].
@@ -161,6 +202,8 @@ class ExtendedKohonenMap(nn.Module):
         self.n_sites = math.prod(self.shape)
         E, R = self._E, self.n_sites
         lead = () if self.ensemble is None else (E,)
+        if device is not None:
+            device = available_device(device)
         factory = {"dtype": dtype, "device": device}
         self.register_buffer("w", torch.zeros(*lead, R, self.in_features, **factory))
         self.register_buffer("A", torch.zeros(*lead, R, self.out_features, self.velocity_features, **factory))
@@ -460,10 +503,10 @@ class ExtendedKohonenMap(nn.Module):
             tau = torch.empty(self._E, th.shape[1], self.out_features, dtype=self.dtype)
             w_np, A_np = self._views()[:2]
             if not _compiled.kernels().forward(w_np, A_np, th.numpy(), uu.numpy(), tau.numpy()):
-                self._check_values({"theta": theta}, {})
+                self._check_values({"theta": theta, "u": u}, {})
             tau = tau.reshape(self._E, *batch, self.out_features)
             return tau[0] if squeeze else tau
-        self._check_values({"theta": theta}, {})
+        self._check_values({"theta": theta, "u": u}, {})
         with torch.no_grad():
             s = self._winner(theta)  # (E, *batch)
         members = self._members.reshape(-1, *([1] * (s.ndim - 1)))
@@ -842,12 +885,16 @@ class ExtendedKohonenMap(nn.Module):
             theta: joint configurations θ [rad], finite: (..., in_features) for a single
                 lattice; (..., E, in_features), (..., 1, in_features) or (in_features,)
                 for an ensemble.
-            u: desired end-effector velocities [m/s], likewise with velocity_features;
-                the batch shapes of ``theta`` and ``u`` broadcast.
+            u: desired end-effector velocities [m/s], finite, likewise with
+                velocity_features; the batch shapes of ``theta`` and ``u`` broadcast.
 
         Returns:
             τ = A_s u [N·m·s]: (..., out_features) for a single lattice, (..., E,
             out_features) for an ensemble.
+
+        Raises:
+            ValueError: for a NaN or inf in ``theta`` or ``u``, a shape that is not
+                one of the above, or batch shapes that do not broadcast.
         """
         views = self._views()
         if views is not None:  # one trial (per member) on the CPU: straight to the kernel
@@ -858,10 +905,17 @@ class ExtendedKohonenMap(nn.Module):
                 K = _compiled.kernels()
                 tau = K.np.empty((E, self.out_features), dtype=dtype)
                 if not K.forward_one(views[0], views[1], th, uu, tau):
-                    self._check_values({"theta": theta}, {})
+                    self._check_values({"theta": theta, "u": u}, {})
                 return torch.from_numpy(tau[0] if single else tau)
         th = self._members_first(theta, "theta", self.in_features, "joint")
         uu = self._members_first(u, "u", self.velocity_features, "velocity")
+        batch, batch_u = tuple(th.shape[1:-1]), tuple(uu.shape[1:-1])
+        if batch != batch_u and not _broadcasts(batch, batch_u):
+            where = "" if self.ensemble is None else " (the axes before the member axis)"
+            raise ValueError(
+                f"the batch shapes{where} of theta and u must broadcast; got theta of shape {tuple(theta.shape)} "
+                f"(batch {batch}) and u of shape {tuple(u.shape)} (batch {batch_u})"
+            )
         if self.ensemble is None:
             return self._forward_members(th, uu, squeeze=True)
         tau = self._forward_members(th, uu)

@@ -326,13 +326,17 @@ def _nan_where(x: Tensor, bad: Tensor) -> Tensor:
 
 
 @torch.no_grad()
-def gravity_error(lattice: ExtendedKohonenMap, arm) -> Tensor:
+def gravity_error(lattice: ExtendedKohonenMap, arm, plant=None) -> Tensor:
     """⟨‖g_r − g(w_r)‖⟩ over the sites [N·m]: how far the learned holding torques are from
-    the arm's gravity torques ``arm.gravity_torque(w_r)``. (E,), or 0-d for a single lattice."""
+    the arm's gravity torques ``arm.gravity_torque(w_r)``. (E,), or 0-d for a single lattice.
+
+    On a ``plant`` that compensates gravity itself (an arm of more than 3 joints, held by its
+    own model compensation), the holding torque it still needs is 0: the error is ⟨‖g_r‖⟩."""
     dtype, device = _check(lattice, arm, "gravity_error")
     w = lattice.members_view()[0].to(device=device, dtype=dtype)
     g = lattice._gE.to(device=device, dtype=dtype)
-    err = (g - arm.gravity_torque(w)).norm(dim=-1).mean(-1)
+    needed = 0.0 if getattr(plant, "compensates_gravity", False) else arm.gravity_torque(w)
+    err = (g - needed).norm(dim=-1).mean(-1)
     return _members_out(lattice, err.to(device=lattice.device, dtype=lattice.dtype))
 
 
@@ -372,7 +376,8 @@ def plant_velocity_error(lattice: ExtendedKohonenMap, plant, n_directions: int =
 
 def plant_measures(lattice: ExtendedKohonenMap, arm, plant, n_directions: int = 26) -> tuple[Tensor, Tensor, Tensor]:
     """(:func:`gravity_error`, :func:`drift`, :func:`plant_velocity_error`) in one call."""
-    return gravity_error(lattice, arm), drift(lattice, plant), plant_velocity_error(lattice, plant, n_directions)
+    return (gravity_error(lattice, arm, plant), drift(lattice, plant),
+            plant_velocity_error(lattice, plant, n_directions))  # fmt: skip
 
 
 # ------------------------------------------ compliant motion (docs/science.md §8)

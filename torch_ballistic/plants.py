@@ -33,6 +33,7 @@ are reproducible and resumable; otherwise they come from ``generator``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import threading
@@ -268,6 +269,39 @@ class PulsePlant(_Base):
         return traj.tip_velocity[traj.pulse_index]
 
 
+_quiet = {"depth": 0, "saved": None}
+_quiet_lock = threading.Lock()
+
+
+def _ignore_warning(message: str) -> None:
+    """MuJoCo's warning handler while a plant simulates: nothing printed, nothing logged."""
+
+
+@contextlib.contextmanager
+def _quiet_mujoco(mujoco):
+    """Within it, MuJoCo's warnings (``mju_warning``: "Nan, Inf or huge value in QACC …") are
+    neither printed nor appended to ``MUJOCO_LOG.TXT`` in the current directory.
+
+    The MuJoCo plant reads an unstable motion from the simulation itself (a NaN reading, which
+    the trainer takes as a diverged member), so the warning says nothing new, and an unstable
+    command would print it once per reading. The warning handler is process-wide: it is set when
+    the first block (of any thread) begins and the one before is restored when the last ends.
+    """
+    with _quiet_lock:
+        if _quiet["depth"] == 0:
+            _quiet["saved"] = mujoco.get_mju_user_warning()
+            mujoco.set_mju_user_warning(_ignore_warning)
+        _quiet["depth"] += 1
+    try:
+        yield
+    finally:
+        with _quiet_lock:
+            _quiet["depth"] -= 1
+            if _quiet["depth"] == 0:
+                mujoco.set_mju_user_warning(_quiet["saved"])
+                _quiet["saved"] = None
+
+
 def _urdf_root(urdf: str) -> str:
     """The URDF's root link: the link that is no joint's child."""
     import xml.etree.ElementTree as ET
@@ -356,7 +390,9 @@ class MujocoPlant(_Base):
     Readings of one command run in this thread; batches of ``batch_threshold`` or
     more run in MuJoCo's own threads (``mujoco.rollout``, ``threads`` of them,
     default the CPU count up to 8). Results do not depend on the thread count.
-    Computes in float64 and returns the arm's dtype, on the arm's device.
+    Computes in float64 and returns the arm's dtype, on the arm's device. A command whose
+    motion MuJoCo finds unstable reads NaN; MuJoCo's own warnings are silenced meanwhile
+    (neither printed nor written to ``MUJOCO_LOG.TXT``).
     """
 
     name = "mujoco"
@@ -392,7 +428,7 @@ class MujocoPlant(_Base):
         """Readings (B, 3) after ``duration`` of the constant joint torques f (B, n) from rest at
         q (B, n): in this thread below ``batch_threshold`` commands, else in MuJoCo's threads.
         (The model's joints are the chain's alone, so q and f set every coordinate.)"""
-        with self._lock:
+        with self._lock, _quiet_mujoco(self._mj):
             self.model.opt.timestep = duration / STEPS_PER_PHASE
             if q.shape[0] >= self.batch_threshold:
                 return self._rollout(q, f)
@@ -452,13 +488,16 @@ class MujocoPlant(_Base):
 
     def _step_and_read(self, d) -> np.ndarray:
         """16 steps, then the tip velocity sensor at the state reached; NaN where MuJoCo found
-        the motion unstable (it resets its state then, and would read a velocity of that)."""
+        the motion unstable (it resets its state then, and would read a velocity of that).
+
+        The warning's count is cleared first: MuJoCo's reset leaves it at 1, so a count compared
+        with the one before would miss every instability after the first."""
         mj = self._mj
         bad = d.warning[mj.mjtWarning.mjWARN_BADQACC]
-        before = bad.number
+        bad.number = 0
         mj.mj_step(self.model, d, STEPS_PER_PHASE)
         mj.mj_forward(self.model, d)
-        if bad.number != before:
+        if bad.number != 0 or not math.isclose(d.time, STEPS_PER_PHASE * self.model.opt.timestep, rel_tol=1e-9):
             return np.full(3, np.nan)
         return d.sensordata[:3].copy()
 

@@ -13,6 +13,7 @@ posture, which the inverse kinematics keeps over the table.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from importlib import metadata
 
@@ -24,7 +25,7 @@ __all__ = ["ROBOTS", "RobotSpec", "robot", "robot_file", "MissingRobotData"]
 
 _PACKAGE = "example-robot-data"
 _ROBOTS_DIR = "cmeel.prefix/share/example-robot-data/robots"
-_INSTALL = 'pip install example-robot-data (or the extra: pip install -e ".[robots]")'
+_INSTALL = 'pip install example-robot-data (the extra "robots" of torch_ballistic)'
 
 
 class MissingRobotData(ImportError):
@@ -136,7 +137,11 @@ def arm_and_table(config) -> tuple[Arm, Table]:
     if config.robot:
         arm, table = robot(config.robot, dtype=dtype, device=device)
     elif config.urdf:
-        arm = Arm.from_urdf(config.urdf, config.end_link or "tip", dtype=dtype, device=device)
+        if not os.path.isfile(config.urdf):
+            raise ValueError(f"urdf: no such file {config.urdf!r} (--urdf takes the path of your arm's URDF file)")
+        if not config.end_link:
+            raise ValueError("an arm of your own needs its tip link: end_link (--end-link NAME), a link of the URDF")
+        arm = Arm.from_urdf(config.urdf, config.end_link, dtype=dtype, device=device)
         home = config.home or ((0.0,) * arm.n_joints if arm.n_joints > 3 else ())
         if home:
             arm = Arm(arm.urdf, arm.end_link, home=home, dtype=dtype, device=device)
@@ -147,7 +152,10 @@ def arm_and_table(config) -> tuple[Arm, Table]:
         x0, x1, y0, y1, z = config.table
         table = Table(x=(x0, x1), y=(y0, y1), z=z)
     if table is None:
-        raise ValueError("an arm of your own needs its working area: table=(x_low, x_high, y_low, y_high, z) [m]")
+        raise ValueError(
+            "an arm of your own needs its working area: table=(x_low, x_high, y_low, y_high, z) [m] "
+            "(--table X0,X1,Y0,Y1,Z)"
+        )
     if config.robot or config.urdf or config.table:
         table = Table(x=table.x, y=table.y, z=table.z, arm=arm)  # refuses a table not all within reach
     return arm, table

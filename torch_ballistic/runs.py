@@ -35,6 +35,10 @@ class RunFolderError(ValueError):
     """A run folder cannot be used (taken, foreign, or the name is unsafe)."""
 
 
+MAX_NAME_BYTES = 200
+"""The longest run name [bytes]: folder names may have 255, and a run adds suffixes to them."""
+
+
 def safe_name(name: str) -> str:
     """``name`` if it is a single, safe path component (no separators, not ``.``/``..``,
     not hidden, no control characters), else RunFolderError saying why."""
@@ -49,6 +53,10 @@ def safe_name(name: str) -> str:
         bad = "it starts with a dot (hidden)"
     elif any(ord(c) < 32 or ord(c) == 127 for c in name):
         bad = "it contains control characters"
+    elif any(0xD800 <= ord(c) <= 0xDFFF for c in name):
+        bad = "it is not valid UTF-8 text"
+    elif len(name.encode("utf-8")) > MAX_NAME_BYTES:
+        bad = f"it is {len(name.encode('utf-8'))} bytes long, more than the {MAX_NAME_BYTES} a folder name may have"
     if bad:
         raise RunFolderError(f"--name must be a single folder name inside the log folder; {name!r} is not: {bad}")
     return name
@@ -159,9 +167,13 @@ def new_run_folder(logdir: str, name: str, run_id: str) -> tuple[str, RunLock]:
     first checkpoint, or one that is running now. OSError for a failed write.
     """
     safe_name(name)
+    if os.path.islink(logdir) and not os.path.exists(logdir):
+        raise RunFolderError(f"--logdir {logdir!r} is a link to nothing ({os.readlink(logdir)!r} does not exist)")
     if os.path.exists(logdir) and not os.path.isdir(logdir):
         raise RunFolderError(f"--logdir {logdir!r} is a file, not a folder")
     folder = os.path.join(logdir, name)
+    if os.path.islink(folder) and not os.path.exists(folder):
+        raise RunFolderError(f"run folder {folder!r} is a link to nothing ({os.readlink(folder)!r} does not exist)")
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise RunFolderError(f"run folder {folder!r} is a file")
     os.makedirs(folder, exist_ok=True)

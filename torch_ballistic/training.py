@@ -43,7 +43,7 @@ import torch
 from .arm import Arm, Table
 from .chain import read_urdf
 from .checkpoints import load_checkpoint, save_checkpoint, write_json_atomic
-from .config import PRESETS, TrainConfig, config_for
+from .config import PRESETS, TrainConfig, check_memory, config_for
 from .lattice import ExtendedKohonenMap
 from .metrics import ARM_BATCH
 from .plants import make_plant
@@ -59,6 +59,10 @@ __all__ = [
     "save_checkpoint",
     "load_checkpoint",
 ]
+
+STRETCH_WORK = 1 << 19
+"""Lattice-trials of one stretch at most (about a second on two cores), so that a stop asked for
+by ``should_stop`` is honoured within about that, whatever the ensemble's size."""
 
 DIVERGED = 1e10
 """A member whose lattice or readings reach this size (or are not finite) has diverged: it is
@@ -251,6 +255,10 @@ class Trainer:
             measures where taken; lists over members).
         timing: seconds spent in start-up, the learning loop, physics, evaluation, logging.
         run_id: a random id of this run, kept by checkpoints (a continued run keeps it).
+        interruptible: True while the trainer computes something it only keeps once done
+            (a block's physics, an evaluation): an exception raised then (e.g. by a signal
+            handler) abandons that work and leaves the trainer as it was, ready to
+            checkpoint or to run again. ``train.py`` uses it to stop within a second.
 
     The Trainer installs no signal handlers and changes no global numeric mode;
     :meth:`run` can hold Ctrl-C back until the end of a stretch if asked
@@ -279,6 +287,7 @@ class Trainer:
                 f"{config.dtype} on {config.device}; use arm.to(dtype=..., device=...)"
             )
         self.table = table if table is not None else Table()
+        check_memory(config, self.arm.n_joints, self.arm.chain.n_frames)  # the arm's own size this time
         self.plant = make_plant(config.plant, self.arm, pulse_duration=config.pulse_duration,
                                 hold_time=config.hold_time, sensor_noise=config.sensor_noise)  # fmt: skip
         if config.learn_gravity and self.arm.n_joints != 3:
@@ -317,6 +326,7 @@ class Trainer:
         if self.saturating:
             self._stats.since_saturated = torch.zeros(E, dtype=self.dtype, device=self.device)
         self._pending_eval = False  # an evaluation is due at this trial
+        self.interruptible = False  # True while the trainer's work may be abandoned by an exception, unchanged
         self.diverged = torch.zeros(E, dtype=torch.bool, device=self.device)  # members whose lattice blew up
         self._any_diverged = False
         self._map_points: torch.Tensor | None = None  # the map-quality evaluation set, made when first needed
@@ -336,7 +346,11 @@ class Trainer:
         t0 = time.perf_counter()
         state = self.stream.state()
         try:
-            data = self._compute_block()
+            self.interruptible = True
+            try:
+                data = self._compute_block()
+            finally:
+                self.interruptible = False
         except BaseException:
             self.stream.set_state(state)
             raise
@@ -396,7 +410,17 @@ class Trainer:
         st.counted_until = self.trial
 
     def evaluate(self) -> Evaluation:
-        """Measure the lattice now: velocity error and site errors (one physics pass)."""
+        """Measure the lattice now: velocity error and site errors (one physics pass).
+
+        Changes nothing but the divergence flags, so :attr:`interruptible` is True meanwhile.
+        """
+        self.interruptible = True
+        try:
+            return self._evaluate()
+        finally:
+            self.interruptible = False
+
+    def _evaluate(self) -> Evaluation:
         from .metrics import impulse_matrices, map_quality, site_errors, velocity_error
 
         t0 = time.perf_counter()
@@ -518,7 +542,8 @@ class Trainer:
                 if not self._in_block(self.trial):
                     self._tally()
                     self._physics_block(self.trial)
-                stop = min(until, self._block.start + cfg.block, self._next_evaluation(self.trial))
+                stop = min(until, self._block.start + cfg.block, self._next_evaluation(self.trial),
+                           self.trial + max(1, STRETCH_WORK // cfg.ensemble))  # fmt: skip
                 self._stretch(stop, progress)
                 if self._is_evaluation(self.trial):
                     self._tally()
@@ -741,6 +766,9 @@ class Trainer:
                                   ("table", state["table"], _table_spec(self.table))):  # fmt: skip
             if saved != spec:
                 raise ValueError(f"the state was saved with another {what} than this trainer's")
+        from .state_checks import check_trainer_state
+
+        check_trainer_state(self, state)  # every field, against the configuration and each other
         trial = int(state["trial"])
         if not 0 <= trial <= self.config.trials:
             raise ValueError(f"the state's trial {trial} is outside [0, {self.config.trials}]")
