@@ -157,7 +157,7 @@ def test_a_huge_sweep_is_refused_at_once(tmp_path, capsys):
     assert_refused(["--sweep", f"alpha={values}", "--sweep", f"sigma_out_i={values}"], "GiB of memory", capsys,
                    tmp_path)  # fmt: skip
     assert time.perf_counter() - t0 < 5  # before: 51 s of validation; measured here well under 0.1 s
-    long = ",".join(f"0.{'1' * 15}{k}" for k in range(2))
+    long = "0.12345678901234568,0.22345678901234568"  # values that print with 17 digits
     fields = ("alpha", "eps_i", "eps_f", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f")
     argv = [x for f in fields for x in ("--sweep", f"{f}={long}")]
     assert_refused(argv, "more than the 255 a file name may have", capsys, tmp_path)

@@ -220,7 +220,7 @@ def test_train_py_with_a_robot_and_with_bad_arms(tmp_path, capsys):
     acc = events(tmp_path / "ur5")
     assert len(acc.Scalars("eval/velocity_error")) == 4
     for argv, message in (
-        (["--robot", "kuka"], "one of 'panda', 'ur5', got 'kuka'"),
+        (["--robot", "kuka"], "one of 'panda', 'ur5' (lower case; --robot), or '' for the chapter's arm, got 'kuka'"),
         (["--robot", "ur5", "--table", "0.3,2.5,-0.2,0.2,0.15"], "not all within reach"),
         (["--robot", "ur5", "--home", "0,0,0,0,0,0"], "brings its own URDF, end link and home posture"),
         (["--urdf", str(tmp_path / "none.urdf"), "--table", "0,1,0,1,0"], "urdf: no such file"),

@@ -85,9 +85,9 @@ def lattice_shape(shape, dims: tuple[int, ...] = (1, 2, 3)) -> tuple[int, ...]:
 
 
 def available_device(device, name: str = "device") -> torch.device:
-    """``device`` (a torch.device or its string) as a device of this machine: the CPU, or a CUDA device where
-    CUDA is available; a bare ``"cuda"`` means the current CUDA device. ValueError otherwise, saying what is
-    available (before any tensor is made there). The one check of devices in this package's classes."""
+    """``device`` (a torch.device or its string) as a torch.device, if this machine has it: the CPU, or a
+    CUDA device where CUDA is available. ValueError otherwise, saying what is available (before any tensor
+    is made there). The one check of devices in this package's classes."""
     if isinstance(device, torch.device):
         dev = device
     elif isinstance(device, str):
@@ -106,17 +106,16 @@ def available_device(device, name: str = "device") -> torch.device:
     if dev.type == "cpu":
         if dev.index not in (None, 0):
             raise ValueError(f"{name} {device!r} is not available here (the CPU has no index {dev.index}); use 'cpu'")
-        return torch.device("cpu")
+        return dev
     if dev.type != "cuda":
         raise ValueError(
             f"{name} {device!r} is not available here: this package runs on the CPU and on CUDA devices; {use}"
         )
     if not cuda:
         raise ValueError(f"{name} {device!r} is not available here (CUDA is not); use 'cpu'")
-    index = torch.cuda.current_device() if dev.index is None else dev.index
-    if index >= count:
+    if dev.index is not None and dev.index >= count:
         raise ValueError(f"{name} {device!r} is not available here (this machine has {count} CUDA devices); {use}")
-    return torch.device("cuda", index)
+    return dev
 
 
 def _broadcasts(a: tuple[int, ...], b: tuple[int, ...]) -> bool:
