@@ -565,7 +565,8 @@ class Arm:
         elif self.home is not None:
             theta, ok = self._posture_ik(pts, tol, max(max_iter, 400))
             what = "position and tool orientation" if self.n_joints >= 6 else "position"
-            why = f"were not reached ({what}, from the home posture, within the joint limits)"
+            why = (f"were not reached ({what}, from the home posture, within the joint limits; another home "
+                   "posture may reach them)")  # fmt: skip
         else:
             if initial is not None:
                 _, (initial,) = self._broadcast((initial, "initial", self.n_joints))
@@ -653,7 +654,10 @@ class Arm:
                 pinv = J.mT @ torch.linalg.inv(JJt + damping * eye_m)  # (B, n, m) damped
                 step = (pinv @ e.unsqueeze(-1)).squeeze(-1)
                 if n > m:  # the posture term, projected on the null space of the task (undamped: exact)
-                    null = eye_n - J.mT @ torch.linalg.solve(JJt, J)
+                    X, info = torch.linalg.solve_ex(JJt, J)  # exact where J has full rank …
+                    if bool(info.any()):  # … damped where it has not (a singular posture, e.g. home)
+                        X = torch.where(info[:, None, None] == 0, X, torch.linalg.solve(JJt + damping * eye_m, J))
+                    null = eye_n - J.mT @ X
                     step = step + (null @ (home - theta).unsqueeze(-1)).squeeze(-1)
                 big = step.abs().amax(-1, keepdim=True)
                 step = step * (0.2 / big.clamp(min=0.2))

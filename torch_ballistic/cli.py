@@ -164,6 +164,17 @@ def _overrides(parser: argparse.ArgumentParser, items: Sequence[str]) -> dict[st
     return out
 
 
+def _numbers_attached(argv: list[str]) -> list[str]:
+    """``--table -0.25,…`` as ``--table=-0.25,…``: a value of numbers may start with a minus sign."""
+    out = []
+    for k, item in enumerate(argv):
+        if k and argv[k - 1] in ("--home", "--table") and item[:1] == "-" and item[1:2] in "0123456789.":
+            out[-1] = f"{argv[k - 1]}={item}"
+        else:
+            out.append(item)
+    return out
+
+
 def _numbers(parser: argparse.ArgumentParser, option: str, text: str | None, count: int | None = None):
     """A comma-separated option of numbers as a tuple (None if not given)."""
     if text is None:
@@ -265,8 +276,9 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
     if startup is not None and startup > 1.0:  # the process ran something else before Python (an exec)
         startup = None
     parser = build_parser()
+    argv = _numbers_attached(list(argv) if argv is not None else sys.argv[1:])
     args = parser.parse_args(argv)
-    args.argv = list(argv) if argv is not None else sys.argv[1:]
+    args.argv = argv
     for name in ("trials", "seeds", "eval_every"):
         v = getattr(args, name)
         if v is not None and v <= 0:

@@ -143,10 +143,11 @@ class _Base:
     def saturated(self, tau: Tensor, tau_hold: Tensor | None = None) -> Tensor:
         """(...,) whether the pulse's torque τ/Δt + τ_hold exceeds the effort limit of any joint."""
         effort = self.effort
-        torque = tau / self.pulse_duration + (0.0 if tau_hold is None else tau_hold)
         if effort is None:
-            return torch.zeros(torque.shape[:-1], dtype=torch.bool, device=torque.device)
-        return (torque.abs() > effort).any(-1)
+            return torch.zeros(tau.shape[:-1], dtype=torch.bool, device=tau.device)
+        hold = torch.zeros_like(tau) if tau_hold is None else tau_hold
+        clipped = torch.minimum(torch.maximum(hold, -effort), effort)
+        return (hold.abs() > effort).any(-1) | ((tau / self.pulse_duration + clipped).abs() > effort).any(-1)
 
     def _limited(self, ta: Tensor, hold: Tensor) -> tuple[Tensor, Tensor]:
         """The pulse and holding torque as the actuators deliver them: τ/Δt + τ_hold and
@@ -240,7 +241,7 @@ class ImpulsePlant(_Base):
 class PulsePlant(_Base):
     """The full equations of motion (13.1) with gravity, integrated in torch.
 
-    Differentiable and batched; any URDF arm of 3 joints. See the module docstring.
+    Differentiable and batched; any URDF arm of 3 or more joints. See the module docstring.
     """
 
     name = "pulse"
@@ -481,9 +482,14 @@ class MujocoPlant(_Base):
             return None
         if any(a.shape != shape for a in arrays) or not all(np.isfinite(a).all() for a in arrays):
             return None  # the general path broadcasts, or says what is wrong
-        f = arrays[1] / self.pulse_duration + arrays[2] if len(arrays) == 3 else arrays[1]
-        if self.effort is not None:
-            f = np.clip(f, -self._effort_np, self._effort_np)
+        e = self._effort_np if self.effort is not None else None
+        if len(arrays) == 3:  # a pulse on a holding torque: as _Base._limited, τ_hold clipped, then the sum
+            hold = arrays[2] if e is None else np.clip(arrays[2], -e, e)
+            f = arrays[1] / self.pulse_duration + hold
+        else:
+            f = arrays[1]
+        if e is not None:
+            f = np.clip(f, -e, e)
         return self._read(torch.from_numpy(self._simulate(arrays[0], f, duration)), noise)
 
     def _step_and_read(self, d) -> np.ndarray:

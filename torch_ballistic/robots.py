@@ -3,7 +3,7 @@
 The files come from the ``example-robot-data`` package (the robot models that
 Pinocchio's users load; the optional extra ``robots``: ``pip install -e
 ".[robots]"``), never from the network.  Each named robot comes with its
-workspace (docs/science.md §10): a table (a rectangle at a height in the
+workspace (docs/science.md §9): a table (a rectangle at a height in the
 robot's base frame), the home posture, and the tool orientation of the home
 posture, which the inverse kinematics keeps over the table.
 
@@ -63,11 +63,10 @@ ROBOTS: dict[str, RobotSpec] = {
         file="panda_description/urdf/panda.urdf",
         end_link="panda_hand",
         home=(0.0, -_PI / 4, 0.0, -3 * _PI / 4, 0.0, _PI / 2, _PI / 4),
-        table=(0.30, 0.60, -0.30, 0.30, 0.20),
-        lock={"panda_finger_joint1": 0.0, "panda_finger_joint2": 0.0},
+        table=(0.30, 0.60, -0.30, 0.30, 0.20),  # the fingers: locked at 0, the second mimics the first
     ),
 }
-"""The robots :func:`robot` knows, with the reference workspaces of docs/science.md §10."""
+"""The robots :func:`robot` knows, with the reference workspaces of docs/science.md §9."""
 
 
 def robot_file(name: str) -> str:
@@ -118,7 +117,7 @@ def robot(
     arm = Arm.from_urdf(text, spec.end_link, lock={**spec.lock, **(lock or {})}, home=spec.home, dtype=dtype,
                         device=device)  # fmt: skip
     x0, x1, y0, y1, z = spec.table
-    return arm, Table(x=(x0, x1), y=(y0, y1), z=z)
+    return arm, Table(x=(x0, x1), y=(y0, y1), z=z, arm=arm)  # refused unless all within reach
 
 
 def arm_and_table(config) -> tuple[Arm, Table]:
@@ -156,6 +155,6 @@ def arm_and_table(config) -> tuple[Arm, Table]:
             "an arm of your own needs its working area: table=(x_low, x_high, y_low, y_high, z) [m] "
             "(--table X0,X1,Y0,Y1,Z)"
         )
-    if config.robot or config.urdf or config.table:
+    if config.urdf or config.table:
         table = Table(x=table.x, y=table.y, z=table.z, arm=arm)  # refuses a table not all within reach
     return arm, table
