@@ -187,7 +187,10 @@ def test_two_automatic_names_in_the_same_second_get_a_suffix(tmp_path, monkeypat
 
 
 def test_bad_log_folders_are_refused(tmp_path, capsys):
-    assert_refused([*SMALL, "--logdir", ""], "--logdir needs a folder, got an empty path", capsys, tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        train.main([*SMALL, "--logdir", ""])
+    assert exc.value.code == 2
+    assert "--logdir needs a folder, got an empty path" in capsys.readouterr().err
     (tmp_path / "gone").symlink_to(tmp_path / "nowhere")
     with pytest.raises(SystemExit) as exc:
         train.main([*SMALL, "--logdir", str(tmp_path / "gone"), "--name", "x"])

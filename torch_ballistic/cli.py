@@ -476,6 +476,7 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
                TensorBoardLogger) -> int:  # fmt: skip
     config = trainer.config
     if trainer.trial >= config.trials and not trainer._pending_eval:
+        save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), trainer)  # the same state, under this run's id
         _say(f"the run in {run_dir} is complete ({trainer.trial} of {config.trials} trials); nothing to do")
         return 0
     kernels_s = 0.0
