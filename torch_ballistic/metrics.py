@@ -261,8 +261,12 @@ def map_quality(lattice: ExtendedKohonenMap, theta: Tensor) -> tuple[Tensor, Ten
         dist = torch.empty(E, B, dtype=torch.float64)
         first = torch.empty(E, B, dtype=torch.int64)
         second = torch.empty(E, B, dtype=torch.int64)
-        K.best_two(w.detach().contiguous().numpy(), theta.contiguous().numpy(), dist.numpy(), first.numpy(),
-                   second.numpy())  # fmt: skip
+        wn, tn = w.detach().contiguous().numpy(), theta.contiguous().numpy()
+        dn, fn, sn = dist.numpy(), first.numpy(), second.numpy()
+        step = max(1, _EVAL_ELEMENTS // (B * R))  # members per call: each call a fraction of a second
+        for e0 in range(0, E, step):  # members are independent: the same numbers as one call
+            e1 = min(E, e0 + step)
+            K.best_two(wn[e0:e1], tn, dn[e0:e1], fn[e0:e1], sn[e0:e1])
         apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (E, B)
         quant, topo = dist.mean(-1).to(w.dtype), apart.to(w.dtype).mean(-1)
         return _members_out(lattice, quant), _members_out(lattice, topo)
