@@ -329,24 +329,21 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
             raise _Interrupted(signum)
 
     old = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_STATUS}
-    lock = None
     try:
         try:
-            trainer, run_dir, lock = _start(parser, args, phase)
+            trainer, run_dir = _start(parser, args, phase)
         except _Interrupted as exc:
             name = signal.Signals(exc.signum).name
             _say(f"interrupted ({name}) during set-up, before the first trial; nothing was written", flush=True)
             return _SIGNAL_STATUS[exc.signum]
         finally:
             phase["setup"] = False
-        lock = lock if lock is not None else phase.get("lock")
         phase["trainer"] = trainer
         return _train(args, trainer, run_dir, received, t_main, phase["t_imported"], startup, started, tqdm,
                       TensorBoardLogger)  # fmt: skip
     finally:
-        lock = lock if lock is not None else phase.get("lock")
-        if lock is not None:
-            lock.release()
+        if phase.get("lock") is not None:  # the run folder's, taken in _start
+            phase["lock"].release()
         for sig, handler in old.items():
             signal.signal(sig, handler)
         if "threads_before" in phase:
@@ -368,7 +365,8 @@ def _given_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) 
 
 
 def _start(parser: argparse.ArgumentParser, args: argparse.Namespace, phase: dict):
-    """The trainer and its run folder (taken and locked): a new run, or a resumed one."""
+    """The trainer and its run folder, a new run's or a resumed one's, taken and locked (the lock
+    in ``phase["lock"]`` as soon as it is held, so that it is released whatever comes next)."""
     phase["t_imported"] = time.perf_counter()
     if args.resume is not None:
         run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every",
@@ -387,8 +385,7 @@ def _start(parser: argparse.ArgumentParser, args: argparse.Namespace, phase: dic
         except (ValueError, TypeError) as exc:
             parser.error(f"--resume: {exc}")
         phase["setup"] = False  # taking the folder's lock is not abandoned half-way
-        run_dir, lock = check_resume(args.resume, state.get("run_id"))
-        phase["lock"] = lock
+        run_dir, phase["lock"] = check_resume(args.resume, state.get("run_id"))
         phase["setup"] = True
         try:
             trainer = load_checkpoint(args.resume)
@@ -435,11 +432,10 @@ def _start(parser: argparse.ArgumentParser, args: argparse.Namespace, phase: dic
             parser.error(" ".join(str(exc).split()))
         phase["setup"] = False  # taking the folder is not abandoned half-way
         if args.name:
-            run_dir, lock = new_run_folder(args.logdir, args.name, trainer.run_id)
+            run_dir, phase["lock"] = new_run_folder(args.logdir, args.name, trainer.run_id)
         else:
-            run_dir, lock = _new_auto_folder(args.logdir, label, trainer.run_id)
-        phase["lock"] = lock
-    return trainer, run_dir, lock
+            run_dir, phase["lock"] = _new_auto_folder(args.logdir, label, trainer.run_id)
+    return trainer, run_dir
 
 
 def _new_auto_folder(logdir: str, label: str, run_id: str):

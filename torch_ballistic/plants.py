@@ -107,6 +107,15 @@ class _Base:
                 f"{arm.n_joints}"
             )
         self.arm = arm
+        # a simulated plant: the URDF's effort limits bound its commands, and an arm of more than
+        # 3 joints is held by the robot's own model gravity compensation
+        limits = arm.chain.effort
+        bounded = self.simulated and not all(math.isinf(e) for e in limits)
+        # (n,) the limits [N·m, N] that bound every command's torque; None for the impulse plant (its
+        # pulse is instantaneous) and for an arm whose URDF gives no limits
+        self.effort: Tensor | None = torch.tensor(limits, dtype=arm.dtype, device=arm.device) if bounded else None
+        self._effort_np = None if self.effort is None else self.effort.cpu().double().numpy()
+        self.compensates_gravity = self.simulated and arm.n_joints > 3
         self.pulse_duration = _positive(pulse_duration, "pulse_duration")
         self.hold_time = self.pulse_duration if hold_time is None else _positive(hold_time, "hold_time")
         if (
@@ -126,19 +135,11 @@ class _Base:
             f"sensor_noise={self.sensor_noise:g} m/s)"
         )
 
-    saturates = False  # whether the URDF's effort limits bound the commands (the simulated plants)
-    compensates_gravity = False  # whether the robot's own model gravity compensation acts (n > 3)
+    simulated = False  # a plant that integrates the equations of motion (pulse, mujoco)
 
-    @property
-    def effort(self) -> Tensor | None:
-        """(n,) the joints' effort limits [N·m, N] that bound every command's torque, or None
-        (the impulse plant's pulse is instantaneous; an arm whose URDF gives no limits)."""
-        if not hasattr(self, "_effort"):
-            limits = tuple(getattr(self.arm.chain, "effort", ()))
-            bounded = self.saturates and limits and not all(math.isinf(e) for e in limits)
-            self._effort = torch.tensor(limits, dtype=self.arm.dtype, device=self.arm.device) if bounded else None
-            self._effort_np = None if self._effort is None else self._effort.cpu().double().numpy()
-        return self._effort
+    def _clip(self, torque: Tensor) -> Tensor:
+        """torque clipped to ± the effort limits (there are some)."""
+        return torch.minimum(torch.maximum(torque, -self.effort), self.effort)
 
     def saturated(self, tau: Tensor, tau_hold: Tensor | None = None) -> Tensor:
         """(...,) whether the pulse's torque τ/Δt + τ_hold exceeds the effort limit of any joint."""
@@ -146,17 +147,15 @@ class _Base:
         if effort is None:
             return torch.zeros(tau.shape[:-1], dtype=torch.bool, device=tau.device)
         hold = torch.zeros_like(tau) if tau_hold is None else tau_hold
-        clipped = torch.minimum(torch.maximum(hold, -effort), effort)
-        return (hold.abs() > effort).any(-1) | ((tau / self.pulse_duration + clipped).abs() > effort).any(-1)
+        return (hold.abs() > effort).any(-1) | ((tau / self.pulse_duration + self._clip(hold)).abs() > effort).any(-1)
 
     def _limited(self, ta: Tensor, hold: Tensor) -> tuple[Tensor, Tensor]:
         """The pulse and holding torque as the actuators deliver them: τ/Δt + τ_hold and
         τ_hold clipped to ± the effort limits (unchanged without limits)."""
-        effort = self.effort
-        if effort is None:
+        if self.effort is None:
             return ta, hold
-        hold = torch.minimum(torch.maximum(hold, -effort), effort)
-        total = torch.minimum(torch.maximum(ta / self.pulse_duration + hold, -effort), effort)
+        hold = self._clip(hold)
+        total = self._clip(ta / self.pulse_duration + hold)
         return (total - hold) * self.pulse_duration, hold
 
     def _inputs(self, theta, tau, tau_hold):
@@ -245,12 +244,11 @@ class PulsePlant(_Base):
     """
 
     name = "pulse"
-    saturates = True
+    simulated = True
 
     def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
                  sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:  # fmt: skip
         super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
-        self.compensates_gravity = arm.n_joints > 3
 
     def _holding(self, hold: Tensor):
         """τ_hold, plus the model's g(θ) at every stage where the robot compensates gravity."""
@@ -398,7 +396,7 @@ class MujocoPlant(_Base):
 
     name = "mujoco"
     batch_threshold = 64
-    saturates = True
+    simulated = True
 
     def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
                  sensor_noise: float = 0.0, generator: torch.Generator | None = None,
@@ -409,7 +407,6 @@ class MujocoPlant(_Base):
         except ImportError as exc:  # pragma: no cover - mujoco is a dependency
             raise ImportError("the 'mujoco' plant needs the mujoco package: pip install mujoco") from exc
         self._mj = mujoco
-        self.compensates_gravity = arm.n_joints > 3
         self.model, self._qadr, self._dadr = mujoco_model(arm, self.pulse_duration / STEPS_PER_PHASE,
                                                           compensate_gravity=self.compensates_gravity)  # fmt: skip
         self._data = mujoco.MjData(self.model)
@@ -482,7 +479,7 @@ class MujocoPlant(_Base):
             return None
         if any(a.shape != shape for a in arrays) or not all(np.isfinite(a).all() for a in arrays):
             return None  # the general path broadcasts, or says what is wrong
-        e = self._effort_np if self.effort is not None else None
+        e = self._effort_np
         if len(arrays) == 3:  # a pulse on a holding torque: as _Base._limited, τ_hold clipped, then the sum
             hold = arrays[2] if e is None else np.clip(arrays[2], -e, e)
             f = arrays[1] / self.pulse_duration + hold
