@@ -140,10 +140,9 @@ def arm_and_table(config) -> tuple[Arm, Table]:
             raise ValueError(f"urdf: no such file {config.urdf!r} (--urdf takes the path of your arm's URDF file)")
         if not config.end_link:
             raise ValueError("an arm of your own needs its tip link: end_link (--end-link NAME), a link of the URDF")
-        arm = Arm.from_urdf(config.urdf, config.end_link, dtype=dtype, device=device)
-        home = config.home or ((0.0,) * arm.n_joints if arm.n_joints > 3 else ())
-        if home:
-            arm = Arm(arm.urdf, arm.end_link, home=home, dtype=dtype, device=device)
+        arm = Arm.from_urdf(config.urdf, config.end_link, home=config.home or None, dtype=dtype, device=device)
+        if not config.home and arm.n_joints > 3:  # a redundant arm's IK needs a home: all zeros, unless given
+            arm = Arm(arm.urdf, arm.end_link, home=(0.0,) * arm.n_joints, dtype=dtype, device=device)
         table = None
     else:
         arm, table = Arm.default(dtype=dtype, device=device), Table()
