@@ -269,8 +269,10 @@ class Trainer:
                   "stream_now", "skipped", "since_eval", "since_count", "pending_eval", "history")  # fmt: skip
     """The keys of :meth:`state_dict` that :meth:`load_state_dict` needs."""
 
-    def __init__(self, config: TrainConfig, arm: Arm | None = None, table: Table | None = None) -> None:
+    def __init__(self, config: TrainConfig, arm: Arm | None = None, table: Table | None = None, *,
+                 compiled: bool | None = None) -> None:  # fmt: skip
         t0 = time.perf_counter()
+        self.compiled = compiled
         self.config = dataclasses.replace(config).validate()
         config = self.config
         self.dtype = getattr(torch, config.dtype)

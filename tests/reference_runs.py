@@ -1,0 +1,107 @@
+"""Short runs of every preset, a sweep, the plants and a robot, fingerprinted bit for bit.
+
+``tests/data/reference_runs.json`` holds the fingerprints of these runs as the library computed
+them before its layout changed (module layout, plant protocol, learner seam): the final
+buffers of the lattice and every series of the evaluation history, as SHA-256 digests of their
+bytes, with a few plain numbers to read when a digest differs. ``test_reference_runs.py``
+runs them again and compares, on the compiled and on the torch execution of the rule.
+
+Regenerate (only when a change of results is intended and explained)::
+
+    python tests/reference_runs.py --write
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+DATA = Path(__file__).with_name("data") / "reference_runs.json"
+
+# name: (preset, overrides); short runs that still cross a block boundary where it is cheap
+RUNS: dict[str, tuple[str, dict[str, Any]]] = {
+    "ballistic": ("ballistic", {"trials": 1300, "map_every": 500}),
+    "ballistic-float32": ("ballistic", {"trials": 1100, "dtype": "float32", "block": 512}),
+    "no-lateral": ("no-lateral", {"trials": 1100}),
+    "lateral-range": ("lateral-range", {"trials": 1100, "seeds": 2}),
+    "sweep-alpha-eps": ("ballistic", {"trials": 600, "sweep": (("alpha", (0.25, 1.0)), ("eps_f", (0.02, 0.1)))}),
+    "sensor-noise": ("ballistic", {"trials": 300, "sensor_noise": 0.01, "block": 256}),
+    "pulse": ("pulse", {"trials": 200, "plant_every": 100, "block": 128, "figures_at": (0, 100)}),
+    "gravity": ("gravity", {"trials": 200, "plant_every": 100, "block": 128, "figures_at": (0, 100)}),
+    "torch-pulse-gravity": ("gravity", {"trials": 120, "plant": "pulse", "plant_every": 60, "block": 64,
+                                        "figures_at": (0,), "sensor_noise": 0.005}),  # fmt: skip
+    "compliant": ("compliant", {"trials": 500, "block": 256, "figures_at": (0, 300)}),
+    "compliant-noise": ("compliant", {"trials": 200, "block": 128, "sensor_noise": 0.05, "figures_at": (0,)}),
+    "ur5": ("ballistic", {"trials": 300, "robot": "ur5", "shape": (6, 8), "block": 128, "map_every": 100}),
+    "ur5-mujoco": ("pulse", {"trials": 64, "robot": "ur5", "shape": (4, 5), "block": 32, "plant_every": 32,
+                             "figures_at": (0,), "eval_every": 32}),  # fmt: skip
+}
+
+
+def _digest(x: Any) -> str:
+    if isinstance(x, torch.Tensor):
+        data = x.detach().cpu().contiguous().numpy().tobytes()
+    else:
+        data = json.dumps(x, sort_keys=True).encode()
+    return hashlib.sha256(data).hexdigest()[:32]
+
+
+def run(name: str, compiled: bool):
+    """The trainer of run ``name`` after all its trials, on the compiled or the torch path."""
+    from torch_ballistic.config import config_for
+
+    preset, overrides = RUNS[name]
+    return trainer_on_path(config_for(preset, **overrides), compiled)
+
+
+def trainer_on_path(config, compiled: bool):
+    """A Trainer of ``config`` run to the end with the compiled kernels or the torch operations."""
+    import contextlib
+
+    from torch_ballistic import compiled as _compiled
+    from torch_ballistic.training import Trainer
+
+    off = getattr(_compiled, "disabled", None)  # (the process-wide switch of the older layout)
+    with off() if off is not None and not compiled else contextlib.nullcontext():
+        return Trainer(config, compiled=compiled).run()
+
+
+def fingerprint(trainer) -> dict[str, Any]:
+    """Digests of the final buffers and of every history series, and a few plain numbers."""
+    lat = trainer.lattice
+    buffers = {"w": lat.w, "A": lat.A, "g": lat.g}
+    out: dict[str, Any] = {f"buffer/{k}": _digest(v) for k, v in buffers.items()}
+    keys = sorted({k for h in trainer.history for k in h})
+    for k in keys:
+        out[f"history/{k}"] = _digest([h.get(k) for h in trainer.history])
+    out["numbers"] = {
+        "trial": trainer.trial,
+        "evaluations": len(trainer.history),
+        "w_sum": float(lat.w.double().sum()),
+        "A_sum": float(lat.A.double().sum()),
+        "last": {k: v for k, v in trainer.history[-1].items() if k != "path_forces"},
+    }
+    return out
+
+
+def main(argv: list[str]) -> int:
+    result = {}
+    for name in RUNS:
+        for compiled in (True, False):
+            key = f"{name}/{'compiled' if compiled else 'torch'}"
+            result[key] = fingerprint(run(name, compiled))
+            print(key, result[key]["numbers"]["last"].get("velocity_error"), flush=True)
+    if "--write" in argv:
+        DATA.parent.mkdir(exist_ok=True)
+        DATA.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+        print(f"wrote {DATA}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
