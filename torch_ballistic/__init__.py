@@ -8,6 +8,8 @@ from .arm import DEFAULT_GRAVITY as DEFAULT_GRAVITY
 from .arm import Arm as Arm
 from .arm import Table as Table
 from .chain import Chain as Chain
+from .checkpoints import load_checkpoint as load_checkpoint
+from .checkpoints import save_checkpoint as save_checkpoint
 from .dynamics import Trajectory as Trajectory
 from .lattice import SKIP_THRESHOLD as SKIP_THRESHOLD
 from .lattice import ExtendedKohonenMap as ExtendedKohonenMap
@@ -29,8 +31,6 @@ from .training import PRESETS as PRESETS
 from .training import TrainConfig as TrainConfig
 from .training import Trainer as Trainer
 from .training import config_for as config_for
-from .training import load_checkpoint as load_checkpoint
 from .training import plain_loop as plain_loop
-from .training import save_checkpoint as save_checkpoint
 
 __version__ = "0.1.0"

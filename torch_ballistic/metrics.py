@@ -419,10 +419,10 @@ def contact_measures(
     w, B, g, dtype, device, bad = _plant_members(lattice, plant, "contact_measures")
     E, R, n = w.shape
     flat = w.reshape(-1, n)
-    Q, c = plant.affine(flat)  # (E R, 3, 3), (E R, 3): f = Q τ − c
+    Q, c = plant.linear(flat)  # (E R, 3, 3), (E R, 3): f = Q τ + c
     Q, c = Q.reshape(E, R, 3, 3), c.reshape(E, R, 3)
     f_d = force_max * fibonacci_sphere(n_directions, dtype=dtype, device=device)  # (D, 3)
-    f0 = (Q @ g.unsqueeze(-1)).squeeze(-1) - c  # (E, R, 3)
+    f0 = (Q @ g.unsqueeze(-1)).squeeze(-1) + c  # (E, R, 3)
     f = f0[:, :, None, :] + torch.einsum("erij,erjk,dk->erdi", Q, B, f_d)  # (E, R, D, 3)
     force = _nan_where((f - f_d).norm(dim=-1).mean(dim=(1, 2)) / force_max, bad)
     zero = _nan_where(f0.norm(dim=-1).mean(-1), bad)
@@ -450,6 +450,6 @@ def compliant_path_forces(lattice: ExtendedKohonenMap, plant, table=None) -> Ten
     s_idx = ((theta[None, :, None, :] - w[:, None, :, :]).square().sum(-1)).argmin(-1)  # (E, P) winners
     members = torch.arange(E, device=device)[:, None]
     tau = g[members, s_idx] + (B[members, s_idx] @ f_d)  # (E, P, n)
-    f = noiseless(plant.contact, theta.expand(E, -1, -1).contiguous(), tau)
+    f = noiseless(plant.pulse, theta.expand(E, -1, -1).contiguous(), tau)
     f = f.masked_fill(bad[:, None, None], float("nan")) if bool(bad.any()) else f
     return _members_out(lattice, f.to(device=lattice.device, dtype=lattice.dtype))

@@ -1,13 +1,21 @@
 """Plants: what executes a trial and what a sensor reads (docs/science.md §6).
 
-A plant takes the arm at rest at θ and a command, and reports the tip velocity a
-sensor measures. The learner never sees the plant's model, only its readings.
-Every plant has the same two readings, batched over any leading dimensions:
+A plant takes the arm at rest at θ and a command, and reports what a sensor
+measures. The learner never sees the plant's model, only its readings. Every
+plant has the same two readings (:class:`Plant`), batched over any leading
+dimensions, with the sensor's noise added inside the plant:
 
-- ``pulse(theta, tau, tau_hold) -> v`` [m/s]: a torque pulse τ [N·m·s] (impulse
-  τ, i.e. torque τ/Δt for Δt) on top of a holding torque τ_hold [N·m];
-- ``hold(theta, tau_hold) -> v_h`` [m/s]: the holding torque alone, for the hold
-  time T_h: the drift that gravity leaves uncompensated.
+- ``pulse(theta, tau, tau_hold) -> v``: a command τ on top of a holding torque
+  τ_hold [N·m] (for the ballistic plants τ is a torque pulse [N·m·s], torque τ/Δt
+  for Δt, and v the tip velocity [m/s]);
+- ``hold(theta, tau_hold) -> v_h``: the holding torque alone (for T_h: the drift
+  that gravity leaves uncompensated).
+
+A plant whose reading is affine in the torque also has ``linear(theta) -> (P, c)``,
+reading = P τ + c (c None: 0), which lets a trainer compute P for many trials at once.
+Each plant names the task its readings serve (``task``: ``"ballistic"`` or
+``"compliant"``, see :mod:`torch_ballistic.tasks`), and :data:`PLANTS` is the one
+registry of plants by name.
 
 ============  ==============================================================
 ``impulse``   the chapter's ideal model: v = J M⁻¹ τ (an instantaneous pulse, no
@@ -18,6 +26,8 @@ Every plant has the same two readings, batched over any leading dimensions:
 ``mujoco``    the same commands run by MuJoCo on a model that MuJoCo builds from
               the same URDF; velocities read by a MuJoCo velocity sensor at the
               tip, not by this project's kinematics (an independent check)
+``contact``   the tip held by a handle through a force sensor: the force f [N]
+              that the joint torques press with (compliant motion, §8)
 ============  ==============================================================
 
 Both simulated plants use classical Runge–Kutta with 16 steps per phase (step
@@ -34,6 +44,7 @@ are reproducible and resumable; otherwise they come from ``generator``.
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import os
 import threading
@@ -51,6 +62,7 @@ __all__ = [
     "PulsePlant",
     "MujocoPlant",
     "ContactPlant",
+    "Linearized",
     "PLANTS",
     "make_plant",
     "STEPS_PER_PHASE",
@@ -59,8 +71,6 @@ __all__ = [
     "mujoco_model",
 ]
 
-PLANTS = ("impulse", "pulse", "mujoco", "contact")
-"""The plants :func:`make_plant` builds (``contact`` reads forces: compliant motion)."""
 
 STEPS_PER_PHASE = 16
 """Runge–Kutta steps of the pulse and of the hold (both simulated plants)."""
@@ -73,12 +83,14 @@ readings is of this relative order."""
 
 @runtime_checkable
 class Plant(Protocol):
-    """What the trainer needs of a plant (see the module docstring)."""
+    """What the trainer needs of a plant (see the module docstring); ``linear`` is optional."""
 
     name: str
+    task: str  # the task its readings serve: "ballistic" (velocities) or "compliant" (forces)
+    simulated: bool  # it integrates the equations of motion: measured on the plant too
     pulse_duration: float  # Δt [s]
     hold_time: float  # T_h [s]
-    sensor_noise: float  # [m/s]
+    sensor_noise: float  # [m/s] (the contact plant: [N])
 
     def pulse(
         self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *, noise: Tensor | None = None
@@ -95,6 +107,8 @@ def _positive(value, name: str) -> float:
 
 class _Base:
     name = "plant"
+    task = "ballistic"
+    unit = "m/s"  # of the readings
 
     def __init__(
         self, arm: Arm, pulse_duration: float, hold_time: float | None, sensor_noise: float, generator
@@ -123,7 +137,7 @@ class _Base:
             or isinstance(sensor_noise, bool)
             or not (math.isfinite(sensor_noise) and sensor_noise >= 0)
         ):
-            raise ValueError(f"sensor_noise must be a finite number >= 0 [m/s], got {sensor_noise!r}")
+            raise ValueError(f"sensor_noise must be a finite number >= 0 [{self.unit}], got {sensor_noise!r}")
         self.sensor_noise = float(sensor_noise)
         if generator is not None and not isinstance(generator, torch.Generator):
             raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
@@ -132,7 +146,7 @@ class _Base:
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(Δt={self.pulse_duration:g} s, T_h={self.hold_time:g} s, "
-            f"sensor_noise={self.sensor_noise:g} m/s)"
+            f"sensor_noise={self.sensor_noise:g} {self.unit})"
         )
 
     simulated = False  # a plant that integrates the equations of motion (pulse, mujoco)
@@ -169,8 +183,9 @@ class _Base:
         ta, hold = self._limited(ta, hold)
         return batch, th, ta, hold
 
-    def _read(self, v: Tensor, noise: Tensor | None) -> Tensor:
-        """v plus the sensor's noise."""
+    def read(self, v: Tensor, noise: Tensor | None = None) -> Tensor:
+        """The sensor's reading of the true value v: v plus its noise (``noise``: standard
+        normal numbers of v's shape; else drawn from ``generator``)."""
         if self.sensor_noise == 0.0:
             return v
         if noise is None:
@@ -199,7 +214,7 @@ class _Base:
             (..., 3) the reading; batch shapes broadcast.
         """
         batch, th, ta, hold = self._inputs(theta, tau, tau_hold)
-        return self._read(self._pulse(th, ta, hold).reshape(*batch, 3), noise)
+        return self.read(self._pulse(th, ta, hold).reshape(*batch, 3), noise)
 
     def hold(self, theta: Tensor, tau_hold: Tensor | None, *, noise: Tensor | None = None) -> Tensor:
         """The tip velocity [m/s] read after holding τ_hold for T_h from rest.
@@ -210,13 +225,13 @@ class _Base:
             (..., 3) the drift reading v_h.
         """
         batch, th, _, hold = self._inputs(theta, torch.zeros_like(theta), tau_hold)
-        return self._read(self._hold(th, hold).reshape(*batch, 3), noise)
+        return self.read(self._hold(th, hold).reshape(*batch, 3), noise)
 
 
 class ImpulsePlant(_Base):
     """The chapter's ideal arm: v = J M⁻¹ τ, no gravity, no drift.
 
-    Its reading is linear, v = P(θ) τ with :meth:`pulse_matrix`, which lets the
+    Its reading is linear, v = P(θ) τ with :meth:`linear`, which lets the
     trainer run many trials in one compiled call. Δt and T_h only label it.
     """
 
@@ -226,9 +241,9 @@ class ImpulsePlant(_Base):
                  sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:  # fmt: skip
         super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
 
-    def pulse_matrix(self, theta: Tensor) -> Tensor:
-        """(..., 3, 3) P(θ) = J M⁻¹: v = P τ."""
-        return self.arm.pulse_matrix(theta)
+    def linear(self, theta: Tensor) -> tuple[Tensor, None]:
+        """(P, None): P(θ) = J M⁻¹ (..., 3, n), v = P τ."""
+        return self.arm.pulse_matrix(theta), None
 
     def _pulse(self, th, ta, hold):
         return self.arm.pulse_response(th, ta)
@@ -409,6 +424,12 @@ class MujocoPlant(_Base):
         self._mj = mujoco
         self.model, self._qadr, self._dadr = mujoco_model(arm, self.pulse_duration / STEPS_PER_PHASE,
                                                           compensate_gravity=self.compensates_gravity)  # fmt: skip
+        # one model per phase timestep (Δt/16 for the pulse, T_h/16 for the hold), made once
+        self._models = {self.pulse_duration: self.model}
+        if self.hold_time != self.pulse_duration:
+            held = copy.copy(self.model)
+            held.opt.timestep = self.hold_time / STEPS_PER_PHASE
+            self._models[self.hold_time] = held
         self._data = mujoco.MjData(self.model)
         if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
             raise ValueError(f"threads must be an int >= 1 or None, got {threads!r}")
@@ -426,23 +447,23 @@ class MujocoPlant(_Base):
         """Readings (B, 3) after ``duration`` of the constant joint torques f (B, n) from rest at
         q (B, n): in this thread below ``batch_threshold`` commands, else in MuJoCo's threads.
         (The model's joints are the chain's alone, so q and f set every coordinate.)"""
+        model = self._models[duration]
         with self._lock, _quiet_mujoco(self._mj):
-            self.model.opt.timestep = duration / STEPS_PER_PHASE
             if q.shape[0] >= self.batch_threshold:
-                return self._rollout(q, f)
+                return self._rollout(model, q, f)
             d, out = self._data, np.empty((q.shape[0], 3))
             for b in range(q.shape[0]):
                 d.time = 0.0
                 d.qpos[self._qadr] = q[b]
                 d.qvel[:] = 0.0
                 d.qfrc_applied[self._dadr] = f[b]
-                out[b] = self._step_and_read(d)
+                out[b] = self._step_and_read(model, d)
             return out
 
-    def _rollout(self, q: np.ndarray, f: np.ndarray) -> np.ndarray:
+    def _rollout(self, m, q: np.ndarray, f: np.ndarray) -> np.ndarray:
         from mujoco import rollout
 
-        mj, m = self._mj, self.model
+        mj = self._mj
         if self._pool is None:
             self._pool = [mj.MjData(m) for _ in range(self.threads)]
         B = q.shape[0]
@@ -487,9 +508,9 @@ class MujocoPlant(_Base):
             f = arrays[1]
         if e is not None:
             f = np.clip(f, -e, e)
-        return self._read(torch.from_numpy(self._simulate(arrays[0], f, duration)), noise)
+        return self.read(torch.from_numpy(self._simulate(arrays[0], f, duration)), noise)
 
-    def _step_and_read(self, d) -> np.ndarray:
+    def _step_and_read(self, model, d) -> np.ndarray:
         """16 steps, then the tip velocity sensor at the state reached; NaN where MuJoCo found
         the motion unstable (it resets its state then, and would read a velocity of that).
 
@@ -498,9 +519,9 @@ class MujocoPlant(_Base):
         mj = self._mj
         bad = d.warning[mj.mjtWarning.mjWARN_BADQACC]
         bad.number = 0
-        mj.mj_step(self.model, d, STEPS_PER_PHASE)
-        mj.mj_forward(self.model, d)
-        if bad.number != 0 or not math.isclose(d.time, STEPS_PER_PHASE * self.model.opt.timestep, rel_tol=1e-9):
+        mj.mj_step(model, d, STEPS_PER_PHASE)
+        mj.mj_forward(model, d)
+        if bad.number != 0 or not math.isclose(d.time, STEPS_PER_PHASE * model.opt.timestep, rel_tol=1e-9):
             return np.full(3, np.nan)
         return d.sensordata[:3].copy()
 
@@ -526,66 +547,86 @@ class MujocoPlant(_Base):
     hold.__doc__ = _Base.hold.__doc__
 
 
-class ContactPlant:
+class ContactPlant(_Base):
     """The tip holds a handle fixed to the table through a 3-axis force sensor (rigid,
     static contact; docs/science.md §8): joint torques τ give the force the tip exerts,
 
         f = J(θ)⁻ᵀ (τ − g(θ))    [N],   i.e.  τ = g(θ) + J(θ)ᵀ f,
 
     read with optional Gaussian noise (``sensor_noise`` [N]). Any URDF arm of 3 joints
-    (J square). The reading is affine in τ, f = Q τ − c with Q = J⁻ᵀ, c = J⁻ᵀ g(θ)
-    (:meth:`affine`), which lets a trainer compute Q and c for many trials at once.
+    (J square). Its readings: ``pulse(θ, τ, τ_hold)`` the force under τ_hold + τ,
+    ``hold(θ, τ_hold)`` the force under τ_hold alone. The reading is affine in τ,
+    f = Q τ + c with Q = J⁻ᵀ, c = −J⁻ᵀ g(θ) (:meth:`linear`), which lets a trainer
+    compute Q and c for many trials at once. Δt and T_h only label it.
     """
 
     name = "contact"
+    task = "compliant"
+    unit = "N"
 
-    def __init__(self, arm: Arm, *, sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:
-        if not isinstance(arm, Arm):
-            raise TypeError(f"arm must be a torch_ballistic.Arm, got {type(arm).__name__}")
-        if arm.n_joints != 3:
+    def __init__(self, arm: Arm, *, pulse_duration: float = 0.02, hold_time: float | None = None,
+                 sensor_noise: float = 0.0, generator: torch.Generator | None = None) -> None:  # fmt: skip
+        if isinstance(arm, Arm) and arm.n_joints != 3:
             raise ValueError(
                 f"the contact plant needs an arm of 3 joints (f = J⁻ᵀ (τ − g), J 3 × 3); this one has {arm.n_joints}"
             )
-        if (
-            not isinstance(sensor_noise, (int, float))
-            or isinstance(sensor_noise, bool)
-            or not (math.isfinite(sensor_noise) and sensor_noise >= 0)
-        ):
-            raise ValueError(f"sensor_noise must be a finite number >= 0 [N], got {sensor_noise!r}")
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
-        self.arm = arm
-        self.sensor_noise = float(sensor_noise)
-        self.generator = generator
+        super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
 
     def __repr__(self) -> str:
         return f"ContactPlant(sensor_noise={self.sensor_noise:g} N)"
 
-    _read = _Base._read
-
-    def affine(self, theta: Tensor) -> tuple[Tensor, Tensor]:
-        """(Q, c) with f = Q τ − c: Q = J⁻ᵀ (..., 3, 3), c = J⁻ᵀ g(θ) (..., 3) [N]."""
+    def linear(self, theta: Tensor) -> tuple[Tensor, Tensor]:
+        """(Q, c) with f = Q τ + c: Q = J⁻ᵀ (..., 3, 3), c = −J⁻ᵀ g(θ) (..., 3) [N]."""
         arm = self.arm
         JT = arm.jacobian(theta).mT
         Q = torch.linalg.inv(JT)
         c = (Q @ arm.gravity_torque(theta).unsqueeze(-1)).squeeze(-1)
-        return Q, c
+        return Q, -c
 
-    def contact(self, theta: Tensor, tau: Tensor, *, noise: Tensor | None = None) -> Tensor:
-        """The force [N] the tip exerts on the handle under joint torques τ [N·m] at θ.
-
-        Args: theta, tau: (..., 3), batch shapes broadcast; noise: standard normal numbers of
-        the reading's shape (else drawn from ``generator`` when ``sensor_noise`` > 0).
-        Returns: (..., 3).
-        """
-        batch, (th, ta) = self.arm._broadcast((theta, "theta", 3), (tau, "tau", 3))
+    def _force(self, th: Tensor, torque: Tensor) -> Tensor:
         JT = self.arm.jacobian(th).mT
-        f = torch.linalg.solve(JT, (ta - self.arm.gravity_torque(th)).unsqueeze(-1)).squeeze(-1)
-        return self._read(f.reshape(*batch, 3), noise)
+        return torch.linalg.solve(JT, (torque - self.arm.gravity_torque(th)).unsqueeze(-1)).squeeze(-1)
+
+    def _pulse(self, th, ta, hold):
+        return self._force(th, hold + ta)
+
+    def _hold(self, th, hold):
+        return self._force(th, hold)
+
+
+class Linearized:
+    """A plant's readings from its linear form at one θ, computed beforehand: reading =
+    P (τ_hold + τ) + c, plus the plant's sensor noise. What a trainer reads when it computed
+    ``plant.linear`` for a block of trials at once."""
+
+    def __init__(self, plant, P: Tensor, c: Tensor | None) -> None:
+        self.plant, self.P, self.c = plant, P, c
+        self.hold_time = plant.hold_time
+
+    def _reading(self, torque: Tensor, noise: Tensor | None) -> Tensor:
+        x = (self.P @ torque.unsqueeze(-1)).squeeze(-1)
+        return self.plant.read(x if self.c is None else x + self.c, noise)
+
+    def pulse(self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *,
+              noise: Tensor | None = None) -> Tensor:  # fmt: skip
+        return self._reading(tau if tau_hold is None else tau_hold + tau, noise)
+
+    def hold(self, theta: Tensor, tau_hold: Tensor | None, *, noise: Tensor | None = None) -> Tensor:
+        return self._reading(torch.zeros_like(theta) if tau_hold is None else tau_hold, noise)
+
+
+PLANTS: dict[str, type] = {
+    "impulse": ImpulsePlant,
+    "pulse": PulsePlant,
+    "mujoco": MujocoPlant,
+    "contact": ContactPlant,
+}
+"""The registry of plants by name (what ``TrainConfig.plant`` names): a new plant is a class
+with the :class:`Plant` readings and one line here."""
 
 
 def noiseless(reading, *args: Tensor) -> Tensor:
-    """``reading(*args)`` of a plant (``plant.pulse``, ``plant.hold``, ``plant.contact``)
+    """``reading(*args)`` of a plant (``plant.pulse``, ``plant.hold``)
     without its sensor noise: what the measures of a learner use."""
     plant = reading.__self__
     if not plant.sensor_noise:
@@ -603,15 +644,12 @@ def make_plant(
     sensor_noise: float = 0.0,
     generator: torch.Generator | None = None,
 ):
-    """The plant called ``name`` (one of :data:`PLANTS`) for the arm (``contact`` takes
-    only ``sensor_noise``, in N, and ``generator``)."""
-    classes = {"impulse": ImpulsePlant, "pulse": PulsePlant, "mujoco": MujocoPlant}
-    if name == "contact":
-        return ContactPlant(arm, sensor_noise=sensor_noise, generator=generator)
-    if name not in classes:
+    """The plant called ``name`` (one of :data:`PLANTS`) for the arm (``sensor_noise`` in the
+    unit of its readings: m/s, or N for ``contact``)."""
+    if name not in PLANTS:
         raise ValueError(f"plant must be one of {', '.join(PLANTS)}; got {name!r}")
-    return classes[name](arm, pulse_duration=pulse_duration, hold_time=hold_time, sensor_noise=sensor_noise,
-                         generator=generator)  # fmt: skip
+    return PLANTS[name](arm, pulse_duration=pulse_duration, hold_time=hold_time, sensor_noise=sensor_noise,
+                        generator=generator)  # fmt: skip
 
 
 @torch.no_grad()

@@ -1,4 +1,5 @@
-"""Checks of a saved trainer state (:meth:`Trainer.state_dict`), field by field.
+"""A trainer's saved state (:meth:`Trainer.state_dict`): what it holds, how it is restored,
+and the checks of every field.
 
 A checkpoint is data from a file: :func:`check_trainer_state` checks every field that
 :meth:`~torch_ballistic.training.Trainer.load_state_dict` restores, against the trainer's
@@ -13,6 +14,7 @@ once it is frozen, or before the evaluation that freezes it).
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 from collections.abc import Mapping
@@ -20,12 +22,25 @@ from typing import Any
 
 import torch
 
-__all__ = ["check_trainer_state", "check_run_id", "HISTORY_VALUES"]
+from .arm import Arm, Table
+from .config import TrainConfig
+from .records import DIVERGED, Block, Evaluation, Statistics
+from .trials import TrialStream
+
+__all__ = ["trainer_state", "restore_trainer_state", "check_trainer_state", "check_run_id", "HISTORY_VALUES",
+           "STATE_FORMAT", "STATE_KEYS"]  # fmt: skip
+
+STATE_FORMAT = "torch_ballistic.trainer/4"
+"""The format of the states this version writes and continues (a learner's state, not a lattice's)."""
+STATE_KEYS = ("format", "run_id", "config", "arm", "table", "trial", "learner", "block_start",
+              "stream_at_block_start", "stream_now", "skipped", "since_eval", "since_count", "since_saturated",
+              "pending_eval", "history", "diverged")  # fmt: skip
+"""The keys of a state."""
 
 HISTORY_VALUES = (
     "velocity_error", "force_error", "zero_force_error", "quantization_error", "topographic_error",
     "gravity_error", "drift", "plant_velocity_error", "site_error_mean", "site_error_max", "train_velocity_error",
-    "saturated",
+    "saturated", "table_velocity_error",
 )  # fmt: skip
 """The keys of a history entry that hold one number per member (or None where not measured)."""
 
@@ -33,19 +48,19 @@ _RUN_ID = re.compile(r"[0-9a-f]{32}")
 
 
 def check_run_id(run_id: Any) -> None:
-    """A state's run id: None (states older than run ids) or 32 lower-case hex digits."""
-    if run_id is not None and not (isinstance(run_id, str) and _RUN_ID.fullmatch(run_id)):
+    """A state's run id: 32 lower-case hex digits."""
+    if not (isinstance(run_id, str) and _RUN_ID.fullmatch(run_id)):
         raise ValueError(f"the state's run_id must be a string of 32 hex digits; got {_shown(run_id)}")
 
 
 def check_trainer_state(trainer, state: Mapping[str, Any]) -> None:
     """Refuse (ValueError naming the field) a state that ``trainer`` could not have written.
 
-    ``state`` holds the keys of ``Trainer.STATE_KEYS`` and is of the trainer's configuration,
-    arm and table (``load_state_dict`` checks those first)."""
+    ``state`` holds the keys of :data:`STATE_KEYS` and is of the trainer's configuration,
+    arm and table (:func:`restore_trainer_state` checks those first)."""
     cfg = trainer.config
     E = cfg.ensemble
-    check_run_id(state.get("run_id"))
+    check_run_id(state["run_id"])
     trial = _count(state["trial"], "trial")
     if trial > cfg.trials:
         raise ValueError(f"the state's trial {trial} is outside [0, {cfg.trials}]")
@@ -55,7 +70,7 @@ def check_trainer_state(trainer, state: Mapping[str, Any]) -> None:
     _check_block_start(state["block_start"], trial, cfg.block)
     for key in ("stream_at_block_start", "stream_now"):
         _check_stream(state[key], key, E)
-    diverged = state.get("diverged", torch.zeros(E, dtype=torch.bool))
+    diverged = state["diverged"]
     if not (isinstance(diverged, torch.Tensor) and diverged.dtype == torch.bool and tuple(diverged.shape) == (E,)):
         raise ValueError(f"the state's diverged must be a bool tensor of shape ({E},); got {_shown(diverged)}")
     diverged = diverged.cpu()
@@ -81,7 +96,9 @@ def check_trainer_state(trainer, state: Mapping[str, Any]) -> None:
         raise ValueError(f"the state's skipped counts are below those of its last evaluation (at trial {last})")
 
     evaluated = trial == 0 or (bool(history) and last == trial)  # nothing learned, or just measured
-    unsound = diverged | _check_lattice(trainer, state["lattice"], diverged, evaluated)
+    unsound = diverged
+    if trainer.lattice is not None:
+        unsound = diverged | _check_lattice(trainer, state["learner"], diverged, evaluated)
     since_eval = _member_tensor(state["since_eval"], "since_eval", E, "floating").cpu()
     bad = (since_eval < 0) | (~torch.isfinite(since_eval) & ~unsound)
     if bool(bad.any()):
@@ -93,7 +110,7 @@ def check_trainer_state(trainer, state: Mapping[str, Any]) -> None:
     if since_count == 0 and bool((since_eval != 0).any()):
         raise ValueError("the state's since_eval must be 0 when since_count is 0 (no trials since the last evaluation)")
 
-    saturated = state.get("since_saturated")
+    saturated = state["since_saturated"]
     if not trainer.saturating:
         if saturated is not None:
             raise ValueError(
@@ -175,8 +192,6 @@ def _check_stream(states: Any, name: str, E: int) -> None:
 
 def _check_history(trainer, history: Any) -> None:
     """A list of dicts of the keys the trainer records, with per-member lists of the ensemble's length."""
-    from .training import Evaluation
-
     if not isinstance(history, list):
         raise ValueError(f"the state's history must be a list of dicts; got {_shown(history)}")
     E = trainer.config.ensemble
@@ -275,8 +290,6 @@ def _check_lattice(trainer, lattice: Any, diverged: torch.Tensor, evaluated: boo
     divergence size except for members that are frozen, or that may have diverged since the last
     evaluation (``evaluated``: the state is just after one, which freezes them). Returns (E,) the
     members whose A or g is not (the rest is left to the lattice's own state checks)."""
-    from .training import DIVERGED
-
     cfg = trainer.config
     unsound = torch.zeros(cfg.ensemble, dtype=torch.bool)
     if not isinstance(lattice, Mapping):
@@ -284,7 +297,7 @@ def _check_lattice(trainer, lattice: Any, diverged: torch.Tensor, evaluated: boo
     for name in ("w", "A", "g"):
         x = lattice.get(name)
         if not isinstance(x, torch.Tensor) or x.shape != getattr(trainer.lattice, name).shape:
-            continue  # absent (g of older states) or of another shape: the lattice's own checks say so
+            continue  # absent or of another shape: the lattice's own checks say so
         if not x.dtype.is_floating_point:
             raise ValueError(f"the state's lattice {name} must be a floating tensor; got {_shown(x)}")
         sound = (x.detach().cpu().abs() < DIVERGED).flatten(1).all(1)  # NaN compares False
@@ -302,3 +315,118 @@ def _check_lattice(trainer, lattice: Any, diverged: torch.Tensor, evaluated: boo
                 f">= 1e10: {why}"
             )
     return unsound
+
+
+# ------------------------------------------------------------ save and restore
+
+
+def _arm_spec(arm: Arm) -> dict[str, Any]:
+    return {
+        "urdf": arm.urdf,
+        "end_link": arm.end_link,
+        "root_link": arm.root_link,
+        "lock": dict(arm.lock),
+        "home": None if arm.home is None else [float(x) for x in arm.home.tolist()],
+        "gravity": [float(g) for g in arm.gravity.tolist()],
+        "analytic_ik": arm._ik is not None,
+    }
+
+
+def _table_spec(table: Table) -> dict[str, Any]:
+    return {"x": list(table.x), "y": list(table.y), "z": float(table.z)}
+
+
+def trainer_state(self) -> dict[str, Any]:
+    """A trainer's state (``Trainer.state_dict``): configuration, arm and table, the learner's
+    state, random stream, statistics, history and the run id."""
+    st = self._stats
+    return {
+        "format": STATE_FORMAT,
+        "run_id": self.run_id,
+        "config": self.config.to_dict(),
+        "arm": _arm_spec(self.arm),
+        "table": _table_spec(self.table),
+        "trial": self.trial,
+        "learner": self.learner.state_dict(),
+        "block_start": self._block.start,
+        "stream_at_block_start": self._block.stream_state,
+        "stream_now": self.stream.state(),
+        "skipped": st.skipped.clone(),
+        "since_eval": st.since_eval.clone(),
+        "since_count": st.since_count,
+        "since_saturated": None if st.since_saturated is None else st.since_saturated.clone(),
+        "pending_eval": self._pending_eval,
+        "history": [dict(h) for h in self.history],
+        "diverged": self.diverged.clone(),
+    }
+
+
+def restore_trainer_state(self, state: dict[str, Any]) -> None:
+    """``Trainer.load_state_dict``: continue from :func:`trainer_state`; refuses a state of
+    another format, configuration, arm or table, or one that is incomplete or damaged. Nothing
+    changes if it refuses."""
+    if not isinstance(state, Mapping):
+        raise ValueError(f"not a torch_ballistic trainer state: a {type(state).__name__}")
+    if state.get("format") != STATE_FORMAT:
+        raise ValueError(
+            f"the state is of format {state.get('format')!r}; this version of torch_ballistic continues "
+            f"states of format {STATE_FORMAT!r} only: run it again from the start"
+        )
+    missing = sorted(set(STATE_KEYS) - set(state))
+    if missing:
+        raise ValueError(f"not a torch_ballistic trainer state: missing {missing}")
+    if TrainConfig.from_dict(state["config"]) != self.config:
+        raise ValueError("the state was saved with another configuration than this trainer's")
+    for what, saved, spec in (("arm", state["arm"], _arm_spec(self.arm)),
+                              ("table", state["table"], _table_spec(self.table))):  # fmt: skip
+        if saved != spec:
+            raise ValueError(f"the state was saved with another {what} than this trainer's")
+    check_trainer_state(self, state)  # every field, against the configuration and each other
+    trial = int(state["trial"])
+    if not 0 <= trial <= self.config.trials:
+        raise ValueError(f"the state's trial {trial} is outside [0, {self.config.trials}]")
+    E = self.config.ensemble
+    for key in ("skipped", "since_eval"):
+        x = state[key]
+        if not isinstance(x, torch.Tensor) or tuple(x.shape) != (E,):
+            raise ValueError(f"the state's {key} must be a tensor of shape ({E},); got {x!r}")
+    if not isinstance(state["history"], list) or not all(isinstance(h, dict) for h in state["history"]):
+        raise ValueError("the state's history must be a list of dicts")
+    # everything that can refuse is tried on copies first, so that a refusal changes nothing
+    probe = copy.deepcopy(self.learner)
+    try:
+        probe.load_state_dict(state["learner"])
+    except (RuntimeError, TypeError, KeyError, AttributeError, ValueError) as exc:
+        raise ValueError(f"the state's learner does not fit this trainer's: {' '.join(str(exc).split())}") from exc
+    stream = TrialStream(self.config.member_seeds(), self.table, self.config.block, self.dtype,
+                         noise=self.stream.noise)  # fmt: skip
+    try:
+        stream.set_state(state["stream_at_block_start"])
+        stream.set_state(state["stream_now"])
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ValueError(f"the state's random stream is not one of this trainer's: {exc}") from exc
+    self.learner.load_state_dict(state["learner"])
+    self.trial = trial
+    self.run_id = str(state["run_id"])
+    self.history = [dict(h) for h in state["history"]]
+    self._stats = Statistics(
+        skipped=state["skipped"].to(self.device).clone(),
+        since_eval=state["since_eval"].to(self.device, self.dtype).clone(),
+        since_count=int(state["since_count"]),
+        counted_until=trial,
+    )
+    if self.saturating:
+        self._stats.since_saturated = state["since_saturated"].to(self.device, self.dtype).clone()
+    self._pending_eval = bool(state["pending_eval"])
+    self.diverged = state["diverged"].to(device=self.device, dtype=torch.bool).clone()
+    self._any_diverged = bool(self.diverged.any())
+    start = int(state["block_start"])
+    if start <= trial < start + self.config.block:
+        # in a block: draw it again from the stream state at its start
+        self.stream.set_state(state["stream_at_block_start"])
+        self._physics_block(start)
+    else:
+        # at the end of a block: the next one comes from the stream as it is now
+        self.stream.set_state(state["stream_now"])
+        self._block = Block(start=trial, stream_state=self.stream.state())
+    self._stats.counted_until = trial

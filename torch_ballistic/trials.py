@@ -1,0 +1,82 @@
+"""The trials of a run: each member's random stream of trial movements, its initial state and
+the schedules of its learning parameters.
+
+The trial stream is drawn in blocks of ``block`` trials, so ``block`` is part of the run's
+definition: another block size draws other (equally distributed) random trials.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from .arm import Table
+from .config import TrainConfig
+from .schedules import ExponentialSchedule
+
+__all__ = ["TrialStream", "initial_generators", "schedules", "member_parameter"]
+
+
+class TrialStream:
+    """The random trial movements of each member, reproducible and resumable.
+
+    Member k draws from its own generator, seeded with its seed, in blocks of
+    ``block`` trials: the block's table points (block × 2 uniforms), then the
+    directions of u (block × 3 normals), then the lengths |u| (block uniforms
+    in [0, 1]), then, with ``noise``, the sensor noise of the block's two
+    readings (block × 2 × 3 normals: the pulse's, then the hold's).  The stream
+    is the same whatever else the loop does, so the fast path and
+    :func:`plain_loop` see identical trials.
+    """
+
+    def __init__(self, seeds: Sequence[int], table: Table, block: int, dtype: torch.dtype,
+                 noise: bool = False) -> None:  # fmt: skip
+        self.table = table
+        self.block = block
+        self.dtype = dtype
+        self.noise = noise
+        self.generators = [torch.Generator().manual_seed(int(s) + 1_000_003) for s in seeds]
+
+    def state(self) -> list[torch.Tensor]:
+        return [g.get_state() for g in self.generators]
+
+    def set_state(self, states: Sequence[torch.Tensor]) -> None:
+        for g, s in zip(self.generators, states, strict=True):
+            g.set_state(s)
+
+    def next_block(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Returns points (E, block, 3) on the table, u (E, block, 3) and the noise
+        (E, block, 2, 3) (None without ``noise``)."""
+        pts, us, noise = [], [], []
+        for g in self.generators:
+            p = self.table.sample(self.block, generator=g, dtype=self.dtype)
+            d = torch.randn(self.block, 3, generator=g, dtype=self.dtype)
+            n = torch.rand(self.block, generator=g, dtype=self.dtype)
+            pts.append(p)
+            us.append(d / d.norm(dim=-1, keepdim=True) * n[:, None])
+            if self.noise:
+                noise.append(torch.randn(self.block, 2, 3, generator=g, dtype=self.dtype))
+        return torch.stack(pts), torch.stack(us), torch.stack(noise) if noise else None
+
+
+def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
+    """The generators that draw each member's initial state (13.8)."""
+    return [torch.Generator().manual_seed(int(s)) for s in seeds]
+
+
+def schedules(config: TrainConfig) -> dict[str, ExponentialSchedule]:
+    """The run's four schedules x_i (x_f/x_i)^(t/t_max): eps, eps_out, sigma, sigma_out; per
+    member (of shape (E,)) where a sweep makes the members' ends differ, else python numbers."""
+    return {
+        name: ExponentialSchedule(
+            member_parameter(config, f"{name}_i"), member_parameter(config, f"{name}_f"), config.trials
+        )  # fmt: skip
+        for name in ("eps", "eps_out", "sigma", "sigma_out")
+    }
+
+
+def member_parameter(config: TrainConfig, field: str) -> float | torch.Tensor:
+    """A sweepable field's value: a python number if every member has it, else (E,) float64."""
+    values = config.member_values(field)
+    return values[0] if all(v == values[0] for v in values) else torch.tensor(values, dtype=torch.float64)
