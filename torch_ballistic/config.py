@@ -17,6 +17,7 @@ from typing import Any
 import torch
 
 from .lattice import lattice_shape
+from .learners import LEARNERS
 from .plants import PLANTS
 from .schedules import ExponentialSchedule
 
@@ -65,6 +66,7 @@ class TrainConfig:
     eval_every: int = 100  # trials between evaluations
     n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
     map_every: int = 1000  # trials between map-quality measurements (also at figures_at and the end)
+    learner: str = "kohonen"  # what learns: a name of torch_ballistic.learners.LEARNERS (the extended Kohonen map)
     plant: str = "impulse"  # what executes a trial: "impulse" (v = J M⁻¹ τ), "pulse" (torch), "mujoco";
     # "contact": the tip presses on a handle through a force sensor (compliant motion, docs/science.md §8)
     force_max: float = 10.0  # F_max: desired contact forces have magnitudes uniform in [0, F_max] [N]
@@ -178,6 +180,7 @@ class TrainConfig:
             "a number >= 0 or a tuple of them",
         )
         need(self.plant in PLANTS, "plant", "one of " + ", ".join(repr(p) for p in PLANTS))
+        need(self.learner in LEARNERS, "learner", "one of " + ", ".join(repr(p) for p in LEARNERS))
         for name in ("pulse_duration", "hold_time"):
             v = getattr(self, name)
             need(number(v) and v > 0, name, "a finite number > 0 [s]")

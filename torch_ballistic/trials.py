@@ -12,7 +12,6 @@ from collections.abc import Sequence
 import torch
 
 from .arm import Table
-from .config import TrainConfig
 from .schedules import ExponentialSchedule
 
 __all__ = ["TrialStream", "initial_generators", "schedules", "member_parameter"]
@@ -65,7 +64,7 @@ def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
     return [torch.Generator().manual_seed(int(s)) for s in seeds]
 
 
-def schedules(config: TrainConfig) -> dict[str, ExponentialSchedule]:
+def schedules(config) -> dict[str, ExponentialSchedule]:
     """The run's four schedules x_i (x_f/x_i)^(t/t_max): eps, eps_out, sigma, sigma_out; per
     member (of shape (E,)) where a sweep makes the members' ends differ, else python numbers."""
     return {
@@ -76,7 +75,7 @@ def schedules(config: TrainConfig) -> dict[str, ExponentialSchedule]:
     }
 
 
-def member_parameter(config: TrainConfig, field: str) -> float | torch.Tensor:
+def member_parameter(config, field: str) -> float | torch.Tensor:
     """A sweepable field's value: a python number if every member has it, else (E,) float64."""
     values = config.member_values(field)
     return values[0] if all(v == values[0] for v in values) else torch.tensor(values, dtype=torch.float64)
