@@ -17,7 +17,7 @@ from helpers import run_and_resume
 import torch_ballistic as tb
 from torch_ballistic import compiled, plots
 from torch_ballistic.metrics import COMPLIANT_POINTS, compliant_path_forces, contact_measures
-from torch_ballistic.plants import ContactPlant, make_plant
+from torch_ballistic.plants import ContactPlant, Linearized, make_plant
 from torch_ballistic.training import Trainer, config_for, plain_loop
 
 F64 = torch.float64
@@ -45,7 +45,7 @@ def test_contact_force_satisfies_the_static_balance(name):
     arm = make_arm(name)
     theta = configurations(name, 50, seed=1)
     tau = _torques(50, seed=2)
-    f = ContactPlant(arm).contact(theta, tau)
+    f = ContactPlant(arm).pulse(theta, tau)
     torch.testing.assert_close(arm.gravity_torque(theta) + (arm.jacobian(theta).mT @ f[..., None])[..., 0], tau,
                                rtol=1e-12, atol=1e-10)  # fmt: skip
     # gravity torques from the potential energy V = −Σ m g·p_com
@@ -69,17 +69,20 @@ def test_contact_plant_is_affine_and_checks_its_input():
     plant = make_plant("contact", arm)
     theta = configurations("ritter", 10, seed=3)
     tau = _torques(10, seed=4)
-    Q, c = plant.affine(theta)
-    torch.testing.assert_close((Q @ tau[..., None])[..., 0] - c, plant.contact(theta, tau), rtol=1e-10, atol=1e-9)
+    Q, c = plant.linear(theta)
+    torch.testing.assert_close((Q @ tau[..., None])[..., 0] + c, plant.pulse(theta, tau), rtol=1e-10, atol=1e-9)
+    torch.testing.assert_close(plant.hold(theta, tau), plant.pulse(theta, tau), rtol=0, atol=0)
+    half = 0.5 * tau
+    torch.testing.assert_close(plant.pulse(theta, half, half), plant.pulse(theta, tau), rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="tau contains NaN or inf"):
-        plant.contact(theta, torch.full((10, 3), math.nan, dtype=F64))
+        plant.pulse(theta, torch.full((10, 3), math.nan, dtype=F64))
     with pytest.raises(ValueError, match="sensor_noise must be a finite number >= 0 \\[N\\]"):
         ContactPlant(arm, sensor_noise=-1.0)
     two = tb.Arm.from_urdf(TWO_JOINTS, "b", dtype=F64)
     with pytest.raises(ValueError, match="the contact plant needs an arm of 3 joints"):
         ContactPlant(two)
     noisy = ContactPlant(arm, sensor_noise=0.5, generator=torch.Generator().manual_seed(0))
-    spread = noisy.contact(theta[:1].expand(20_000, 3), tau[:1].expand(20_000, 3)) - plant.contact(theta[:1], tau[:1])
+    spread = noisy.pulse(theta[:1].expand(20_000, 3), tau[:1].expand(20_000, 3)) - plant.pulse(theta[:1], tau[:1])
     assert abs(float(spread.std()) - 0.5) < 0.02
 
 
@@ -92,7 +95,7 @@ def _literal_compliant_trial(lat, theta, f_d, plant, eps, eps_out, sigma, sigma_
     s = min(range(R), key=lambda r: (sum((w[r][j] - th[j]) ** 2 for j in range(3)), r))
 
     def read(tau):
-        return plant.contact(theta, torch.tensor(tau, dtype=F64)).tolist()
+        return plant.pulse(theta, torch.tensor(tau, dtype=F64)).tolist()
 
     def h(r, sig):
         d2 = sum((a - b) ** 2 for a, b in zip(grid[r], grid[s], strict=True))
@@ -129,9 +132,9 @@ def test_compliant_trial_equals_a_literal_loop(path):
         f_d = 4.0 * torch.randn(3, generator=gen, dtype=F64)
         par = dict(eps=0.3, eps_out=0.7, sigma=1.5, sigma_out=1.2)
         expected = _literal_compliant_trial(one, theta, f_d, tr.plant, **par)
-        Q, c = tr.plant.affine(theta)
+        Q, c = tr.plant.linear(theta)
         with compiled.disabled() if path == "torch" else torch.no_grad():
-            tr._contact_step(theta[None], f_d[None], Q[None], c[None], None, par)
+            tr.task.trial(tr.learner, Linearized(tr.plant, Q[None], c[None]), theta[None], f_d[None], par)
         for name, x in zip(("w", "A", "g"), expected, strict=True):
             torch.testing.assert_close(getattr(lat, name)[0], x, rtol=0, atol=1e-12)
             getattr(one, name).copy_(x)
@@ -249,7 +252,7 @@ def test_one_affine_map_on_f_and_a_constant_does_not_learn():
     (13.5)–(13.7) on v = [f; 1] — confounds the offset with the bias of f and stays where it
     started, while the rule of §8 learns (3 000 trials of the `compliant` schedules each)."""
     from torch_ballistic.metrics import fibonacci_sphere
-    from torch_ballistic.training import TrialStream, schedules
+    from torch_ballistic.trials import TrialStream, schedules
 
     arm, table = tb.Arm.default(dtype=F64), tb.Table()
     plant = ContactPlant(arm)
@@ -267,11 +270,11 @@ def test_one_affine_map_on_f_and_a_constant_does_not_learn():
         theta = arm.inverse_kinematics(pts[0, t % cfg.block])
         x = torch.cat([cfg.force_max * us[0, t % cfg.block], torch.ones(1, dtype=F64)])
         tau = lat(theta, x)
-        v = torch.cat([plant.contact(theta, tau), torch.ones(1, dtype=F64)])
+        v = torch.cat([plant.pulse(theta, tau), torch.ones(1, dtype=F64)])
         lat.update_(theta, x, tau, v, **{k: float(s(t)) for k, s in sched.items()})
     f_d = cfg.force_max * fibonacci_sphere(cfg.n_directions, dtype=F64)
     x = torch.cat([f_d, torch.ones(len(f_d), 1, dtype=F64)], 1)
-    f = plant.contact(lat.w[:, None, :].expand(-1, len(f_d), -1).contiguous(), torch.einsum("rij,dj->rdi", lat.A, x))
+    f = plant.pulse(lat.w[:, None, :].expand(-1, len(f_d), -1).contiguous(), torch.einsum("rij,dj->rdi", lat.A, x))
     naive = float((f - f_d).norm(dim=-1).mean()) / cfg.force_max
     assert naive > 0.8 * start["force_error"][0]  # about where it started (2.1)
     assert proper.history[-1]["force_error"][0] < 0.05 * start["force_error"][0]

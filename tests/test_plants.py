@@ -137,7 +137,9 @@ def test_impulse_plant_is_the_chapters_model_and_never_drifts():
     plant = make_plant("impulse", arm)
     assert torch.equal(plant.pulse(theta, tau, hold), arm.pulse_response(theta, tau))
     assert not plant.hold(theta, hold).any()
-    torch.testing.assert_close(plant.pulse_matrix(theta) @ tau[..., None], arm.pulse_response(theta, tau)[..., None])
+    P, c = plant.linear(theta)
+    assert c is None
+    torch.testing.assert_close(P @ tau[..., None], arm.pulse_response(theta, tau)[..., None])
 
 
 def test_sensor_noise_is_gaussian_with_the_given_deviation():
@@ -347,19 +349,6 @@ def test_a_plant_run_with_noise_resumes_bit_exactly(tmp_path):
     assert torch.equal(again.lattice.g, full.lattice.g)  # the same seed, the same run
     quiet = Trainer(_plant_config()).run()
     assert not torch.equal(quiet.lattice.A, full.lattice.A)  # the noise reached the readings
-
-
-def test_an_old_checkpoint_is_refused_with_the_reason(tmp_path):
-    tr = Trainer(config_for("ballistic", trials=50, shape=(6, 8), block=160, eval_every=50, figures_at=()))
-    state = tr.state_dict()
-    config = dict(state["config"])
-    for key in ("plant", "hold_time", "learn_gravity", "sensor_noise", "plant_every", "plant_directions"):
-        config.pop(key)
-    state["config"] = {**config, "physics": "impulse"}
-    state["format"] = "torch_ballistic.Trainer/2"
-    torch.save(state, tmp_path / "old.pt")
-    with pytest.raises(ValueError, match="its 'physics' field was replaced by 'plant'"):
-        load_checkpoint(tmp_path / "old.pt")
 
 
 @pytest.mark.slow

@@ -341,13 +341,6 @@ def test_trainer_installs_no_signal_handler_unless_asked(monkeypatch):
     assert installed and installed[0][0] == signal.SIGINT
 
 
-def test_removed_names_say_what_replaces_them():
-    with pytest.raises(AttributeError, match="use ExtendedKohonenMap.learn_"):
-        training.lean_step  # noqa: B018
-    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
-        training.nothing  # noqa: B018
-
-
 def test_an_interrupt_right_after_the_kernel_keeps_the_trainer_consistent(monkeypatch):
     """KeyboardInterrupt arriving after the learning rule ran a stretch (no deferral asked):
     the trainer counts the trials that ran, and carries on to the uninterrupted result."""
