@@ -17,8 +17,9 @@ import torch
 from helpers import assert_refused, events
 
 import train
+from torch_ballistic.checkpoints import load_checkpoint, save_checkpoint
 from torch_ballistic.dashboard import TensorBoardLogger
-from torch_ballistic.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint
+from torch_ballistic.training import TrainConfig, Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "shape=(6,8)", "--set", "block=160", "--no-progress"]

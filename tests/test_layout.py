@@ -154,6 +154,13 @@ def test_a_new_learner_runs_through_the_trainer_and_is_measured_on_the_table(tmp
 
     half = float(table_velocity_error(Half(tr.arm, 1), theta, P)[0])
     assert half == pytest.approx(0.5, rel=1e-9)  # ⟨‖u/2 − u‖⟩ over unit u
+    # chunked or not, the same mean (the lattice is asked in chunks that bound its memory)
+    lat = Trainer(config_for("ballistic", trials=10, shape=(4, 5))).lattice
+    from torch_ballistic import evaluation
+
+    whole = table_velocity_error(lat, theta, P)
+    monkeypatch.setattr(evaluation, "_ELEMENTS", 7 * 16 * 20)
+    torch.testing.assert_close(table_velocity_error(lat, theta, P), whole, rtol=1e-12, atol=0)
     from helpers import events
 
     acc = events(tmp_path)

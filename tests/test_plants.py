@@ -20,7 +20,7 @@ from torch_ballistic import compiled, plots
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.metrics import drift, gravity_error, plant_velocity_error
 from torch_ballistic.plants import MujocoPlant, PulsePlant, free_flight, make_plant
-from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop
+from torch_ballistic.training import Trainer, config_for, plain_loop
 
 F64 = torch.float64
 

@@ -15,8 +15,8 @@ from helpers import assert_refused
 
 import train
 from torch_ballistic import cli, metrics
+from torch_ballistic.checkpoints import load_checkpoint
 from torch_ballistic.config import config_for
-from torch_ballistic.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "figures_at=()", "--set", "shape=(4,5)", "--no-progress"]

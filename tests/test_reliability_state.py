@@ -17,9 +17,9 @@ from tensorboard.compat.tensorflow_stub.io import gfile
 import torch_ballistic as tb
 import train
 from torch_ballistic import checkpoints, dashboard
-from torch_ballistic.checkpoints import read_checkpoint
+from torch_ballistic.checkpoints import load_checkpoint, read_checkpoint, save_checkpoint
 from torch_ballistic.config import TrainConfig
-from torch_ballistic.training import Trainer, config_for, load_checkpoint, save_checkpoint
+from torch_ballistic.training import Trainer, config_for
 
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "figures_at=()", "--set", "shape=(4,5)", "--no-progress"]
 TORCH_FULL = "[enforce fail at inline_container.cc:672] . unexpected pos 704 vs 598"  # what torch.save says
@@ -66,7 +66,7 @@ def _set(key, value):
 
 def _lattice(name, index, value):
     def change(st):
-        st["lattice"][name][index] = value
+        st["learner"][name][index] = value
 
     return change
 
@@ -238,7 +238,7 @@ def test_tampered_checkpoints_are_refused_by_train_py_before_they_crash(tmp_path
     capsys.readouterr()
     cases = [
         (lambda st: st.update(block_start=-1), "block_start"),
-        (lambda st: st["lattice"]["w"].__setitem__((0, 3, 1), math.inf), "lattice w of member 0 (seed 0)"),
+        (lambda st: st["learner"]["w"].__setitem__((0, 3, 1), math.inf), "lattice w of member 0 (seed 0)"),
         (lambda st: st["history"][-1].pop("site_error_mean"), "history entry 1 (trial 100): site_error_mean"),
         (lambda st: st["history"][-1].update(skipped=[1.5]), "history entry 1 (trial 100): skipped"),
         (lambda st: st.update(pending_eval="no"), "pending_eval"),

@@ -17,8 +17,8 @@ from arms import after_learn_calls
 
 import train
 from torch_ballistic import checkpoints, dashboard
+from torch_ballistic.checkpoints import load_checkpoint
 from torch_ballistic.runs import LOCK_NAME, RunFolderError, RunLock, safe_name
-from torch_ballistic.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "figures_at=()", "--set", "shape=(4,5)", "--no-progress"]
@@ -226,7 +226,7 @@ def test_a_damaged_checkpoint_is_refused_and_the_lock_released(tmp_path, capsys)
     assert run(tmp_path, "a") == 0
     ckpt = tmp_path / "a" / "checkpoint.pt"
     state = torch.load(ckpt, weights_only=True)
-    state["lattice"]["A"] = state["lattice"]["A"][:, :5]
+    state["learner"]["A"] = state["learner"]["A"][:, :5]
     torch.save(state, ckpt)
     with pytest.raises(SystemExit) as exit_info:
         train.main(["--resume", str(ckpt), "--no-progress"])

@@ -10,8 +10,9 @@ from arms import after_learn_calls
 
 from torch_ballistic import compiled, training
 from torch_ballistic.arm import Arm, Table
+from torch_ballistic.checkpoints import load_checkpoint, save_checkpoint
 from torch_ballistic.lattice import ExtendedKohonenMap
-from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
+from torch_ballistic.training import Trainer, config_for, plain_loop
 
 
 def small(preset: str = "ballistic", **kw):
@@ -366,7 +367,7 @@ def test_a_refused_state_changes_nothing(tmp_path):
     state = tr.state_dict()
     other = Trainer(small(trials=300)).run(until=40)
     w, A, trial, history = other.lattice.w.clone(), other.lattice.A.clone(), other.trial, list(other.history)
-    for key, bad in (("stream_now", [torch.zeros(3, dtype=torch.uint8)]), ("lattice", {"w": torch.zeros(2, 2)})):
+    for key, bad in (("stream_now", [torch.zeros(3, dtype=torch.uint8)]), ("learner", {"w": torch.zeros(2, 2)})):
         broken = dict(state, **{key: bad})
         with pytest.raises(ValueError):
             other.load_state_dict(broken)

@@ -22,10 +22,11 @@ from .records import DIVERGED, Evaluation
 
 __all__ = ["measure", "table_velocity_error", "TABLE_POINTS", "TABLE_DIRECTIONS", "TABLE_SEED"]
 
-TABLE_POINTS = 128
+TABLE_POINTS = 64
 """Table configurations of the learner-agnostic measure."""
-TABLE_DIRECTIONS = 26
+TABLE_DIRECTIONS = 16
 """Unit directions u at each of them (:func:`~torch_ballistic.metrics.fibonacci_sphere`)."""
+_ELEMENTS = 1 << 22  # queries × sites of one call to the learner (the lattice's winner search)
 TABLE_SEED = 27_182
 """Seed of the table points (one set for every run, so that runs and learners compare)."""
 
@@ -38,11 +39,17 @@ def table_velocity_error(learner, theta: Tensor, P: Tensor, n_directions: int = 
     E = int(getattr(learner, "ensemble", None) or 1)
     u = metrics.fibonacci_sphere(n_directions, dtype=theta.dtype, device=theta.device)  # (D, 3)
     B, D, n = theta.shape[0], u.shape[0], theta.shape[-1]
-    th = theta[:, None, None, :].expand(B, D, E, n).reshape(B * D, E, n)
-    uu = u[None, :, None, :].expand(B, D, E, 3).reshape(B * D, E, 3)
-    tau = learner.act(th, uu)  # (B D, E, n)
-    v = (P[:, None, None] @ tau.reshape(B, D, E, n, 1)).squeeze(-1)  # (B, D, E, 3)
-    return (v - uu.reshape(B, D, E, 3)).norm(dim=-1).mean(dim=(0, 1))
+    sites = int(getattr(learner, "n_sites", 1))
+    chunk = max(1, _ELEMENTS // (D * E * sites))  # configurations per call, bounding its memory
+    total = torch.zeros(E, dtype=theta.dtype, device=theta.device)
+    for b0 in range(0, B, chunk):
+        b1 = min(B, b0 + chunk)
+        th = theta[b0:b1, None, None, :].expand(b1 - b0, D, E, n)
+        uu = u[None, :, None, :].expand(b1 - b0, D, E, 3)
+        tau = learner.act(th.reshape(-1, E, n), uu.reshape(-1, E, 3)).reshape(b1 - b0, D, E, n)
+        v = (P[b0:b1, None, None] @ tau.unsqueeze(-1)).squeeze(-1)  # (b, D, E, 3)
+        total += (v - uu).norm(dim=-1).sum(dim=(0, 1))
+    return total / (B * D)
 
 
 def _table(trainer) -> tuple[Tensor, Tensor]:
