@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
 
     arm = tb.Arm.default(dtype=torch.float64, device=args.device)
-    chain = arm._chain  # the pytorch-kinematics SerialChain the arm was built from
+    chain = arm._pk_chain  # the pytorch-kinematics SerialChain the arm was built from
     table = tb.Table()
     g = torch.Generator().manual_seed(0)
     rows = []

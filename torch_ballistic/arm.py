@@ -28,18 +28,10 @@ import pytorch_kinematics as pk
 import torch
 
 from . import dynamics
-from .chain import (
-    Chain,
-    joint_axes,
-    locked_urdf,
-    parse_urdf,
-    quiet_parser,
-    read_urdf,
-    serial_path,
-    serial_urdf,
-    tip_jacobian,
-)
+from .chain import Chain, joint_axes, tip_jacobian
+from .ik import YawPitchPitchIK, check_options, solve
 from .lattice import available_device
+from .urdf import locked_urdf, parse_urdf, quiet_parser, read_urdf, serial_path, serial_urdf
 
 __all__ = ["Arm", "Table", "DEFAULT_GRAVITY"]
 
@@ -63,6 +55,51 @@ def _broadcast_shapes(shapes: list[tuple[int, ...]]) -> tuple[int, ...] | None:
                     return None
                 out[i] = n
     return tuple(out)
+
+
+def _finite(
+    value: Sequence[float] | torch.Tensor, name: str, shape: tuple[int, ...], what: str, dtype, device
+) -> torch.Tensor:
+    """``value`` as a tensor of ``shape``, dtype and device; ValueError unless it is ``what`` (finite)."""
+    t = torch.as_tensor(value, dtype=dtype, device=device)
+    if t.shape != shape or not bool(torch.isfinite(t).all()):
+        raise ValueError(f"{name} must be {what}, got {value!r}")
+    return t
+
+
+def _check(x: torch.Tensor, name: str, last: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """Validate one input tensor of an arm: type, dtype, device, last dimension, finiteness."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    if x.dtype != dtype:
+        raise TypeError(
+            f"{name} has dtype {x.dtype} but the arm is {dtype}; convert the input or use arm.to(dtype={x.dtype})"
+        )
+    if x.device != device:
+        raise TypeError(f"{name} is on {x.device} but the arm is on {device}")
+    if x.dim() == 0 or x.shape[-1] != last:
+        raise ValueError(
+            f"{name} must have shape (..., {last}), got shape {tuple(x.shape)} "
+            f"(last dimension {x.shape[-1] if x.dim() else 'missing'})"
+        )
+    if not bool(torch.isfinite(x).all()):
+        bad = int((~torch.isfinite(x)).any(-1).sum())
+        raise ValueError(f"{name} contains NaN or inf (in {bad} of its {x[..., 0].numel()} rows)")
+    return x
+
+
+def _broadcast(
+    named: Sequence[tuple[torch.Tensor, str, int]], dtype: torch.dtype, device: torch.device
+) -> tuple[tuple[int, ...], list[torch.Tensor]]:
+    """Check several inputs (tensor, name, last dimension) and broadcast their batch shapes;
+    returns the batch shape and flat (B, k) views."""
+    tensors = [_check(x, name, last, dtype, device) for x, name, last in named]
+    batch = _broadcast_shapes([tuple(t.shape[:-1]) for t in tensors])
+    if batch is None:
+        shapes = ", ".join(f"{name} {tuple(x.shape)}" for x, name, _ in named)
+        raise ValueError(f"batch shapes do not broadcast: {shapes}")
+    flat = [t.expand(*batch, t.shape[-1]).reshape(-1, t.shape[-1]) for t in tensors]
+    return tuple(batch), flat
 
 
 def _refine_chain(pk_chain: pk.SerialChain, frames: list, chain: Chain) -> None:
@@ -90,6 +127,29 @@ def _refine_chain(pk_chain: pk.SerialChain, frames: list, chain: Chain) -> None:
     pk_chain.axes = axes
     if hasattr(pk_chain, "_serial_dof_axes"):
         pk_chain._serial_dof_axes = torch.stack([axes[names.index(name)] for name in chain.joint_names])
+
+
+def _serial_chain(
+    urdf: str, links: list[str], chain: Chain, end_link: str, root_link: str, dtype: torch.dtype, device: torch.device
+) -> pk.SerialChain:
+    """pytorch-kinematics' SerialChain of the chain ``links`` of a model URDF, in ``dtype`` on ``device``,
+    with the joint origins and axes of ``chain`` (:func:`_refine_chain`).
+
+    pytorch-kinematics parses URDF numbers in float32 and cannot build a
+    SerialChain from a chain already moved to float64: build, then move.
+    It is given the chain alone: it copies every link below each chain frame.
+    """
+    with quiet_parser():
+        pk_chain = pk.build_serial_chain_from_urdf(serial_urdf(urdf, links), end_link, root_link)
+    frames = pk_chain._serial_frames
+    if [f.name.strip("\n") for f in frames] != list(chain.frame_names):
+        raise RuntimeError(
+            f"pytorch-kinematics built the chain {[f.name for f in frames]}, but the URDF's chain from the "
+            f"root to {end_link!r} is {list(chain.frame_names)}"
+        )
+    pk_chain = pk_chain.to(dtype=dtype, device=device)
+    _refine_chain(pk_chain, frames, chain)
+    return pk_chain
 
 
 class Arm:
@@ -166,33 +226,16 @@ class Arm:
         self.chain: Chain = Chain._from_robot(robot, links, dtype=dtype, device=self.device)
         self.joint_names = list(self.chain.joint_names)
         self.n_joints = self.chain.n_joints
-
-        # pytorch-kinematics parses URDF numbers in float32 and cannot build a
-        # SerialChain from a chain already moved to float64: build, then move.
-        # It is given the chain alone: it copies every link below each chain frame.
-        with quiet_parser():
-            pk_chain = pk.build_serial_chain_from_urdf(serial_urdf(urdf, links), end_link, root_link)
-        frames = pk_chain._serial_frames
-        if [f.name.strip("\n") for f in frames] != list(self.chain.frame_names):
-            raise RuntimeError(
-                f"pytorch-kinematics built the chain {[f.name for f in frames]}, but the URDF's chain from the "
-                f"root to {end_link!r} is {list(self.chain.frame_names)}"
-            )
-        self._pk_chain = pk_chain.to(dtype=dtype, device=self.device)
-        _refine_chain(self._pk_chain, frames, self.chain)
+        # pytorch-kinematics' SerialChain, which computes frames() (read by bench/bench_arm.py)
+        self._pk_chain = _serial_chain(urdf, links, self.chain, end_link, root_link, dtype, self.device)
         self.gravity = self._as_vector(gravity, "gravity")
         self.home = None if home is None else self._as_joints(home, "home")
         self.tool_orientation: torch.Tensor | None = None  # (3, 3) the end link's orientation at home
         if self.home is not None:
             self.tool_orientation = self.frames(self.home[None])[0][self.chain.tip_frame, 0]
-        self._ik: Callable[[torch.Tensor], torch.Tensor] | None = None
+        self._ik: YawPitchPitchIK | None = None  # the closed form, if any
         if analytic_ik:
-            self._ik = _YawPitchPitchIK.from_arm(self)
-
-    @property
-    def _chain(self) -> pk.SerialChain:
-        """The pytorch-kinematics SerialChain that computes :meth:`frames` (read by bench/bench_arm.py)."""
-        return self._pk_chain
+            self._ik = YawPitchPitchIK.from_chain(self.chain, self.frames)
 
     # ------------------------------------------------------------------ build
     @classmethod
@@ -244,20 +287,14 @@ class Arm:
 
         Raises:
             ValueError: naming the problem and the offending link or joint, for
-                URDF text that does not parse; a missing ``end_link`` or
-                ``root_link``; an unsupported joint type; a joint whose parent
-                or child link is missing; a link that is the child of two
-                joints; a cycle; an ``end_link`` not reached from
-                ``root_link``; a non-finite number (nan, inf) in an
-                ``<origin xyz/rpy>``, ``<axis>``, ``<mass>`` or ``<inertia>``;
-                a negative mass; a zero axis; an inertia tensor that is not
-                symmetric positive semidefinite, or whose principal moments
-                break the triangle inequality; a chain without a movable joint
-                or without masses, or a link with mass off the chain; an
-                external DTD or entity; a URDF beyond the size limits
-                (:data:`~torch_ballistic.chain.MAX_URDF_SIZE`,
-                :data:`~torch_ballistic.chain.MAX_URDF_LINKS`,
-                :data:`~torch_ballistic.chain.MAX_CHAIN_LINKS`); a ``device``
+                a URDF that :meth:`Chain.from_urdf <torch_ballistic.chain.Chain.from_urdf>`
+                refuses (text that does not parse, a missing or unreached link,
+                an unsupported joint, links and joints that are not a tree, a
+                non-finite number, a negative mass or a bad inertia tensor, a
+                chain without a movable joint or without masses, an external
+                DTD or entity, a URDF beyond the size limits of
+                :mod:`torch_ballistic.urdf`), or a link with mass off the chain
+                hanging from a movable joint; a ``device``
                 this machine does not have.
         """
         return cls(urdf, end_link, root_link=root_link, lock=lock, home=home, gravity=gravity, dtype=dtype,
@@ -265,7 +302,7 @@ class Arm:
 
     def to(self, dtype: torch.dtype | None = None, device: str | torch.device | None = None) -> Arm:
         """A copy of this arm in another dtype and/or on another device."""
-        arm = Arm(
+        return Arm(
             self.urdf,
             self.end_link,
             root_link=self.root_link,
@@ -276,7 +313,6 @@ class Arm:
             device=device if device is not None else self.device,
             analytic_ik=self._ik is not None,
         )
-        return arm
 
     def __repr__(self) -> str:
         return (
@@ -286,47 +322,15 @@ class Arm:
 
     # ------------------------------------------------------------- checking
     def _as_vector(self, value: Sequence[float] | torch.Tensor, name: str) -> torch.Tensor:
-        t = torch.as_tensor(value, dtype=self.dtype, device=self.device)
-        if t.shape != (3,) or not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
-        return t
+        return _finite(value, name, (3,), "3 finite numbers", self.dtype, self.device)
 
     def _as_joints(self, value: Sequence[float] | torch.Tensor, name: str) -> torch.Tensor:
-        t = torch.as_tensor(value, dtype=self.dtype, device=self.device)
-        if t.shape != (self.n_joints,) or not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{name} must be {self.n_joints} finite joint values (one per joint), got {value!r}")
-        return t
-
-    def _check(self, x: torch.Tensor, name: str, last: int) -> torch.Tensor:
-        """Validate one input tensor: type, dtype, device, last dimension, finiteness."""
-        if not isinstance(x, torch.Tensor):
-            raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
-        if x.dtype != self.dtype:
-            raise TypeError(
-                f"{name} has dtype {x.dtype} but the arm is {self.dtype}; convert the input or use "
-                f"arm.to(dtype={x.dtype})"
-            )
-        if x.device != self.device:
-            raise TypeError(f"{name} is on {x.device} but the arm is on {self.device}")
-        if x.dim() == 0 or x.shape[-1] != last:
-            raise ValueError(
-                f"{name} must have shape (..., {last}), got shape {tuple(x.shape)} "
-                f"(last dimension {x.shape[-1] if x.dim() else 'missing'})"
-            )
-        if not bool(torch.isfinite(x).all()):
-            bad = int((~torch.isfinite(x)).any(-1).sum())
-            raise ValueError(f"{name} contains NaN or inf (in {bad} of its {x[..., 0].numel()} rows)")
-        return x
+        what = f"{self.n_joints} finite joint values (one per joint)"
+        return _finite(value, name, (self.n_joints,), what, self.dtype, self.device)
 
     def _broadcast(self, *named: tuple[torch.Tensor, str, int]) -> tuple[tuple[int, ...], list[torch.Tensor]]:
-        """Check several inputs and broadcast their batch shapes; returns flat (B, k) views."""
-        tensors = [self._check(x, name, last) for x, name, last in named]
-        batch = _broadcast_shapes([tuple(t.shape[:-1]) for t in tensors])
-        if batch is None:
-            shapes = ", ".join(f"{name} {tuple(x.shape)}" for x, name, _ in named)
-            raise ValueError(f"batch shapes do not broadcast: {shapes}")
-        flat = [t.expand(*batch, t.shape[-1]).reshape(-1, t.shape[-1]) for t in tensors]
-        return tuple(batch), flat
+        """Check several inputs (:func:`_check`) and broadcast their batch shapes; returns flat (B, k) views."""
+        return _broadcast(named, self.dtype, self.device)
 
     # ----------------------------------------------------------- kinematics
     def frames(self, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -396,15 +400,7 @@ class Arm:
             raise ValueError(f"impulse_matrix needs an arm with at least 3 joints (J of rank 3), this one has {n}")
         batch, (th,) = self._broadcast((theta, "theta", n))
         R, o = self.frames(th)
-        J, M = self._jacobian_and_mass(R, o)
-        if n == 3:
-            # A = M J⁻¹  ⇔  Jᵀ Aᵀ = Mᵀ = M
-            A = torch.linalg.solve(J.transpose(-1, -2), M).transpose(-1, -2)
-        else:
-            X = torch.linalg.solve(M, J.transpose(-1, -2))  # (B, n, 3) M⁻¹ Jᵀ
-            L = J @ X  # (B, 3, 3) J M⁻¹ Jᵀ, symmetric positive definite
-            A = torch.linalg.solve(L, J).transpose(-1, -2)  # Jᵀ L⁻¹ (L symmetric)
-        return A.reshape(*batch, n, 3)
+        return dynamics.impulse_matrix(*self._jacobian_and_mass(R, o)).reshape(*batch, n, 3)
 
     def pulse_matrix(self, theta: torch.Tensor) -> torch.Tensor:
         """P(θ) = J(θ) M(θ)⁻¹: the tip velocity per unit torque pulse, v = P τ.
@@ -414,10 +410,7 @@ class Arm:
         """
         batch, (th,) = self._broadcast((theta, "theta", self.n_joints))
         R, o = self.frames(th)
-        J, M = self._jacobian_and_mass(R, o)
-        # P = J M⁻¹  ⇔  M Pᵀ = Jᵀ  (M symmetric)
-        P = torch.linalg.solve(M, J.transpose(-1, -2)).transpose(-1, -2)
-        return P.reshape(*batch, 3, self.n_joints)
+        return dynamics.pulse_matrix(*self._jacobian_and_mass(R, o)).reshape(*batch, 3, self.n_joints)
 
     def pulse_response(self, theta: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """Tip velocity right after a torque pulse τ·δ(t) on the arm at rest at θ.
@@ -504,20 +497,8 @@ class Arm:
         elif hold is not None and not callable(hold):
             raise TypeError(f"hold must be a tensor of torques, a function of θ, or None; got {type(hold).__name__}")
         batch, (th, ta, dth, *rest) = self._broadcast(*named)
-        return dynamics.simulate(
-            self.chain,
-            self.frames,
-            self.gravity,
-            th,
-            dth,
-            ta,
-            pulse_duration,
-            batch,
-            t_end=t_end,
-            steps_per_pulse=steps_per_pulse,
-            dt=dt,
-            hold=rest[0] if rest else hold,
-        )
+        return dynamics.simulate(self.chain, self.frames, self.gravity, th, dth, ta, pulse_duration, batch, t_end=t_end,
+                                 steps_per_pulse=steps_per_pulse, dt=dt, hold=rest[0] if rest else hold)  # fmt: skip
 
     def gravity_torque(self, theta: torch.Tensor) -> torch.Tensor:
         """g(θ): the joint torques that hold the arm at rest at θ against gravity [N·m].
@@ -554,175 +535,19 @@ class Arm:
         Returns: (..., n).
         Raises: ValueError naming how many and which points are out of reach.
         """
-        if tol is not None and not (isinstance(tol, (int, float)) and math.isfinite(tol) and tol > 0):
-            raise ValueError(f"tol must be a finite number > 0 [m], got {tol!r}")
-        if not isinstance(max_iter, int) or isinstance(max_iter, bool) or max_iter < 1:
-            raise ValueError(f"max_iter must be an int >= 1, got {max_iter!r}")
+        check_options(tol, max_iter)
         batch, (pts,) = self._broadcast((points, "points", 3))
-        if self._ik is not None:
-            theta, ok = self._ik(pts)
-            why = "are out of the arm's reach"
-        elif self.home is not None:
-            theta, ok = self._posture_ik(pts, tol, max(max_iter, 400))
-            what = "position and tool orientation" if self.n_joints >= 6 else "position"
-            why = (f"were not reached ({what}, from the home posture, within the joint limits; another home "
-                   "posture may reach them)")  # fmt: skip
-        else:
-            if initial is not None:
-                _, (initial,) = self._broadcast((initial, "initial", self.n_joints))
-                if initial.shape[0] not in (1, pts.shape[0]):
-                    raise ValueError(
-                        f"initial must broadcast to the points' batch {tuple(batch)}: got "
-                        f"{initial.shape[0]} configurations for {pts.shape[0]} points"
-                    )
-            theta, ok = self._numeric_ik(pts, initial, tol, max_iter)
-            why = f"were not reached within {max_iter} iterations (out of reach, or too far from `initial`)"
-        if not bool(ok.all()):
-            bad = (~ok).nonzero().flatten()
-            shown = ", ".join(str(tuple(round(v, 4) for v in pts[i].tolist())) for i in bad[:5])
-            raise ValueError(
-                f"inverse_kinematics: {len(bad)} of {len(ok)} points {why} "
-                f"(flat indices {bad[:5].tolist()}{' ...' if len(bad) > 5 else ''}: {shown})"
-            )
+        if initial is not None and self._ik is None and self.home is None:  # the numeric solver's start
+            _, (initial,) = self._broadcast((initial, "initial", self.n_joints))
+            if initial.shape[0] not in (1, pts.shape[0]):
+                raise ValueError(
+                    f"initial must broadcast to the points' batch {tuple(batch)}: got "
+                    f"{initial.shape[0]} configurations for {pts.shape[0]} points"
+                )
+        home = None if self.home is None else (self.home, self.tool_orientation)
+        theta = solve(self.chain, self.frames, pts, closed_form=self._ik, home=home, initial=initial, tol=tol,
+                      max_iter=max_iter)  # fmt: skip
         return theta.reshape(*batch, self.n_joints)
-
-    def _numeric_ik(
-        self, pts: torch.Tensor, initial: torch.Tensor | None, tol: float | None, max_iter: int
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        n, tip = self.n_joints, self.chain.tip_frame
-        if tol is None:
-            tol = 1e-10 if self.dtype == torch.float64 else 1e-5
-        if initial is None:
-            theta = torch.zeros(pts.shape[0], n, dtype=self.dtype, device=self.device)
-        else:
-            theta = initial.expand(pts.shape[0], n).clone()
-        eye = torch.eye(n, dtype=self.dtype, device=self.device)
-        lam = torch.full((pts.shape[0], 1, 1), 1e-3, dtype=self.dtype, device=self.device)
-        with torch.no_grad():
-            for _ in range(max_iter):
-                R, o = self.frames(theta)
-                err = pts - o[tip]  # (B, 3)
-                if bool((err.norm(dim=-1) < tol).all()):
-                    break
-                J = tip_jacobian(self.chain, R, o)  # (B, 3, n)
-                Jt = J.transpose(-1, -2)
-                step = torch.linalg.solve(Jt @ J + lam * eye, (Jt @ err.unsqueeze(-1))).squeeze(-1)
-                cand = theta + step
-                _, oc = self.frames(cand)
-                better = (pts - oc[tip]).norm(dim=-1) < err.norm(dim=-1)
-                theta = torch.where(better[:, None], cand, theta)
-                lam = torch.where(better[:, None, None], lam * 0.3, lam * 10.0).clamp(1e-12, 1e6)
-            _, o = self.frames(theta)
-            ok = (pts - o[tip]).norm(dim=-1) < tol
-        return theta, ok
-
-    def _posture_ik(self, pts: torch.Tensor, tol: float | None, max_iter: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Damped least squares from home on position (+ orientation for n ≥ 6), posture in the null space."""
-        chain, n, tip = self.chain, self.n_joints, self.chain.tip_frame
-        f64 = self.dtype == torch.float64
-        if tol is None:
-            tol = 1e-10 if f64 else 1e-5
-        settle = 1e-9 if f64 else 1e-5  # [rad] a step this small ends the posture's descent
-        kw = dict(dtype=self.dtype, device=self.device)
-        lower = torch.tensor(chain.lower, **kw) if getattr(chain, "lower", ()) else torch.full((n,), -math.inf, **kw)
-        upper = torch.tensor(chain.upper, **kw) if getattr(chain, "upper", ()) else torch.full((n,), math.inf, **kw)
-        full = n >= 6
-        m = 6 if full else 3
-        B = pts.shape[0]
-        home = self.home.expand(B, n)
-        Rd = self.tool_orientation.expand(B, 3, 3)
-        eye_m = torch.eye(m, **kw)
-        eye_n = torch.eye(n, **kw)
-        damping = 1e-6 if f64 else 1e-4  # λ² of the damped pseudo-inverse
-        theta = home.clone()
-        rot = torch.tensor([bool(r) for r in chain.revolute], device=self.device)
-        done = torch.zeros(B, dtype=torch.bool, device=self.device)
-        with torch.no_grad():
-            for _ in range(max_iter):
-                R, o = self.frames(theta)
-                zs, ps = joint_axes(chain, R, o)
-                Jp = tip_jacobian(chain, R, o, axes=(zs, ps))  # (B, 3, n)
-                e = pts - o[tip]
-                if full:
-                    Rt = R[tip]
-                    eo = 0.5 * torch.linalg.cross(Rt, Rd, dim=-2).sum(-1)  # (B, 3) ½ Σ_i r_i × r_d,i
-                    Jo = torch.stack(zs, dim=-1) * rot  # (B, 3, n) angular Jacobian (0 for prismatic)
-                    J, e = torch.cat([Jp, Jo], dim=-2), torch.cat([e, eo], dim=-1)
-                else:
-                    J = Jp
-                JJt = J @ J.mT
-                pinv = J.mT @ torch.linalg.inv(JJt + damping * eye_m)  # (B, n, m) damped
-                step = (pinv @ e.unsqueeze(-1)).squeeze(-1)
-                if n > m:  # the posture term, projected on the null space of the task (undamped: exact)
-                    X, info = torch.linalg.solve_ex(JJt, J)  # exact where J has full rank …
-                    if bool(info.any()):  # … damped where it has not (a singular posture, e.g. home)
-                        X = torch.where(info[:, None, None] == 0, X, torch.linalg.solve(JJt + damping * eye_m, J))
-                    null = eye_n - J.mT @ X
-                    step = step + (null @ (home - theta).unsqueeze(-1)).squeeze(-1)
-                big = step.abs().amax(-1, keepdim=True)
-                step = step * (0.2 / big.clamp(min=0.2))
-                reached = e.norm(dim=-1) < tol
-                done = reached & (big.squeeze(-1) < settle)
-                if bool(done.all()):
-                    break
-                theta = torch.where(done[:, None], theta, torch.minimum(torch.maximum(theta + step, lower), upper))
-            R, o = self.frames(theta)
-            err = (pts - o[tip]).norm(dim=-1)
-            if full:
-                err = torch.maximum(err, (0.5 * torch.linalg.cross(R[tip], Rd, dim=-2).sum(-1)).norm(dim=-1))
-            ok = err < tol
-        return theta, ok
-
-
-@dataclass
-class _YawPitchPitchIK:
-    """Closed-form IK of a yaw–pitch–pitch arm (the chapter's arm), elbow up.
-
-    Geometry read off the chain at the zero pose: the shoulder height h and the
-    two link lengths l1, l2.  θ1 = atan2(y, x); in the arm's vertical plane the
-    elbow angle θ3 = −acos((ρ² − l1² − l2²)/(2 l1 l2)) (elbow up) and
-    θ2 = atan2(z − h, r) − atan2(l2 sin θ3, l1 + l2 cos θ3).
-    """
-
-    h: float
-    l1: float
-    l2: float
-
-    @classmethod
-    def from_arm(cls, arm: Arm) -> _YawPitchPitchIK:
-        zero = torch.zeros(1, arm.n_joints, dtype=arm.dtype, device=arm.device)
-        o = arm.frames(zero)[1].double().cpu()  # (F, 1, 3)
-        chain = arm.chain
-        if arm.n_joints != 3 or not all(chain.revolute):
-            raise ValueError("analytic_ik needs a yaw-pitch-pitch arm with 3 revolute joints")
-        sh, el, tip = (o[k, 0] for k in (chain.dof_frames[1], chain.dof_frames[2], chain.tip_frame))
-        ik = cls(h=float(sh[2]), l1=float((el - sh).norm()), l2=float((tip - el).norm()))
-        # check the closed form on a few elbow-up poses: this arm must be of that kind
-        probe = torch.tensor(
-            [[0.3, 0.2, -0.9], [1.7, -0.4, -1.6], [-2.0, 0.6, -0.5], [2.5, 0.1, -2.2]],
-            dtype=arm.dtype,
-            device=arm.device,
-        )
-        pts = arm.frames(probe)[1][chain.tip_frame]
-        theta, ok = ik(pts)
-        err = float((arm.frames(theta)[1][chain.tip_frame] - pts).norm(dim=-1).max())
-        if not bool(ok.all()) or err > (1e-6 if arm.dtype == torch.float64 else 1e-3):
-            raise ValueError(
-                "analytic_ik: this arm is not a yaw-pitch-pitch arm like the default one (the closed form "
-                f"misses the tip by {err:.3g} m); leave analytic_ik off to use the numeric solver"
-            )
-        return ik
-
-    def __call__(self, pts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x, y, z = pts.unbind(-1)
-        r = torch.hypot(x, y)
-        zz = z - self.h
-        c3 = (r * r + zz * zz - self.l1**2 - self.l2**2) / (2 * self.l1 * self.l2)
-        ok = (c3.abs() <= 1.0) & (r > 0)
-        t3 = -torch.acos(c3.clamp(-1.0, 1.0))
-        t2 = torch.atan2(zz, r) - torch.atan2(self.l2 * torch.sin(t3), self.l1 + self.l2 * torch.cos(t3))
-        t1 = torch.atan2(y, x)
-        return torch.stack([t1, t2, t3], dim=-1), ok
 
 
 @dataclass(frozen=True)

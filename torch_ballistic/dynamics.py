@@ -31,7 +31,16 @@ from .chain import Chain, joint_axes, point_jacobian, tip_jacobian
 Frames = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 """Forward kinematics of all frames: theta (B, n) -> R (F, B, 3, 3), o (F, B, 3) [m]."""
 
-__all__ = ["Frames", "Trajectory", "mass_matrix_from_frames", "rnea", "forward_dynamics", "simulate"]
+__all__ = [
+    "Frames",
+    "Trajectory",
+    "mass_matrix_from_frames",
+    "impulse_matrix",
+    "pulse_matrix",
+    "rnea",
+    "forward_dynamics",
+    "simulate",
+]
 
 
 def _cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -89,6 +98,33 @@ def mass_matrix_from_frames(
             Iw = R[k] @ chain.body_inertia[i] @ R[k].transpose(-1, -2)  # (B, 3, 3)
             M = M + Jw.transpose(-1, -2) @ Iw @ Jw
     return M
+
+
+def impulse_matrix(J: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """A(θ) of τ = A v: the torque pulse per tip velocity, for the tip at rest at θ.
+
+    For n = 3 joints, A = M J⁻¹ of equation (13.3); for n > 3, A = Jᵀ (J M⁻¹ Jᵀ)⁻¹,
+    the pulse of least kinetic energy ½ τᵀ M⁻¹ τ (the dynamically consistent inverse).
+
+    Args: J: (B, 3, n) tip Jacobian; M: (B, n, n) mass matrix, at θ.
+    Returns: (B, n, 3) [kg·m].
+    """
+    if J.shape[-1] == 3:
+        # A = M J⁻¹  ⇔  Jᵀ Aᵀ = Mᵀ = M
+        return torch.linalg.solve(J.transpose(-1, -2), M).transpose(-1, -2)
+    X = torch.linalg.solve(M, J.transpose(-1, -2))  # (B, n, 3) M⁻¹ Jᵀ
+    L = J @ X  # (B, 3, 3) J M⁻¹ Jᵀ, symmetric positive definite
+    return torch.linalg.solve(L, J).transpose(-1, -2)  # Jᵀ L⁻¹ (L symmetric)
+
+
+def pulse_matrix(J: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """P(θ) = J M⁻¹ of v = P τ: the tip velocity per unit torque pulse.
+
+    Args: J: (B, 3, n) tip Jacobian; M: (B, n, n) mass matrix, at θ.
+    Returns: (B, 3, n) (by a linear solve, not an explicit inverse).
+    """
+    # P = J M⁻¹  ⇔  M Pᵀ = Jᵀ  (M symmetric)
+    return torch.linalg.solve(M, J.transpose(-1, -2)).transpose(-1, -2)
 
 
 def rnea(
