@@ -19,27 +19,47 @@ function                       reproduces
 :func:`velocity_error_curves`  Fig 13.10 (⟨‖v − u‖⟩ vs number of trials)
 =============================  ==================================================
 
-Importing ``pytorch_kinematics`` (as the rest of the package does) imports
+The checks of the inputs, the headless figure and its output (:func:`figure_to_array`,
+:func:`save_figure`) are in :mod:`torch_ballistic.canvas`.  Importing
+``pytorch_kinematics`` (as the rest of the package does) imports
 ``matplotlib.pyplot`` as a side effect; nothing here uses it.
 """
 
 from __future__ import annotations
 
-import os
 import warnings
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import matplotlib
 import numpy as np
-import torch
 from matplotlib import ticker
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Rectangle
 from mpl_toolkits.mplot3d import art3d
+
+from .canvas import (
+    COLOR_BASE,
+    COLOR_LATTICE,
+    COLOR_TABLE,
+    COLOR_X,
+    COLOR_Y,
+    FIGSIZE_CURVES,
+    FIGSIZE_SURFACE,
+    FIGSIZE_TABLE,
+    as_array,
+    check_points,
+    check_shape,
+    check_table,
+    check_tips,
+    draw_table_and_base,
+    frame_table_axes,
+    new_figure,
+)
+from .canvas import figure_to_array as figure_to_array
+from .canvas import lattice_links as lattice_links
+from .canvas import save_figure as save_figure
 
 __all__ = [
     "compliant_path",
@@ -55,178 +75,8 @@ __all__ = [
     "velocity_error_curves",
 ]
 
-FIGSIZE_TABLE = (5.0, 6.0)  # inches; the table is 0.5 × 0.8 m, the base 0.1 m below it
-FIGSIZE_SURFACE = (6.0, 5.0)
-FIGSIZE_CURVES = (6.0, 4.5)
-DPI = 100
-
-COLOR_X = "tab:red"
-COLOR_Y = "tab:blue"
-COLOR_LATTICE = "tab:blue"
-COLOR_TABLE = "0.45"
-COLOR_TABLE_FILL = "0.95"
-COLOR_BASE = "black"
-
 ERROR_LABEL = r"$e_r = \|A_r - A(w_r)\|_F$"
 VELOCITY_ERROR_LABEL = r"$\langle\|v - u\|\rangle$"
-
-
-class _Area(NamedTuple):
-    x: tuple[float, float]
-    y: tuple[float, float]
-
-
-DEFAULT_TABLE = _Area(x=(-0.25, 0.25), y=(0.10, 0.90))
-"""The chapter's working area (docs/science.md §1): x ∈ [−0.25, 0.25], y ∈ [0.10, 0.90] m."""
-
-
-# --------------------------------------------------------------------------- inputs
-
-
-def _as_array(value: Any, name: str, finite: bool = True) -> np.ndarray:
-    """Any tensor or array-like as a float64 numpy array; non-finite entries rejected (with
-    ``finite``)."""
-    if isinstance(value, torch.Tensor):
-        array = value.detach().to(device="cpu", dtype=torch.float64).numpy()
-    else:
-        try:
-            array = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError) as err:
-            raise ValueError(f"{name} must be a tensor or an array of numbers; got {type(value).__name__}") from err
-    bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
-    if bad and finite:
-        raise ValueError(
-            f"{name} must be finite; got {bad} non-finite value(s) (NaN or inf) "
-            f"in an array of shape {tuple(array.shape)}"
-        )
-    return array
-
-
-def _check_shape(shape: Any) -> tuple[int, ...]:
-    """A 1-D (R,) or 2-D (n, m) lattice shape of positive ints."""
-    from .lattice import lattice_shape
-
-    if isinstance(shape, np.ndarray | np.integer):
-        shape = shape.tolist()
-    return lattice_shape(shape, dims=(1, 2))
-
-
-def _check_points(value: Any, name: str, num: int | None = None) -> np.ndarray:
-    """(R, 2) or (R, 3) positions or velocities; returns the (R, 2) xy part."""
-    array = _as_array(value, name)
-    expected = "(R, 2) or (R, 3)" if num is None else f"({num}, 2) or ({num}, 3)"
-    if array.ndim != 2 or array.shape[1] not in (2, 3) or (num is not None and len(array) != num):
-        meaning = "" if num is None else f" (R = {num} lattice sites)"
-        raise ValueError(f"{name} must have shape {expected}{meaning}; got {tuple(array.shape)}")
-    if len(array) == 0:
-        raise ValueError(f"{name} must hold at least one site; got shape {tuple(array.shape)}")
-    return array[:, :2]
-
-
-def _check_tips(tips: Any, shape: tuple[int, ...]) -> np.ndarray:
-    num = int(np.prod(shape))
-    array = _as_array(tips, "tips")
-    if array.ndim != 2 or array.shape[1] not in (2, 3) or len(array) != num:
-        raise ValueError(
-            f"tips must have shape ({num}, 2) or ({num}, 3) (R = prod(shape) = {num} for "
-            f"shape {shape}); got {tuple(array.shape)}"
-        )
-    return array[:, :2]
-
-
-def _check_table(table: Any) -> _Area:
-    """Any object with ``x = (xmin, xmax)`` and ``y = (ymin, ymax)`` [m]."""
-    if table is None:
-        return DEFAULT_TABLE
-    edges = []
-    for axis in ("x", "y"):
-        if not hasattr(table, axis):
-            raise ValueError(
-                f"table must have attributes x=(xmin, xmax) and y=(ymin, ymax); "
-                f"{type(table).__name__} has no attribute {axis!r}"
-            )
-        lo_hi = _as_array(getattr(table, axis), f"table.{axis}").reshape(-1)
-        if lo_hi.shape != (2,) or not lo_hi[0] < lo_hi[1]:
-            raise ValueError(
-                f"table.{axis} must be ({axis}min, {axis}max) with {axis}min < {axis}max; got {getattr(table, axis)!r}"
-            )
-        edges.append((float(lo_hi[0]), float(lo_hi[1])))
-    return _Area(x=edges[0], y=edges[1])
-
-
-# --------------------------------------------------------------------------- helpers
-
-
-def _new_figure(figsize: tuple[float, float], **margins: float) -> Figure:
-    """A figure with its own Agg canvas and fixed margins (fractions of the figure).
-
-    Fixed margins instead of a layout engine: constrained layout measures every
-    text on every draw and doubled the cost of drawing these figures."""
-    fig = Figure(figsize=figsize, dpi=DPI)
-    fig.subplots_adjust(**margins)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def lattice_links(shape: Sequence[int]) -> np.ndarray:
-    """Index pairs of lattice neighbours for sites numbered row-major over ``shape``.
-
-    Args:
-        shape: (R,) or (n, m) lattice shape.
-
-    Returns:
-        (L, 2) int64 site indices, L = R − 1 for (R,), L = n(m − 1) + m(n − 1) for (n, m):
-        first all links along the last axis, then those along the first.
-    """
-    dims = _check_shape(shape)
-    index = np.arange(int(np.prod(dims))).reshape(dims)
-    pairs = [np.stack([index[..., :-1].ravel(), index[..., 1:].ravel()], axis=1)]
-    if len(dims) == 2:
-        pairs.append(np.stack([index[:-1, :].ravel(), index[1:, :].ravel()], axis=1))
-    return np.concatenate(pairs).astype(np.int64)
-
-
-def _draw_table_and_base(ax: Any, table: _Area) -> None:
-    (x0, x1), (y0, y1) = table
-    ax.add_patch(
-        Rectangle(
-            (x0, y0),
-            x1 - x0,
-            y1 - y0,
-            facecolor=COLOR_TABLE_FILL,
-            edgecolor=COLOR_TABLE,
-            linewidth=1.2,
-            label="table",
-            zorder=1,
-        )
-    )
-    ax.plot([0.0], [0.0], marker="^", markersize=9, color=COLOR_BASE, linestyle="", label="base")
-    ax.annotate(
-        "base",
-        (0.0, 0.0),
-        xytext=(8, -3),
-        textcoords="offset points",
-        fontsize=9,
-        verticalalignment="center",
-    )
-
-
-def _frame_table_axes(ax: Any, table: _Area, xy: np.ndarray, title: str | None) -> None:
-    """Equal aspect, limits covering table, base and all points, labels in metres."""
-    (x0, x1), (y0, y1) = table
-    xs = np.concatenate([xy[:, 0], [x0, x1, 0.0]])
-    ys = np.concatenate([xy[:, 1], [y0, y1, 0.0]])
-    pad = 0.04 * max(np.ptp(xs), np.ptp(ys), 1e-3)
-    ax.set_xlim(xs.min() - pad, xs.max() + pad)
-    ax.set_ylim(ys.min() - pad, ys.max() + pad)
-    ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
-    if title is not None:
-        ax.set_title(title)
-
-
-# --------------------------------------------------------------------------- figures
 
 
 def lattice_map(
@@ -253,18 +103,18 @@ def lattice_map(
         ValueError: on a bad ``shape``, ``tips`` not (R, 2|3) with R = prod(shape),
             non-finite tips or a malformed ``table``.
     """
-    dims = _check_shape(shape)
-    xy = _check_tips(tips, dims)
-    area = _check_table(table)
+    dims = check_shape(shape)
+    xy = check_tips(tips, dims)
+    area = check_table(table)
 
-    fig = _new_figure(FIGSIZE_TABLE, left=0.17, right=0.96, bottom=0.1, top=0.94)
+    fig = new_figure(FIGSIZE_TABLE, left=0.17, right=0.96, bottom=0.1, top=0.94)
     ax = fig.add_subplot()
-    _draw_table_and_base(ax, area)
+    draw_table_and_base(ax, area)
     links = lattice_links(dims)
     segments = xy[links]  # (L, 2 ends, 2 coordinates)
     ax.add_collection(LineCollection(segments, colors=COLOR_LATTICE, linewidths=0.8, label="lattice links"))
     ax.scatter(xy[:, 0], xy[:, 1], s=6, color=COLOR_LATTICE, zorder=3, label="sites")
-    _frame_table_axes(ax, area, xy, title)
+    frame_table_axes(ax, area, xy, title)
     return fig
 
 
@@ -297,17 +147,17 @@ def test_movements(
         ValueError: on shapes other than (R, 2|3) for all three arrays with the same R,
             non-finite values, a non-positive ``scale`` or a malformed ``table``.
     """
-    xy = _check_points(tips, "tips")
+    xy = check_points(tips, "tips")
     num = len(xy)
-    vx = _check_points(v_x, "v_x", num)
-    vy = _check_points(v_y, "v_y", num)
+    vx = check_points(v_x, "v_x", num)
+    vy = check_points(v_y, "v_y", num)
     if not (np.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number of metres per m/s; got {scale!r}")
-    area = _check_table(table)
+    area = check_table(table)
 
-    fig = _new_figure(FIGSIZE_TABLE, left=0.17, right=0.96, bottom=0.17, top=0.94)
+    fig = new_figure(FIGSIZE_TABLE, left=0.17, right=0.96, bottom=0.17, top=0.94)
     ax = fig.add_subplot()
-    _draw_table_and_base(ax, area)
+    draw_table_and_base(ax, area)
     ax.scatter(xy[:, 0], xy[:, 1], s=2, color="0.6", zorder=2)
     quiver_style = dict(
         angles="xy",
@@ -321,7 +171,7 @@ def test_movements(
     )
     ax.quiver(*xy.T, *vx.T, color=COLOR_X, label="desired +x", **quiver_style)
     ax.quiver(*xy.T, *vy.T, color=COLOR_Y, label="desired +y", **quiver_style)
-    _frame_table_axes(ax, area, xy, title)
+    frame_table_axes(ax, area, xy, title)
     fig.legend(
         handles=[
             Line2D([], [], color=COLOR_X, linewidth=2, label="desired +x"),
@@ -371,18 +221,18 @@ def error_surface(
         ValueError: on a bad ``shape``, ``tips`` not (R, 2|3), ``errors`` not (R,),
             non-finite values or a malformed ``table``.
     """
-    dims = _check_shape(shape)
-    xy = _check_tips(tips, dims)
+    dims = check_shape(shape)
+    xy = check_tips(tips, dims)
     num = len(xy)
-    err = _as_array(errors, "errors")
+    err = as_array(errors, "errors")
     if err.shape not in ((num,), dims):
         raise ValueError(
             f"errors must have shape ({num},) (one e_r per site, R = prod(shape) = {num}); got {tuple(err.shape)}"
         )
     err = err.reshape(-1)
-    area = _check_table(table)
+    area = check_table(table)
 
-    fig = _new_figure(FIGSIZE_SURFACE)
+    fig = new_figure(FIGSIZE_SURFACE)
     ax = fig.add_axes((0.14, 0.07, 0.84, 0.86), projection="3d")
     lo, hi = float(err.min()), float(err.max())
     norm_kw = dict(cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1.0)
@@ -452,19 +302,19 @@ def free_flight(
     """
     if not isinstance(paths, Mapping) or not paths:
         raise ValueError("paths must map a label to (compensated, uncompensated) tip paths; got none")
-    area = _check_table(table)
+    area = check_table(table)
     z_table = float(getattr(table, "z", 0.0)) if table is not None else 0.0
     panels = []
     for label, pair in paths.items():
         if not (isinstance(pair, Sequence) and len(pair) == 2):
             raise ValueError(f"paths[{label!r}] must be a pair (compensated, uncompensated); got {pair!r:.80}")
-        a, b = (_as_array(x, f"paths[{label!r}]") for x in pair)
+        a, b = (as_array(x, f"paths[{label!r}]") for x in pair)
         if a.ndim != 3 or a.shape[-1] != 3 or b.shape != a.shape:
             raise ValueError(
                 f"paths[{label!r}] must be two arrays of one shape (S, T, 3); got {tuple(a.shape)}, {tuple(b.shape)}"
             )
         panels.append((str(label), a, b))
-    fig = _new_figure((4.2 * len(panels), 4.2), left=0.09, right=0.98, bottom=0.12, top=0.86, wspace=0.25)
+    fig = new_figure((4.2 * len(panels), 4.2), left=0.09, right=0.98, bottom=0.12, top=0.86, wspace=0.25)
     (_, _), (y0, y1) = area
     everything = np.concatenate([np.concatenate([a, b]).reshape(-1, 3) for _, a, b in panels])
     lo = min(float(everything[:, 2].min()), z_table) - 0.05
@@ -518,24 +368,24 @@ def test_forces(
         title: the figure's title.
         scale: arrow length [m] per N, > 0.
     """
-    xyz = _as_array(tips, "tips")
+    xyz = as_array(tips, "tips")
     num = len(xyz)
-    fx, fz = (_as_array(f, name) for f, name in ((f_x, "f_x"), (f_z, "f_z")))
+    fx, fz = (as_array(f, name) for f, name in ((f_x, "f_x"), (f_z, "f_z")))
     for name, a in (("tips", xyz), ("f_x", fx), ("f_z", fz)):
         if a.shape != (num, 3):
             raise ValueError(f"{name} must have shape ({num}, 3) (R sites, x y z); got {tuple(a.shape)}")
     if not (np.isfinite(scale) and scale > 0):
         raise ValueError(f"scale must be a positive number of metres per N; got {scale!r}")
-    area = _check_table(table)
+    area = check_table(table)
     quiver_style = dict(angles="xy", scale_units="xy", scale=1.0 / scale, width=0.005, headwidth=3.5,
                         headlength=4.0, headaxislength=3.5, zorder=3)  # fmt: skip
-    fig = _new_figure((9.0, 5.2), left=0.08, right=0.98, bottom=0.16, top=0.88, wspace=0.28)
+    fig = new_figure((9.0, 5.2), left=0.08, right=0.98, bottom=0.16, top=0.88, wspace=0.28)
     ax = fig.add_subplot(1, 2, 1)
-    _draw_table_and_base(ax, area)
+    draw_table_and_base(ax, area)
     ax.scatter(xyz[:, 0], xyz[:, 1], s=2, color="0.6", zorder=2)
     ax.quiver(xyz[:, 0], xyz[:, 1], fx[:, 0], fx[:, 1], color=COLOR_X, **quiver_style)
     ends = np.concatenate([xyz[:, :2], xyz[:, :2] + scale * fx[:, :2]])
-    _frame_table_axes(ax, area, ends, f"desired {force:g} N along +x (from above)")
+    frame_table_axes(ax, area, ends, f"desired {force:g} N along +x (from above)")
     ax = fig.add_subplot(1, 2, 2)
     (_, _), (y0, y1) = area
     ax.plot([y0, y1], [0.0, 0.0], color=COLOR_TABLE, linewidth=3, solid_capstyle="butt")
@@ -575,19 +425,19 @@ def compliant_path(
         A Figure with three axes (f_x, f_y, f_z against the position), the desired
         component dashed, one line per entry of ``produced``.
     """
-    s = _as_array(positions, "positions")
-    fd = _as_array(desired, "desired").reshape(-1)
+    s = as_array(positions, "positions")
+    fd = as_array(desired, "desired").reshape(-1)
     if s.ndim != 1 or fd.shape != (3,):
         raise ValueError(f"positions must be (P,) and desired (3,); got {tuple(s.shape)} and {tuple(fd.shape)}")
     curves = []
     for label, f in produced.items():
-        f = _as_array(f, f"produced[{label!r}]")
+        f = as_array(f, f"produced[{label!r}]")
         if f.shape != (len(s), 3):
             raise ValueError(f"produced[{label!r}] must have shape ({len(s)}, 3); got {tuple(f.shape)}")
         curves.append((str(label), f))
     if not curves:
         raise ValueError("produced must hold at least one (label, forces) entry; got none")
-    fig = _new_figure((9.0, 3.6), left=0.07, right=0.98, bottom=0.16, top=0.82, wspace=0.3)
+    fig = new_figure((9.0, 3.6), left=0.07, right=0.98, bottom=0.16, top=0.82, wspace=0.3)
     colors = ["0.65", "tab:orange", "tab:blue", "tab:green", "tab:red", "tab:purple"]
     for i, comp in enumerate("xyz"):
         ax = fig.add_subplot(1, 3, i + 1)
@@ -635,7 +485,7 @@ def sweep_figure(
     if not sweeps:
         raise ValueError("sweeps must name at least one swept field; got none")
     shape = [len(v) for _, v in sweeps]
-    err = _as_array(errors, "errors", finite=False)
+    err = as_array(errors, "errors", finite=False)
     n_settings = int(np.prod(shape))
     if err.ndim != 2 or err.shape[0] != n_settings:
         raise ValueError(
@@ -646,7 +496,7 @@ def sweep_figure(
         raise ValueError("errors must be > 0 (logarithmic scale)")
     if not np.isfinite(err).any():
         raise ValueError("errors has no finite value (every member diverged)")
-    fig = _new_figure(FIGSIZE_CURVES, left=0.15, right=0.95, bottom=0.13, top=0.9)
+    fig = new_figure(FIGSIZE_CURVES, left=0.15, right=0.95, bottom=0.13, top=0.9)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # settings where every seed diverged: NaN
         med_all = np.nanmedian(err, axis=1)
@@ -765,8 +615,8 @@ def velocity_error_curves(
     runs = []
     for label, steps, errors in items:
         label = str(label)
-        t = _as_array(steps, f"steps of curve {label!r}")
-        e = _as_array(errors, f"errors of curve {label!r}")
+        t = as_array(steps, f"steps of curve {label!r}")
+        e = as_array(errors, f"errors of curve {label!r}")
         if t.ndim != 1 or e.shape != t.shape or len(t) == 0:
             raise ValueError(
                 f"curve {label!r} must have steps and errors of the same shape (T,), T ≥ 1; "
@@ -784,7 +634,7 @@ def velocity_error_curves(
     color_of = dict(zip(groups, colors, strict=True))
     members = {g: sum(_group_of(label) == g for label, _, _ in runs) for g in groups}
 
-    fig = _new_figure(FIGSIZE_CURVES, left=0.13, right=0.97, bottom=0.12, top=0.92)
+    fig = new_figure(FIGSIZE_CURVES, left=0.13, right=0.97, bottom=0.12, top=0.92)
     ax = fig.add_subplot()
     handles = {}
     for label, t, e in runs:
@@ -807,42 +657,3 @@ def velocity_error_curves(
     if title is not None:
         ax.set_title(title)
     return fig
-
-
-# --------------------------------------------------------------------------- output
-
-
-def figure_to_array(fig: Figure) -> np.ndarray:
-    """Render a figure to an RGB image, for ``add_image(tag, img, dataformats="HWC")``.
-
-    Draws the figure with its Agg canvas (a figure from elsewhere without one
-    gets an Agg canvas attached). Transparent pixels are composited over white.
-    The result is a fresh array that shares no memory with the renderer; the
-    figure is neither closed nor kept alive, so dropping it frees everything.
-
-    Returns:
-        (H, W, 3) uint8 RGB, H × W = figure size in inches × dpi.
-    """
-    canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
-    canvas.draw()
-    buffer = np.asarray(canvas.buffer_rgba())  # (H, W, 4) uint8, straight alpha
-    if bool((buffer[..., 3] == 255).all()):  # opaque (the usual white figure): no compositing
-        return np.ascontiguousarray(buffer[..., :3])
-    rgba = buffer.astype(np.float32)
-    alpha = rgba[..., 3:] / 255.0
-    rgb = rgba[..., :3] * alpha + 255.0 * (1.0 - alpha)
-    return np.ascontiguousarray(np.rint(rgb).astype(np.uint8))
-
-
-def save_figure(fig: Figure, path: str | os.PathLike[str]) -> None:
-    """Write the figure as a PNG to ``path`` atomically.
-
-    The image goes to a hidden temporary file in the same folder, which then
-    replaces ``path`` in one step (:func:`torch_ballistic.checkpoints.write_atomic`),
-    so readers never see a partial file. Missing parent folders are created. On any
-    failure the temporary file is removed and the error is raised; an existing
-    ``path`` is left untouched. The file is PNG whatever the suffix of ``path``.
-    """
-    from .checkpoints import write_atomic
-
-    write_atomic(path, lambda handle: fig.savefig(handle, format="png", dpi="figure"))
