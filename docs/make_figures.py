@@ -18,38 +18,43 @@ Runs the three presets with their default seed and writes PNGs to
 - real arms (needs the extra ``robots``): the UR5 and the Panda on the ``ballistic``
   schedules, their velocity errors against trials in one plot, and the test movements
   and lattice map of each after 10 000 trials (``--robots-only`` makes just these).
+
+Every figure is drawn by :mod:`torch_ballistic.figures` from member 0 of a run, with the
+site errors its evaluation measured.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import shutil
-import tempfile
+from collections.abc import Callable
 
-from torch_ballistic import plots
-from torch_ballistic.dashboard import FLIGHT_TIME, TensorBoardLogger, figure_data, free_flight_paths, sweep_figure
-from torch_ballistic.training import Trainer, config_for
+from torch_ballistic import figures, plots
+from torch_ballistic.training import Evaluation, Trainer, config_for
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
-def snapshot(trainer: Trainer, out: str, prefix: str, what: tuple[str, ...]) -> None:
-    d = figure_data(trainer, 0)
-    t, shape, table = trainer.trial, trainer.config.shape, trainer.table
-    figs = {
-        "lattice_map": lambda: plots.lattice_map(d["tips"], shape, table, title=f"Lattice map after {t} trials"),
-        "test_movements": lambda: plots.test_movements(
-            d["tips"], d["v_x"], d["v_y"], table, title=f"Test movements after {t} trials"
-        ),
-        "error_surface": lambda: plots.error_surface(
-            d["tips"], d["errors"], shape, table, title=f"Error surface after {t} trials"
-        ),
-    }
-    for name in what:
-        path = os.path.join(out, f"{prefix}_{name}_{t:05d}.png")
-        plots.save_figure(figs[name](), path)
-        print("wrote", os.path.relpath(path))
+def save(fig, out: str, name: str) -> None:
+    path = os.path.join(out, name)
+    plots.save_figure(fig, path)
+    print("wrote", os.path.relpath(path))
+
+
+def snapshots(
+    out: str, prefix: str, what: tuple[str, ...], at: tuple[int, ...]
+) -> Callable[[Trainer, Evaluation], None]:
+    """A run callback that saves the chapter's figures ``what`` of member 0 at the trials ``at``."""
+
+    def draw(trainer: Trainer, ev: Evaluation) -> None:
+        if ev.trial in at:
+            t = ev.trial
+            one = trainer.lattice.member(0)
+            figs = figures.chapter_figures(one, trainer.arm, trainer.table, f"after {t} trials", ev.site_errors[0])
+            for name in what:
+                save(figs[name], out, f"{prefix}_{name}_{t:05d}.png")
+
+    return draw
 
 
 def main(argv=None) -> int:
@@ -62,13 +67,12 @@ def main(argv=None) -> int:
     if args.robots_only:
         return robot_figures(args.out)
 
-    tr = Trainer(config_for("ballistic", figures_at=()))
-    for until in (0, 500, 10_000):
-        tr.run(until=until)
-        snapshot(tr, args.out, "ballistic", everything)
-
-    tr = Trainer(config_for("no-lateral", figures_at=())).run()
-    snapshot(tr, args.out, "no-lateral", ("test_movements",))
+    Trainer(config_for("ballistic", figures_at=())).run(
+        callback=snapshots(args.out, "ballistic", everything, (0, 500, 10_000))
+    )
+    Trainer(config_for("no-lateral", figures_at=())).run(
+        callback=snapshots(args.out, "no-lateral", ("test_movements",), (10_000,))
+    )
 
     tr = Trainer(config_for("lateral-range", seeds=3, figures_at=())).run()
     labels = tr.config.member_labels()
@@ -79,10 +83,8 @@ def main(argv=None) -> int:
         )
         for k, lab in enumerate(labels)
     }
-    fig = plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)")
-    path = os.path.join(args.out, "lateral-range_velocity_error.png")
-    plots.save_figure(fig, path)
-    print("wrote", os.path.relpath(path))
+    save(plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)"), args.out,
+         "lateral-range_velocity_error.png")  # fmt: skip
 
     runs = {name: Trainer(config_for(name, figures_at=())).run() for name in ("pulse", "gravity")}
     labels = {"pulse": "pulse: no compensation", "gravity": "gravity: learned compensation"}
@@ -91,26 +93,27 @@ def main(argv=None) -> int:
         hist = [h for h in run.history if h["plant_velocity_error"] is not None]
         curves[labels[name]] = ([h["trial"] for h in hist], [h["plant_velocity_error"][0] for h in hist])
     fig = plots.velocity_error_curves(curves, title="Velocity error on the MuJoCo arm (20 ms pulses, gravity)")
-    path = os.path.join(args.out, "plants_velocity_error.png")
-    plots.save_figure(fig, path)
-    print("wrote", os.path.relpath(path))
+    save(fig, args.out, "plants_velocity_error.png")
     gravity = runs["gravity"]
+    paths = figures.free_flight_paths(gravity.lattice.member(0), gravity.arm, gravity.config.pulse_duration)
     fig = plots.free_flight(
-        free_flight_paths(gravity, 0), gravity.table, title=f"Free flight ({FLIGHT_TIME:g} s) after 10000 trials"
+        paths, gravity.table, title=f"Free flight ({figures.FLIGHT_TIME:g} s) after {gravity.trial} trials"
     )
-    path = os.path.join(args.out, "gravity_free_flight.png")
-    plots.save_figure(fig, path)
-    print("wrote", os.path.relpath(path))
+    save(fig, args.out, "gravity_free_flight.png")
 
     compliant = Trainer(config_for("compliant", figures_at=(0, 500)))
-    logger = TensorBoardLogger(tempfile.mkdtemp(), compliant, png_dir=tempfile.mkdtemp())
-    compliant.run(callback=logger)
-    for name in ("test_forces", "compliant_path"):
-        src = os.path.join(logger.png_dir, f"{name}_10000.png")
-        path = os.path.join(args.out, f"compliant_{name}.png")
-        shutil.copyfile(src, path)
-        print("wrote", os.path.relpath(path))
-    logger.close(compliant)
+
+    def compliant_figures(trainer: Trainer, ev: Evaluation) -> None:
+        if ev.trial == trainer.config.trials:
+            t = ev.trial
+            figs = figures.contact_figures(
+                trainer.lattice.member(0), trainer.arm, trainer.plant, trainer.table, f"after {t} trials",
+                ev.site_errors[0], trainer.config.force_max, figures.path_forces(trainer.history, 0, t),
+            )  # fmt: skip
+            for name in ("test_forces", "compliant_path"):
+                save(figs[name], args.out, f"compliant_{name}.png")
+
+    compliant.run(callback=compliant_figures)
     hist = compliant.history
     curves = {
         "force error ⟨‖f − f_d‖⟩ / F_max": ([h["trial"] for h in hist], [h["force_error"][0] for h in hist]),
@@ -121,28 +124,22 @@ def main(argv=None) -> int:
     }
     fig = plots.velocity_error_curves(curves, title="Compliant motion: learning the contact forces")
     fig.axes[0].set_ylabel("error / F_max")
-    path = os.path.join(args.out, "compliant_errors.png")
-    plots.save_figure(fig, path)
-    print("wrote", os.path.relpath(path))
+    save(fig, args.out, "compliant_errors.png")
 
     sweep = (("sigma_out_i", (0.25, 0.5, 1.0, 2.0, 4.0)), ("alpha", (0.25, 1.0, 2.0)))
     tr = Trainer(config_for("ballistic", sweep=sweep, seeds=4, eval_every=10_000, figures_at=())).run()
-    path = os.path.join(args.out, "sweep_sigma_out_i_alpha.png")
-    plots.save_figure(sweep_figure(tr), path)
-    print("wrote", os.path.relpath(path))
+    save(figures.sweep_figure(tr.config, tr.history[-1]["velocity_error"]), args.out, "sweep_sigma_out_i_alpha.png")
     return robot_figures(args.out)
 
 
 def robot_figures(out: str) -> int:
     curves = {}
     for name, label in (("ur5", "UR5 (6 joints)"), ("panda", "Franka Panda (7 joints)")):
-        tr = Trainer(config_for("ballistic", robot=name, figures_at=())).run()
-        snapshot(tr, out, name, ("lattice_map", "test_movements"))
+        cfg = config_for("ballistic", robot=name, figures_at=())
+        tr = Trainer(cfg).run(callback=snapshots(out, name, ("lattice_map", "test_movements"), (cfg.trials,)))
         curves[label] = ([h["trial"] for h in tr.history], [h["velocity_error"][0] for h in tr.history])
     fig = plots.velocity_error_curves(curves, title="Velocity error ⟨‖v − u‖⟩ on real arms (ballistic schedules)")
-    path = os.path.join(out, "robots_velocity_error.png")
-    plots.save_figure(fig, path)
-    print("wrote", os.path.relpath(path))
+    save(fig, out, "robots_velocity_error.png")
     return 0
 
 

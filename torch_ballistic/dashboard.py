@@ -43,11 +43,10 @@ from tensorboard.summary.writer.record_writer import RecordWriter
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
-from . import plots
-from .plants import noiseless
+from . import figures, plots
 from .training import Evaluation, Trainer
 
-__all__ = ["TensorBoardLogger", "member_folder", "figure_data", "sweep_figure", "free_flight_paths"]
+__all__ = ["TensorBoardLogger", "member_folder"]
 
 
 def member_folder(label: str) -> str:
@@ -55,100 +54,7 @@ def member_folder(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.=+-]+", "-", label.replace("seed ", "seed")).strip("-")
 
 
-@torch.no_grad()
-def figure_data(trainer: Trainer, member: int, errors: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """What the chapter's figures show for one member: tip positions q(w_r),
-    the velocities produced for desired +x and +y, and the site errors (R,)
-    (computed unless given)."""
-    from .metrics import site_errors
-
-    lat, arm = trainer.lattice, trainer.arm
-    w, A = lat.w[member], lat.A[member]  # (R, n), (R, n, 3)
-    tips = arm.forward_kinematics(w)
-    ex = torch.zeros(3, dtype=w.dtype, device=w.device)
-    ex[0] = 1.0
-    ey = ex.roll(1)
-    v_x = arm.pulse_response(w, A @ ex)
-    v_y = arm.pulse_response(w, A @ ey)
-    if errors is None:
-        errors = site_errors(lat, arm)[member]
-    return {"tips": tips.cpu(), "v_x": v_x.cpu(), "v_y": v_y.cpu(), "errors": errors.cpu()}
-
-
 MAX_FIGURE_SETTINGS = 4  # sweeps of more settings draw the member figures of the first setting only
-FLIGHT_TIME = 0.3  # [s] of free flight in figures/free_flight
-FLIGHT_SPEED = 0.5  # [m/s] desired tip speed of its pulses
-FLIGHT_SITES = (4, 6)  # the grid of sites whose paths it draws (every n-th along each lattice axis)
-
-
-def member_lattice(trainer: Trainer, member: int):
-    """A single-lattice copy of one member (w, A, g)."""
-    from .lattice import ExtendedKohonenMap
-
-    lat = trainer.lattice
-    one = ExtendedKohonenMap(lat.shape, lat.in_features, lat.out_features, velocity_features=lat.velocity_features,
-                             dtype=lat.dtype, device=lat.device)  # fmt: skip
-    for name in ("w", "A", "g"):
-        getattr(one, name).copy_(getattr(lat, name)[member])
-    return one
-
-
-@torch.no_grad()
-def free_flight_paths(trainer: Trainer, member: int) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-    """figures/free_flight's data: for desired +y and +z velocities of FLIGHT_SPEED at a
-    grid of sites, tip paths (S, T, 3) with the learned compensation and without."""
-    from .plants import free_flight
-
-    lat = member_lattice(trainer, member)
-    d = len(lat.shape)
-    wanted = (*(1,) * max(0, d - 2), *FLIGHT_SITES)[-d:]  # sites per axis
-    keep = torch.ones(lat.n_sites, dtype=torch.bool, device=lat.grid.device)
-    for axis, (n, k) in enumerate(zip(lat.shape, wanted, strict=True)):
-        step = max(1, -(-n // k))
-        keep &= lat.grid[:, axis] % step == step // 2
-    theta = lat.w[keep.nonzero().reshape(-1).to(lat.w.device)]
-    S = theta.shape[0]
-    # one batch: (+y, compensated), (+y, none), (+z, compensated), (+z, none)
-    u = torch.zeros(4, S, 3, dtype=theta.dtype, device=theta.device)
-    u[:2, :, 1] = FLIGHT_SPEED
-    u[2:, :, 2] = FLIGHT_SPEED
-    compensate = torch.tensor([True, False, True, False], device=theta.device).repeat_interleave(S)
-    tips = free_flight(lat, trainer.arm, theta.repeat(4, 1), u.reshape(-1, 3), flight_time=FLIGHT_TIME,
-                       pulse_duration=trainer.config.pulse_duration, compensate=compensate)  # fmt: skip
-    paths = tips.transpose(0, 1).reshape(4, S, -1, 3).cpu()  # (4, S, T, 3)
-    return {"+y": (paths[0], paths[1]), "+z": (paths[2], paths[3])}
-
-
-def gravity_figures(
-    trainer: Trainer, member: int, tips: torch.Tensor, what: str, flight: bool = True
-) -> dict[str, Any]:
-    """figures/gravity_error_surface and (with ``flight``; the logger draws it at the end of
-    the run) figures/free_flight of one member."""
-    cfg, lat = trainer.config, trainer.lattice
-    figs: dict[str, Any] = {}
-    if len(cfg.shape) <= 2:
-        w = lat.w[member]
-        errors = (lat.g[member] - trainer.arm.gravity_torque(w)).norm(dim=-1).cpu()
-        figs["gravity_error_surface"] = plots.error_surface(
-            tips, errors, cfg.shape, trainer.table, title=f"Gravity error {what}",
-            label=r"$\|g_r - g(w_r)\|$ [N·m]",
-        )  # fmt: skip
-    if not flight:
-        return figs
-    figs["free_flight"] = plots.free_flight(
-        free_flight_paths(trainer, member), trainer.table,
-        title=f"Free flight ({FLIGHT_TIME:g} s) {what}",
-    )  # fmt: skip
-    return figs
-
-
-def sweep_figure(trainer: Trainer):
-    """The phase diagram of a sweep: the final error against the swept values (figures/sweep)."""
-    cfg, last = trainer.config, trainer.history[-1]
-    errors = torch.tensor(last[trainer.error_key], dtype=torch.float64).reshape(len(cfg.settings()), cfg.seeds)
-    kw = {"quantity": r"final $\langle\|f - f_d\|\rangle / F_{max}$"} if trainer.contact else {}
-    title = f"{cfg.preset}: {cfg.trials} trials, {cfg.seeds} seed(s) per setting"
-    return plots.sweep_figure(cfg.sweeps(), errors, title=title, **kw)
 
 
 class _EventFile:
@@ -341,73 +247,27 @@ class TensorBoardLogger:
             self._flush()
 
     def _figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None = None) -> None:
+        """Each figure member's figures (:mod:`torch_ballistic.figures`), from the member alone
+        and the evaluation's site errors."""
         cfg = trainer.config
-        if trainer.contact:
-            self._contact_figures(trainer, t, site_errors)
-            return
-        for k in self._drawable(trainer):
-            with self._skipped_on_failure(k, trainer.trial):
-                d = figure_data(trainer, k, None if site_errors is None else site_errors[k])
-                label = self.labels[k]
-                what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
-                figs = {
-                    "test_movements": plots.test_movements(
-                        d["tips"], d["v_x"], d["v_y"], trainer.table, title=f"Test movements {what}"
-                    )
-                }
-                if len(cfg.shape) <= 2:
-                    figs["lattice_map"] = plots.lattice_map(
-                        d["tips"], cfg.shape, trainer.table, title=f"Lattice map {what}"
-                    )
-                    figs["error_surface"] = plots.error_surface(
-                        d["tips"], d["errors"], cfg.shape, trainer.table, title=f"Error surface {what}"
-                    )
-                if cfg.plant != "impulse":
-                    flight = t == cfg.trials and cfg.learn_gravity  # with nothing learned, both paths are one
-                    with self._skipped_on_failure(k, trainer.trial):  # the chapter's figures do not depend on it
-                        figs.update(gravity_figures(trainer, k, d["tips"], what, flight=flight))
-                self._write_figures(figs, k, t)
-
-    def _contact_figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None) -> None:
-        """The compliant-motion task's figures: lattice map, error surface of ‖B_r − Jᵀ(w_r)‖_F,
-        test forces and the forces along the compliant path."""
-        from .metrics import COMPLIANT_FORCE, COMPLIANT_PATH, COMPLIANT_POINTS
-
-        cfg, lat, arm = trainer.config, trainer.lattice, trainer.arm
-        if site_errors is None:
+        if trainer.contact and site_errors is None:
             site_errors = trainer.evaluate().site_errors
-        paths = [h for h in trainer.history if h.get("path_forces") is not None and h["trial"] <= t]
-        (x0, y0), (x1, y1) = COMPLIANT_PATH
-        positions = torch.linspace(0.0, ((x1 - x0) ** 2 + (y1 - y0) ** 2) ** 0.5, COMPLIANT_POINTS)
-        force = 0.5 * cfg.force_max
         for k in self._drawable(trainer):
             with self._skipped_on_failure(k, trainer.trial):
-                w, B, g = lat.w[k], lat.A[k], lat.g[k]
-                tips = arm.forward_kinematics(w)
-                fd = torch.zeros(2, 3, dtype=w.dtype, device=w.device)
-                fd[0, 0], fd[1, 2] = force, -force
-                f = noiseless(trainer.plant.contact, w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd))
-                label = self.labels[k]
-                what = f"after {t} trials" + (f" ({label})" if cfg.ensemble > 1 else "")
-                figs = {
-                    "test_forces": plots.test_forces(
-                        tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, trainer.table, title=f"Test forces {what}"
-                    ),  # fmt: skip
-                    "compliant_path": plots.compliant_path(
-                        positions,
-                        COMPLIANT_FORCE,
-                        {f"after {h['trial']} trials": h["path_forces"][k] for h in paths},
-                        title=f"Pressing f_d = {COMPLIANT_FORCE} N along a line across the table",
-                    ),  # fmt: skip
-                }
-                if len(cfg.shape) <= 2:
-                    figs["lattice_map"] = plots.lattice_map(
-                        tips.cpu(), cfg.shape, trainer.table, title=f"Lattice map {what}"
-                    )
-                    figs["error_surface"] = plots.error_surface(
-                        tips.cpu(), site_errors[k].cpu(), cfg.shape, trainer.table, title=f"Error surface {what}",
-                        label=r"$\|B_r - J^T(w_r)\|_F$",
-                    )  # fmt: skip
+                one = trainer.lattice.member(k)
+                errors = None if site_errors is None else site_errors[k]
+                what = f"after {t} trials" + (f" ({self.labels[k]})" if cfg.ensemble > 1 else "")
+                if trainer.contact:  # the compliant-motion task
+                    path_forces = figures.path_forces(trainer.history, k, t)
+                    figs = figures.contact_figures(one, trainer.arm, trainer.plant, trainer.table, what, errors,
+                                                   cfg.force_max, path_forces)  # fmt: skip
+                else:
+                    figs = figures.chapter_figures(one, trainer.arm, trainer.table, what, errors)
+                    if trainer.plant.simulated:
+                        flight = t == cfg.trials and cfg.learn_gravity  # with nothing learned, both paths are one
+                        with self._skipped_on_failure(k, trainer.trial):  # the chapter's figures do not depend on it
+                            figs.update(figures.gravity_figures(one, trainer.arm, trainer.table, what,
+                                                                cfg.pulse_duration, flight=flight))  # fmt: skip
                 self._write_figures(figs, k, t)
 
     @contextlib.contextmanager
@@ -432,15 +292,7 @@ class TensorBoardLogger:
 
     def curves_figure(self, trainer: Trainer):
         """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member (the whole run's history)."""
-        steps = [h["trial"] for h in trainer.history]
-        key = trainer.error_key
-        curves = {}
-        for k, lab in enumerate(self.labels):  # the finite points (a member that diverged ends early)
-            points = [(t, h[key][k]) for t, h in zip(steps, trainer.history, strict=True) if math.isfinite(h[key][k])]
-            if points:
-                curves[lab] = ([p[0] for p in points], [p[1] for p in points])
-        title = "Force error ⟨‖f − f_d‖⟩ / F_max" if trainer.contact else "Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)"
-        return plots.velocity_error_curves(curves, title=title)
+        return figures.error_curves(trainer.history, self.labels, trainer.error_key, contact=trainer.contact)
 
     def close(self, trainer: Trainer) -> None:
         """hparams with the final metrics, the Fig. 13.10 curves, then flush and close (after a
@@ -473,7 +325,7 @@ class TensorBoardLogger:
         last = trainer.history[-1] if trainer.history else None
         anything = last is not None and any(math.isfinite(x) for x in last[trainer.error_key])
         if cfg.sweeps() and anything and trainer.trial == cfg.trials:
-            fig = sweep_figure(trainer)
+            fig = figures.sweep_figure(cfg, last[trainer.error_key], contact=trainer.contact)
             self.root.add_image("figures/sweep", plots.figure_to_array(fig), trainer.trial, dataformats="HWC")
             if self.png_dir:
                 plots.save_figure(fig, os.path.join(self.png_dir, "sweep.png"))
