@@ -9,6 +9,7 @@ import torch
 import torch_ballistic as tb
 from torch_ballistic import compiled
 from torch_ballistic.lattice import ExtendedKohonenMap
+from torch_ballistic.metrics import map_quality
 from torch_ballistic.schedules import ExponentialSchedule
 
 F64 = torch.float64
@@ -45,8 +46,8 @@ def problem(preset: str, shape, E: int, N: int, seed: int = 0, skip_every: int =
     return lat, theta, u, P, params
 
 
-def clone(lat: ExtendedKohonenMap) -> ExtendedKohonenMap:
-    other = ExtendedKohonenMap(lat.shape, ensemble=lat.ensemble, dtype=lat.dtype)
+def clone(lat: ExtendedKohonenMap, compiled: bool | None = None) -> ExtendedKohonenMap:
+    other = ExtendedKohonenMap(lat.shape, ensemble=lat.ensemble, dtype=lat.dtype, compiled=compiled)
     other.load_state_dict(lat.state_dict())
     return other
 
@@ -69,9 +70,8 @@ def trial_by_trial(lat, theta, u, P, params):
 def test_learn_equals_torch_update_trial_by_trial(preset, shape, E):
     """2000 compiled trials give the lattice of 2000 torch update_ calls to 1e-12."""
     lat, theta, u, P, params = problem(preset, shape, E, N=2000)
-    ref = clone(lat)
-    with compiled.disabled():
-        v_ref, skipped_ref = trial_by_trial(ref, theta, u, P, params)
+    ref = clone(lat, compiled=False)
+    v_ref, skipped_ref = trial_by_trial(ref, theta, u, P, params)
     assert compiled.available()
     v, skipped = lat.learn_(theta, u, P, **params)
     assert float((lat.w - ref.w).abs().max()) < 1e-12
@@ -86,9 +86,8 @@ def test_skip_rule_and_sigma_out_zero():
     """Trials with v = 0 teach A nothing (A* = A_s), with and without lateral interaction."""
     for preset in ("ballistic", "no-lateral"):
         lat, theta, u, P, params = problem(preset, (6, 8), 2, N=2000, skip_every=7)
-        ref = clone(lat)
-        with compiled.disabled():
-            _, skipped_ref = trial_by_trial(ref, theta, u, P, params)
+        ref = clone(lat, compiled=False)
+        _, skipped_ref = trial_by_trial(ref, theta, u, P, params)
         _, skipped = lat.learn_(theta, u, P, **params)
         assert bool(skipped[::7].all())  # every v = 0 trial (and any with a tiny u)
         assert torch.equal(skipped, skipped_ref)
@@ -124,10 +123,10 @@ def test_results_do_not_depend_on_the_thread_count():
 def test_torch_learn_equals_compiled_learn():
     """learn_'s torch path (the one CUDA runs) equals its compiled path."""
     lat, theta, u, P, params = problem("lateral-range", (6, 8), 3, N=2000)
-    ref = clone(lat)
-    with compiled.disabled():
-        v_ref, s_ref = ref.learn_(theta, u, P, **params)
+    ref = clone(lat, compiled=False)
+    v_ref, s_ref = ref.learn_(theta, u, P, **params)
     v, s = lat.learn_(theta, u, P, **params)
+    assert not torch.equal(lat.A, ref.A)  # two executions: they differ in the last bits
     assert float((lat.w - ref.w).abs().max()) < 1e-12
     assert float((lat.A - ref.A).abs().max()) < 1e-12
     assert float((v - v_ref).abs().max()) < 1e-12 and torch.equal(s, s_ref)
@@ -177,21 +176,93 @@ def test_bad_learn_inputs_leave_the_lattice_unchanged(change, error, match):
     args = {"theta": theta.clone(), "u": u.clone(), "P": P.clone(), **params}
     change(args)
     w0, A0 = lat.w.clone(), lat.A.clone()
-    for backend in ("compiled", "torch"):
-        with compiled.disabled() if backend == "torch" else torch.no_grad():
-            with pytest.raises(error, match=match):
-                lat.learn_(**args)
+    for backend in (True, False):
+        lat.compiled = backend
+        with pytest.raises(error, match=match):
+            lat.learn_(**args)
         assert torch.equal(lat.w, w0) and torch.equal(lat.A, A0)
 
 
-def test_disabled_nests_and_restores():
-    assert compiled.available()
-    with compiled.disabled():
-        assert not compiled.available()
-        with compiled.disabled():
-            assert not compiled.available()
-        assert not compiled.available()
-    assert compiled.available()
+def test_each_lattice_chooses_its_execution(monkeypatch):
+    """compiled=False runs torch operations only, whatever other lattices do; the choice is an
+    attribute that can change; only None, True and False are choices."""
+    lat, theta, u, P, params = problem("ballistic", (4, 5), 2, N=30)
+    assert lat.compiled is None and "compiled=None" in repr(lat)
+    on, off = clone(lat, compiled=True), clone(lat, compiled=False)
+    assert on.compiled is True and off.compiled is False
+
+    def no_kernels():
+        raise AssertionError("the kernels were asked for")
+
+    monkeypatch.setattr(compiled, "kernels", no_kernels)
+    off.learn_(theta, u, P, **params)
+    other = clone(off, compiled=False)
+    other.update_(theta[0], u[0], u[0], u[0], eps=0.5, eps_out=0.5, sigma=1.0, sigma_out=1.0)
+    other.update_gravity_(theta[0], u[0], hold_time=0.1, eps_out=0.5, sigma_out=1.0)
+    other.hold_torque(theta), other.winner(theta), other(theta, u), map_quality(other, theta[:, 0])
+    with pytest.raises(AssertionError, match="the kernels were asked for"):
+        on.learn_(theta, u, P, **params)
+    monkeypatch.undo()
+    on.learn_(theta, u, P, **params)
+    assert not torch.equal(on.A, off.A)  # the last bits of the two executions
+    torch.testing.assert_close(on.A, off.A, rtol=0, atol=1e-12)
+    for bad in ("yes", 1, 0):
+        with pytest.raises(TypeError, match="compiled must be None, True or False"):
+            ExtendedKohonenMap((4, 5), compiled=bad)
+        with pytest.raises(TypeError, match="compiled must be None, True or False"):
+            off.compiled = bad
+    assert off.compiled is False
+
+
+def test_compiled_true_without_the_kernels_is_refused():
+    """compiled=True is refused where the kernels cannot run (TORCH_BALLISTIC_NO_COMPILE set);
+    None runs torch operations there."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "import torch_ballistic as tb\n"
+        "from torch_ballistic import compiled\n"
+        "assert not compiled.available() and 'TORCH_BALLISTIC_NO_COMPILE' in compiled.unavailable_reason()\n"
+        "one = torch.ones(3, dtype=torch.float64)\n"
+        "tb.ExtendedKohonenMap((3, 4)).update_(one, one, one, one, eps=0.5, eps_out=0.5, sigma=1.0, sigma_out=1.0)\n"
+        "try:\n"
+        "    tb.ExtendedKohonenMap((3, 4), compiled=True)\n"
+        "except RuntimeError as exc:\n"
+        "    print(exc)\n"
+    )
+    env = {**os.environ, "TORCH_BALLISTIC_NO_COMPILE": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert "compiled=True, but the compiled kernels cannot run here" in out
+
+
+def test_the_kernel_cache_is_in_the_user_cache_folder(tmp_path):
+    """numba caches the kernels under $XDG_CACHE_HOME/torch_ballistic/numba (or $NUMBA_CACHE_DIR
+    where it is set), never in the package folder."""
+    import os
+    import pathlib
+    import subprocess
+    import sys
+
+    package = pathlib.Path(compiled.__file__).parent
+    before = set(package.rglob("*.nb[ic]"))
+    code = (
+        "import numpy as np\n"
+        "from torch_ballistic import compiled\n"
+        "assert compiled._load().params_ok(0.5, 0.5, 1.0, 1.0)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    for name, extra, where in (
+        ("xdg", {"XDG_CACHE_HOME": str(tmp_path / "xdg")}, tmp_path / "xdg" / "torch_ballistic" / "numba"),
+        ("home", {"HOME": str(tmp_path / "home")}, tmp_path / "home" / ".cache" / "torch_ballistic" / "numba"),
+        ("numba", {"NUMBA_CACHE_DIR": str(tmp_path / "mine")}, tmp_path / "mine"),
+    ):
+        run_env = {k: v for k, v in env.items() if k != "XDG_CACHE_HOME"} | extra
+        subprocess.run([sys.executable, "-c", code], check=True, env=run_env, capture_output=True)
+        assert any(p.name.startswith("_kernels.params_ok") for p in where.rglob("*.nbi")), name
+    assert set(package.rglob("*.nb[ic]")) == before
 
 
 def test_float32_lattice_learns_like_float64():
@@ -211,8 +282,7 @@ def test_full_ballistic_run_equals_its_torch_execution():
     operations give the same lattice and the same learning curve, to rounding."""
     cfg = tb.config_for("ballistic", figures_at=())
     fast = tb.Trainer(cfg).run()
-    with compiled.disabled():
-        ref = tb.Trainer(cfg).run()
+    ref = tb.Trainer(cfg, compiled=False).run()
     assert float((fast.lattice.A - ref.lattice.A).abs().max()) < 1e-10
     curve = torch.tensor([h["velocity_error"][0] for h in fast.history])
     curve_ref = torch.tensor([h["velocity_error"][0] for h in ref.history])
@@ -240,9 +310,10 @@ def test_without_numba_the_torch_path_runs():
 def test_a_lattice_first_used_with_the_kernels_off_uses_them_after():
     lat, theta, u, P, params = problem("ballistic", (4, 5), 2, N=40)
     ref = clone(lat)
-    with compiled.disabled():
-        lat(theta[0], u[0])  # the buffers' kernel views are looked at while the kernels are off
-    v, _ = lat.learn_(theta, u, P, **params)  # … and still work once they are back
+    lat.compiled = False
+    lat(theta[0], u[0])  # the buffers are used while the kernels are off
+    lat.compiled = None
+    v, _ = lat.learn_(theta, u, P, **params)  # … and the kernels' views work once they are back
     v_ref, _ = ref.learn_(theta, u, P, **params)
     assert torch.equal(v, v_ref) and torch.equal(lat.A, ref.A)
 
@@ -250,11 +321,10 @@ def test_a_lattice_first_used_with_the_kernels_off_uses_them_after():
 def test_a_tiny_sigma_is_a_delta_neighbourhood():
     """σ so small that σ² underflows acts as σ = 0 (h = δ_rs) on both executions."""
     lat, theta, u, P, _ = problem("ballistic", (4, 5), 1, N=20)
-    ref = clone(lat)
+    ref = clone(lat, compiled=False)
     par = dict(eps=0.5, eps_out=0.8, sigma=1e-160, sigma_out=1e-170)
     lat.learn_(theta, u, P, **par)
-    with compiled.disabled():
-        ref.learn_(theta, u, P, **par)
+    ref.learn_(theta, u, P, **par)
     assert float((lat.A - ref.A).abs().max()) < 1e-12 and float((lat.w - ref.w).abs().max()) < 1e-12
     start = problem("ballistic", (4, 5), 1, N=1)[0]
     assert not torch.equal(lat.w, start.w)  # the winners did move

@@ -15,7 +15,7 @@ from arms import ARMS, configurations, make_arm
 from helpers import run_and_resume
 
 import torch_ballistic as tb
-from torch_ballistic import compiled, plots
+from torch_ballistic import plots
 from torch_ballistic.metrics import COMPLIANT_POINTS, compliant_path_forces, contact_measures
 from torch_ballistic.plants import ContactPlant, make_plant
 from torch_ballistic.training import Trainer, config_for, plain_loop
@@ -130,8 +130,8 @@ def test_compliant_trial_equals_a_literal_loop(path):
         par = dict(eps=0.3, eps_out=0.7, sigma=1.5, sigma_out=1.2)
         expected = _literal_compliant_trial(one, theta, f_d, tr.plant, **par)
         Q, c = tr.plant.affine(theta)
-        with compiled.disabled() if path == "torch" else torch.no_grad():
-            tr._contact_step(theta[None], f_d[None], Q[None], c[None], None, par)
+        tr.lattice.compiled = path == "compiled"
+        tr._contact_step(theta[None], f_d[None], Q[None], c[None], None, par)
         for name, x in zip(("w", "A", "g"), expected, strict=True):
             torch.testing.assert_close(getattr(lat, name)[0], x, rtol=0, atol=1e-12)
             getattr(one, name).copy_(x)
@@ -177,8 +177,7 @@ def test_trainer_on_the_contact_plant_equals_the_plain_loop_with_noise():
     cfg = config_for("compliant", trials=200, shape=(6, 8), block=160, eval_every=100, figures_at=(),
                      sensor_noise=0.05)  # fmt: skip
     tr = Trainer(cfg).run()
-    with compiled.disabled():
-        lat = plain_loop(cfg)
+    lat = plain_loop(cfg, compiled=False)
     for name in ("w", "A", "g"):
         torch.testing.assert_close(getattr(tr.lattice, name), getattr(lat, name), rtol=0, atol=1e-10)
 

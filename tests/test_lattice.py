@@ -2,6 +2,7 @@
 
 import itertools
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -15,22 +16,27 @@ from torch_ballistic.schedules import ExponentialSchedule
 F64 = torch.float64
 
 
-@pytest.fixture(params=["compiled", "torch"], autouse=True)
-def execution(request):
+COMPILED = None  # the execution of the lattices a test makes (set per test by `execution`)
+
+
+@pytest.fixture(params=[True, False], ids=["compiled", "torch"], autouse=True)
+def execution(request, monkeypatch):
     """Every test runs on both executions of the rule: the compiled kernels and torch operations."""
-    if request.param == "torch":
-        with compiled.disabled():
-            yield request.param
-    else:
-        assert compiled.available()
-        yield request.param
+    assert compiled.available()
+    monkeypatch.setattr(sys.modules[__name__], "COMPILED", request.param)
+    return request.param
+
+
+def make_lattice(*args, **kwargs) -> ExtendedKohonenMap:
+    """A lattice on the test's execution."""
+    return ExtendedKohonenMap(*args, compiled=COMPILED, **kwargs)
 
 
 # ---------------------------------------------------------------- test problems
 
 
 def random_lattice(shape, ensemble=1, seed=0):
-    lat = ExtendedKohonenMap(shape, ensemble=ensemble)
+    lat = make_lattice(shape, ensemble=ensemble)
     g = torch.Generator().manual_seed(seed)
     lat.w.copy_(torch.rand(lat.w.shape, generator=g, dtype=F64) * 2 - 1)
     lat.A.copy_(torch.randn(lat.A.shape, generator=g, dtype=F64))
@@ -216,14 +222,14 @@ def test_ensemble_equals_single_runs_bitwise(shape):
         tables[name] = tables[name][:, None].expand(t_max, E)  # (t_max, E)
     arm, table = FakeArm(), FakeTable()
 
-    ensemble = ExtendedKohonenMap(shape, ensemble=E)
+    ensemble = make_lattice(shape, ensemble=E)
     ensemble.initialize_(arm, table, generator=[torch.Generator().manual_seed(10 + k) for k in range(E)])
     w_init, A_init = ensemble.w.clone(), ensemble.A.clone()
     gens = [torch.Generator().manual_seed(100 + k) for k in range(E)]
     skipped = drive(ensemble, gens, tables, steps, tensor_params=True)
 
     for k in range(E):
-        single = ExtendedKohonenMap(shape, ensemble=1)
+        single = make_lattice(shape, ensemble=1)
         single.initialize_(arm, table, generator=torch.Generator().manual_seed(10 + k))
         assert torch.equal(single.w[0], w_init[k]) and torch.equal(single.A[0], A_init[k])
         member_tables = {name: tab[:, k : k + 1] for name, tab in tables.items()}
@@ -241,7 +247,7 @@ def test_ensemble_equals_single_runs_bitwise(shape):
 
 
 def test_initialize_matches_equation_13_8():
-    lat = ExtendedKohonenMap((3, 5), ensemble=1)
+    lat = make_lattice((3, 5), ensemble=1)
     arm, table = FakeArm(), FakeTable()
     out = lat.initialize_(arm, table, alpha=0.25, generator=torch.Generator().manual_seed(11))
     assert out is lat
@@ -262,15 +268,15 @@ def test_initialize_matches_equation_13_8():
 
 def test_initialize_generators():
     arm, table = FakeArm(), FakeTable()
-    shared = ExtendedKohonenMap((4,), ensemble=3).initialize_(arm, table, generator=torch.Generator().manual_seed(12))
+    shared = make_lattice((4,), ensemble=3).initialize_(arm, table, generator=torch.Generator().manual_seed(12))
     g = torch.Generator().manual_seed(12)
     for k in range(3):  # one generator: the members draw from it in turn
-        single = ExtendedKohonenMap((4,), ensemble=1).initialize_(arm, table, generator=g)
+        single = make_lattice((4,), ensemble=1).initialize_(arm, table, generator=g)
         assert torch.equal(single.w[0], shared.w[k]) and torch.equal(single.A[0], shared.A[k])
     assert not torch.equal(shared.w[0], shared.w[1])
-    alpha0 = ExtendedKohonenMap((4,), ensemble=2).initialize_(arm, table, alpha=0.0)
+    alpha0 = make_lattice((4,), ensemble=2).initialize_(arm, table, alpha=0.0)
     assert torch.equal(alpha0.A, arm.impulse_matrix(alpha0.w))
-    per_member = ExtendedKohonenMap((4,), ensemble=2).initialize_(
+    per_member = make_lattice((4,), ensemble=2).initialize_(
         arm, table, alpha=torch.tensor([0.0, 2.0]), generator=torch.Generator().manual_seed(1)
     )
     assert torch.equal(per_member.A[0], arm.impulse_matrix(per_member.w[0]))
@@ -325,7 +331,7 @@ def test_forward_batches_broadcast_like_a_loop():
 
 @pytest.mark.parametrize("shape", SHAPES)
 def test_grid_winner_and_neighbourhood_in_every_dimension(shape):
-    lat = ExtendedKohonenMap(shape, ensemble=2)
+    lat = make_lattice(shape, ensemble=2)
     R = math.prod(shape)
     assert lat.grid.dtype == torch.int64 and lat.grid.shape == (R, len(shape))
     assert lat.grid.tolist() == row_major_grid(shape)
@@ -466,7 +472,7 @@ def test_validate_false_skips_only_the_value_checks():
 )
 def test_bad_constructor_arguments(kwargs, error, match):
     with pytest.raises(error, match=match):
-        ExtendedKohonenMap(**kwargs)
+        make_lattice(**kwargs)
 
 
 class TwoJointArm(FakeArm):
@@ -521,19 +527,17 @@ def test_state_dict_round_trip_and_shape_mismatch():
     lat.g.normal_(generator=torch.Generator().manual_seed(3))
     state = lat.state_dict()
     assert set(state) == {"w", "A", "g", "grid"}
-    other = ExtendedKohonenMap((3, 5), ensemble=2)
+    other = make_lattice((3, 5), ensemble=2)
     other.load_state_dict(state)
     assert torch.equal(other.w, lat.w) and torch.equal(other.A, lat.A) and torch.equal(other.g, lat.g)
-    # a state saved before the lattice held g loads with no compensation learned
-    old = {k: v for k, v in state.items() if k != "g"}
-    other.load_state_dict(old)
-    assert torch.equal(other.w, lat.w) and not other.g.any()
+    with pytest.raises(RuntimeError, match=r'Missing key\(s\) in state_dict: "g"'):
+        other.load_state_dict({k: v for k, v in state.items() if k != "g"})
     theta = torch.randn(2, 3, dtype=F64)
     assert torch.equal(other(theta, theta), lat(theta, theta))
     with pytest.raises(RuntimeError, match=r"lattice grid mismatch"):
-        ExtendedKohonenMap((5, 3), ensemble=2).load_state_dict(state)
+        make_lattice((5, 3), ensemble=2).load_state_dict(state)
     with pytest.raises(RuntimeError, match=r"size mismatch for w"):
-        ExtendedKohonenMap((3, 5), ensemble=3).load_state_dict(state)
+        make_lattice((3, 5), ensemble=3).load_state_dict(state)
 
 
 def test_to_float32_moves_every_buffer_and_repr():
@@ -557,8 +561,8 @@ def test_to_float32_moves_every_buffer_and_repr():
 
 def test_a_single_lattice_has_no_member_axis_and_equals_a_one_member_ensemble():
     arm, table = FakeArm(), FakeTable()
-    one = ExtendedKohonenMap((4, 5)).initialize_(arm, table, generator=torch.Generator().manual_seed(3))
-    ens = ExtendedKohonenMap((4, 5), ensemble=1).initialize_(arm, table, generator=[torch.Generator().manual_seed(3)])
+    one = make_lattice((4, 5)).initialize_(arm, table, generator=torch.Generator().manual_seed(3))
+    ens = make_lattice((4, 5), ensemble=1).initialize_(arm, table, generator=[torch.Generator().manual_seed(3)])
     assert one.ensemble is None and one.w.shape == (20, 3) and one.A.shape == (20, 3, 3)
     assert torch.equal(one.w, ens.w[0]) and torch.equal(one.A, ens.A[0])
     g = torch.Generator().manual_seed(4)
@@ -601,7 +605,7 @@ def test_an_ensemble_reads_the_member_axis_just_before_the_features():
     s = lat.winner(theta)
     assert s.shape == (5, E)
     for k in range(E):
-        single = ExtendedKohonenMap((3, 4))
+        single = make_lattice((3, 4))
         single.w.copy_(lat.w[k])
         single.A.copy_(lat.A[k])
         assert torch.equal(s[:, k], single.winner(theta[:, k]))

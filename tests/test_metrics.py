@@ -190,14 +190,12 @@ def test_map_quality_checks_its_input():
 
 
 def test_map_quality_is_the_same_on_both_executions():
-    from torch_ballistic import compiled
-
     ens = ExtendedKohonenMap((5, 6), ensemble=3)
     g = torch.Generator().manual_seed(7)
     ens.w.copy_(torch.rand(ens.w.shape, generator=g, dtype=torch.float64))
     th = torch.rand(500, 3, generator=g, dtype=torch.float64)
     q, t = map_quality(ens, th)
-    with compiled.disabled():
-        q_ref, t_ref = map_quality(ens, th)
+    ens.compiled = False
+    q_ref, t_ref = map_quality(ens, th)
     torch.testing.assert_close(q, q_ref, rtol=0, atol=1e-14)
     assert torch.equal(t, t_ref) and float(t.min()) > 0  # a random map is folded

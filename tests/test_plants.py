@@ -16,7 +16,7 @@ from arms import ARMS, configurations, make_arm
 from helpers import run_and_resume
 
 import torch_ballistic as tb
-from torch_ballistic import compiled, plots
+from torch_ballistic import plots
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.metrics import drift, gravity_error, plant_velocity_error
 from torch_ballistic.plants import MujocoPlant, PulsePlant, free_flight, make_plant
@@ -212,11 +212,8 @@ def test_gravity_rule_equals_a_literal_loop(path, shape, sigma_out):
         v_h = 0.2 * torch.randn(3, generator=gen, dtype=F64)
         expected = _literal_gravity_rule(lat, theta, v_h, 0.02, 0.8, sigma_out)
         w, A = lat.w.clone(), lat.A.clone()
-        if path == "torch":
-            with compiled.disabled():
-                lat.update_gravity_(theta, v_h, hold_time=0.02, eps_out=0.8, sigma_out=sigma_out)
-        else:
-            lat.update_gravity_(theta, v_h, hold_time=0.02, eps_out=0.8, sigma_out=sigma_out)
+        lat.compiled = path == "compiled"
+        lat.update_gravity_(theta, v_h, hold_time=0.02, eps_out=0.8, sigma_out=sigma_out)
         torch.testing.assert_close(lat.g, expected, rtol=0, atol=1e-12)
         assert torch.equal(lat.w, w) and torch.equal(lat.A, A)  # only g learns here
 
@@ -261,8 +258,8 @@ def test_rejected_gravity_input_leaves_the_lattice_unchanged(path, change, messa
     args = dict(theta=torch.zeros(3, dtype=F64), drift=torch.ones(3, dtype=F64), hold_time=0.02, eps_out=0.5,
                 sigma_out=1.0)  # fmt: skip
     args.update(change)
-    ctx = compiled.disabled() if path == "torch" else torch.no_grad()
-    with ctx, pytest.raises(ValueError, match=message):
+    lat.compiled = path == "compiled"
+    with pytest.raises(ValueError, match=message):
         lat.update_gravity_(args.pop("theta"), args.pop("drift"), **args)
     for k, v in lat.state_dict().items():
         assert torch.equal(v, before[k]), k
@@ -291,8 +288,7 @@ def test_trainer_on_a_plant_equals_the_plain_loop():
     (plain_loop, on the torch execution of the rules), trial by trial, with sensor noise."""
     cfg = _plant_config(trials=200, sensor_noise=0.01)
     tr = Trainer(cfg).run()
-    with compiled.disabled():
-        lat = plain_loop(cfg)
+    lat = plain_loop(cfg, compiled=False)
     for name in ("w", "A", "g"):
         torch.testing.assert_close(getattr(tr.lattice, name), getattr(lat, name), rtol=0, atol=1e-10)
     assert float(lat.g.abs().max()) > 1.0  # it learned some compensation

@@ -12,7 +12,7 @@ import torch
 from arms import BOX_ARM_URDF
 
 import torch_ballistic as tb
-from torch_ballistic import compiled, robots
+from torch_ballistic import robots
 from torch_ballistic.chain import MAX_CHAIN_LINKS, MAX_URDF_LINKS, MAX_URDF_SIZE, Chain, read_urdf, serial_urdf
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.plants import MujocoPlant
@@ -167,10 +167,10 @@ def test_forward_refuses_non_finite_velocities(path, ensemble, bad, batch):
     theta = torch.full((*batch, *lead, 3), 0.5, dtype=F64)
     u = torch.ones(*batch, *lead, 3, dtype=F64)
     u[(..., 1)] = bad
-    with compiled.disabled() if path == "torch" else torch.no_grad():
-        with pytest.raises(ValueError, match=r"u must be finite; got \d+ non-finite value"):
-            lat(theta, u)
-        assert lat(theta, torch.ones_like(u)).isfinite().all()
+    lat.compiled = path == "compiled"
+    with pytest.raises(ValueError, match=r"u must be finite; got \d+ non-finite value"):
+        lat(theta, u)
+    assert lat(theta, torch.ones_like(u)).isfinite().all()
 
 
 @pytest.mark.parametrize("path", ["compiled", "torch"])
@@ -180,10 +180,10 @@ def test_forward_refuses_batch_shapes_that_do_not_broadcast(path, ensemble):
     lead = () if ensemble is None else (ensemble,)
     theta = torch.full((5, *lead, 3), 0.5, dtype=F64)
     u = torch.ones(4, *lead, 3, dtype=F64)
-    with compiled.disabled() if path == "torch" else torch.no_grad():
-        with pytest.raises(ValueError, match=r"batch shapes.* of theta and u must broadcast; got theta of shape \(5,"):
-            lat(theta, u)
-        assert lat(theta, u[:1]).shape == (5, *lead, 3)  # a batch of 1 broadcasts
+    lat.compiled = path == "compiled"
+    with pytest.raises(ValueError, match=r"batch shapes.* of theta and u must broadcast; got theta of shape \(5,"):
+        lat(theta, u)
+    assert lat(theta, u[:1]).shape == (5, *lead, 3)  # a batch of 1 broadcasts
 
 
 # ------------------------------------------------------------------ 16f: devices

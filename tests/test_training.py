@@ -8,7 +8,7 @@ import pytest
 import torch
 from arms import after_learn_calls
 
-from torch_ballistic import compiled, training
+from torch_ballistic import training
 from torch_ballistic.arm import Arm, Table
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.training import Trainer, config_for, load_checkpoint, plain_loop, save_checkpoint
@@ -27,8 +27,7 @@ def test_fast_path_equals_plain_loop(preset):
     operations (per-trial physics, forward and update_) to 1e-12."""
     cfg = small(preset, trials=2000, shape=(15, 24) if preset == "ballistic" else (6, 8))
     fast = Trainer(cfg).run()
-    with compiled.disabled():
-        ref = plain_loop(cfg)
+    ref = plain_loop(cfg, compiled=False)
     assert fast.trial == 2000
     assert float((fast.lattice.w - ref.w).abs().max()) < 1e-12
     assert float((fast.lattice.A - ref.A).abs().max()) < 1e-12

@@ -15,8 +15,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .compiled import _AXIS_FLOOR, _WEIGHT_FLOOR, BAD_INPUT, BAD_PARAMETER, OK
-from .lattice import SKIP_THRESHOLD
+from .rule import AXIS_FLOOR, BAD_INPUT, BAD_PARAMETER, OK, SKIP_THRESHOLD, WEIGHT_FLOOR
 
 jit = njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
 
@@ -36,7 +35,7 @@ def axis_factors(sigma, s_a, n_a, out):
     for i in range(n_a):
         d = i - s_a
         x = c * (d * d)
-        if x >= _AXIS_FLOOR:
+        if x >= AXIS_FLOOR:
             out[i] = math.exp(x)
             lo = min(lo, i)
             hi = max(hi, i + 1)
@@ -91,7 +90,7 @@ def row_weights(h01, f2, lo2, width, out):
     """out[i] = h01 f2[lo2 + i] for one row of the box, 0 below the floor."""
     for i in range(width):
         wt = h01 * f2[lo2 + i]
-        out[i] = wt if wt >= _WEIGHT_FLOOR else 0.0
+        out[i] = wt if wt >= WEIGHT_FLOOR else 0.0
 
 
 @jit
@@ -229,6 +228,17 @@ def make_scratch(shape, n, m, k):
     )
 
 
+@inline
+def torque(A_s, u, out):
+    """(13.4) τ = A_s u into out (m,): A_s (m·k,) row-major m × k (any stride), u (k,)."""
+    k = u.shape[0]
+    for i in range(out.shape[0]):
+        x = 0.0
+        for j in range(k):
+            x += A_s[i * k + j] * u[j]
+        out[i] = x
+
+
 @jit
 def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
     """Trials t = 0 … N−1 of member e: winner, τ = A_s u (13.4), v = P τ, the rule; on
@@ -246,12 +256,7 @@ def learn_member(w, A, e, theta, u, P, params, shape, v_out, skipped_out):
     for t in range(N):
         th = theta[t, e]
         s = winner_t(wT, th, d2)
-        u_t = u[t, e]
-        for i in range(m):  # (13.4) τ = A_s u
-            x = 0.0
-            for j in range(k):
-                x += AT[i * k + j, s] * u_t[j]
-            tau[i] = x
+        torque(AT[:, s], u[t, e], tau)  # (13.4)
         P_t = P[t, e]
         for i in range(k):  # the plant: v = P τ
             x = 0.0
@@ -323,11 +328,20 @@ def learn_parallel(w, A, theta, u, P, params, shape, v_out, skipped_out, validat
     return OK
 
 
+@inline
+def member_winner(w, e, theta, s, b, search):
+    """The winner of member e at theta: searched (and written to s[e, b]) if ``search``, else s[e, b]."""
+    if search:
+        s[e, b] = winner(w[e], theta)
+    return s[e, b]
+
+
 @jit
-def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
+def update(w, A, theta, u, tau, v, params, shape, s, search, skipped_out, validate):
     """One trial per member with any v: theta (E|1, n), u and v (E|1, k), tau (E|1, m),
-    params (E|1, 4); u is only checked. skipped_out (E,) receives the skip flags.
-    The parameters' ranges are always checked, the inputs' finiteness if ``validate``."""
+    params (E|1, 4); u is only checked. s (E, 1): the winners, searched (and written) if
+    ``search``. skipped_out (E,) receives the skip flags. The parameters' ranges are always
+    checked, the inputs' finiteness if ``validate``."""
     E = w.shape[0]
     for e in range(params.shape[0]):  # always (python numbers are always checked)
         p = params[e]
@@ -341,7 +355,7 @@ def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
     v_e = np.empty(k)
     for e in range(E):
         th = theta[e if theta.shape[0] > 1 else 0]
-        s = winner(w[e], th)
+        s_e = member_winner(w, e, th, s, 0, search)
         te = tau[e if tau.shape[0] > 1 else 0]
         ve = v[e if v.shape[0] > 1 else 0]
         for i in range(m):
@@ -350,45 +364,33 @@ def update(w, A, theta, u, tau, v, params, shape, skipped_out, validate):
             v_e[i] = ve[i]
         p = params[e if params.shape[0] > 1 else 0]
         w_e, A_e = w[e].reshape(-1), A[e].reshape(-1)
-        skipped_out[e] = rule(w_e, A_e, s, th, tau_e, v_e, p[0], p[1], p[2], p[3], shape, scratch)
+        skipped_out[e] = rule(w_e, A_e, s_e, th, tau_e, v_e, p[0], p[1], p[2], p[3], shape, scratch)
     return OK
 
 
 @jit
-def update_scalars(w, A, theta, u, tau, v, eps, eps_out, sigma, sigma_out, shape, skipped_out, validate):
+def update_scalars(w, A, theta, u, tau, v, eps, eps_out, sigma, sigma_out, shape, s, search, skipped_out, validate):
     """:func:`update` with the same python-number parameters for every member."""
     params = np.empty((1, 4))
     params[0, 0], params[0, 1], params[0, 2], params[0, 3] = eps, eps_out, sigma, sigma_out
-    return update(w, A, theta, u, tau, v, params, shape, skipped_out, validate)
+    return update(w, A, theta, u, tau, v, params, shape, s, search, skipped_out, validate)
 
 
 @jit
-def forward(w, A, theta, u, tau_out):
-    """τ = A_s u (13.4) for theta (E|1, B, n), u (E|1, B|1, k) into tau_out (E, B, m);
-    returns False (and writes nothing) if θ or u is not finite."""
+def forward(w, A, theta, u, s, search, tau_out):
+    """τ = A_s u (13.4) for theta (E|1, B, n), u (E|1, B|1, k) into tau_out (E, B, m); s (E, B)
+    the winners, searched (and written) if ``search``. Returns False (and writes no τ) if θ or u
+    is not finite."""
     if not (all_finite(theta) and all_finite(u)):
         return False
-    E, B, m = tau_out.shape
-    k = u.shape[2]
+    E, B = tau_out.shape[0], tau_out.shape[1]
     for e in range(E):
         th_e = theta[e if theta.shape[0] > 1 else 0]
         u_e = u[e if u.shape[0] > 1 else 0]
         for b in range(B):
-            s = winner(w[e], th_e[b])
-            ub = u_e[b if u_e.shape[0] > 1 else 0]
-            for i in range(m):
-                x = 0.0
-                for j in range(k):
-                    x += A[e, s, i * k + j] * ub[j]
-                tau_out[e, b, i] = x
+            s_e = member_winner(w, e, th_e[b], s, b, search)
+            torque(A[e, s_e], u_e[b if u_e.shape[0] > 1 else 0], tau_out[e, b])
     return True
-
-
-@jit
-def forward_one(w, A, theta, u, tau_out):
-    """:func:`forward` for one trial per member: theta (E|1, n), u (E|1, k), tau_out (E, m)."""
-    return forward(w, A, theta.reshape(theta.shape[0], 1, theta.shape[1]), u.reshape(u.shape[0], 1, u.shape[1]),
-                   tau_out.reshape(tau_out.shape[0], 1, tau_out.shape[1]))  # fmt: skip
 
 
 @jit
@@ -428,14 +430,14 @@ def best_two(w, theta, dist, first, second):
 
 
 @jit
-def update_gravity(w, A, g, theta, drift, params, inv_hold, shape, validate):
-    """The gravity-compensation rule (docs/science.md §7) for one trial per member, in place:
-    s the winner of θ, g* = g_s − ε′ A_s v_h / T_h, g_r ← g_r + h′_rs (g* − g_r).
+def gravity(w, A, g, theta, drift, params, inv_hold, shape, s, search, validate):
+    """The gravity rule (docs/science.md §7) for one trial per member, in place: s the winner of
+    θ, g* = g_s − ε′ A_s v_h / T_h, g_r ← g_r + h′_rs (g* − g_r).
 
     w (E, R, n), A (E, R, m·k), g (E, R, m); theta (E|1, n), drift (E|1, k) the drift v_h;
-    params (E|1, 2) ε′, σ′; inv_hold = 1 / T_h. Returns a status (nothing written unless OK)."""
+    params (E|1, 2) ε′, σ′; inv_hold = 1 / T_h; s (E, 1) the winners, searched (and written)
+    if ``search``. Returns a status (nothing written unless OK)."""
     E, m = g.shape[0], g.shape[2]
-    k = drift.shape[1]
     for e in range(params.shape[0]):
         eo, so = params[e, 0], params[e, 1]
         if not (math.isfinite(eo) and math.isfinite(so) and eo >= 0.0 and so >= 0.0):
@@ -449,26 +451,26 @@ def update_gravity(w, A, g, theta, drift, params, inv_hold, shape, validate):
         th = theta[e if theta.shape[0] > 1 else 0]
         v_h = drift[e if drift.shape[0] > 1 else 0]
         p = params[e if params.shape[0] > 1 else 0]
-        s = winner(w[e], th)
+        s_e = member_winner(w, e, th, s, 0, search)
         gain = p[0] * inv_hold  # ε′ / T_h
+        torque(A[e, s_e], v_h, g_star)  # A_s v_h
         for i in range(m):
-            x = 0.0
-            for j in range(k):
-                x += A[e, s, i * k + j] * v_h[j]
-            g_star[i] = g[e, s, i] - gain * x
-        box = factors(p[1], s, shape, fac)
+            g_star[i] = g[e, s_e, i] - gain * g_star[i]
+        box = factors(p[1], s_e, shape, fac)
         blend_rows(g[e].reshape(-1), m, g_star, box, fac, 1.0, shape, weight, wexp, texp)
     return OK
 
 
 @jit
-def hold_one(w, g, theta, out):
-    """out[e] = g[e, s] for the winner s of member e at theta (E|1, n); False (nothing
-    written) if θ is not finite."""
+def hold(w, g, theta, s, search, out):
+    """out[e, b] = g[e, s] for the winners s of member e at theta (E|1, B, n), s (E, B) searched
+    (and written) if ``search``; False (nothing written) if θ is not finite."""
     if not all_finite(theta):
         return False
     for e in range(out.shape[0]):
-        s = winner(w[e], theta[e if theta.shape[0] > 1 else 0])
-        for i in range(out.shape[1]):
-            out[e, i] = g[e, s, i]
+        th_e = theta[e if theta.shape[0] > 1 else 0]
+        for b in range(out.shape[1]):
+            s_e = member_winner(w, e, th_e[b], s, b, search)
+            for i in range(out.shape[2]):
+                out[e, b, i] = g[e, s_e, i]
     return True

@@ -1,20 +1,20 @@
 """Compiled CPU execution of the learning rule (numba).
 
-The same rule as :meth:`ExtendedKohonenMap.update_`, one trial after another,
-as plain loops compiled by numba: winner search, (13.4) τ = A_s u, a linear
-plant v = P τ (for :meth:`~ExtendedKohonenMap.learn_`), (13.5) and the
-neighbourhood updates (13.6)–(13.7). Three differences of execution, none of
-the rule:
+The same rule as :mod:`torch_ballistic.rule`, one trial after another, as plain loops
+compiled by numba (:mod:`torch_ballistic._kernels`): winner search, (13.4) τ = A_s u, a
+linear plant v = P τ (for :meth:`~torch_ballistic.lattice.ExtendedKohonenMap.learn_`),
+(13.5) and the neighbourhood updates (13.6)–(13.7), and the gravity rule. Three
+differences of execution, none of the rule:
 
 - **Separable neighbourhoods.** ‖r − s‖² is a sum over the lattice axes, so
   h_rs = exp(c ‖r − s‖²) = Π_a exp(c (r_a − s_a)²): one exp per lattice row and
   column (15 + 24 for the chapter's lattice) instead of one per site. Equal to
   the direct exp up to rounding (a few ulp).
 - **Negligible weights skipped.** A site whose weight ε h_rs (or h′_rs) is below
-  ``_WEIGHT_FLOOR`` = 1e−24 is not visited: its update would change w_r or A_r by
-  less than 1e−24 · |target − value|, about 1e−8 of the rounding of a value of
-  that size. Only the box of sites with non-zero axis factors is visited (with
-  σ = 0.2 late in training: 5 × 5 of the 15 × 24 sites), and no weight is ever a
+  :data:`~torch_ballistic.rule.WEIGHT_FLOOR` = 1e−24 is not visited: its update would
+  change w_r or A_r by less than 1e−24 · |target − value|, about 1e−8 of the rounding
+  of a value of that size. Only the box of sites with non-zero axis factors is visited
+  (with σ = 0.2 late in training: 5 × 5 of the 15 × 24 sites), and no weight is ever a
   subnormal number (which x86 processes about 100× slower).
 - **Members in parallel.** Ensemble members are independent; with E > 1 they
   run in numba's threads, each member's trials in order, so results do not
@@ -25,60 +25,56 @@ when stored). Each kernel first checks its inputs for non-finite values and
 its parameters for their ranges and writes nothing unless all pass (it returns
 a status; the caller raises the message).
 
-numba is imported on first use: :func:`available` says whether the kernels run;
-:func:`disabled` switches them off for a block of code.
-Kernels are cached on disk (numba's ``cache=True``), so only the first run on a
-machine compiles them (a few seconds).
+Each lattice chooses its execution (``ExtendedKohonenMap(..., compiled=None | True |
+False)``); :func:`available` says whether the kernels run here: numba imports, and
+``TORCH_BALLISTIC_NO_COMPILE`` is not set to a true value. numba is imported on first
+use. Kernels are cached on disk, in ``$NUMBA_CACHE_DIR`` where that is set, else in
+``$XDG_CACHE_HOME/torch_ballistic/numba`` (``~/.cache/torch_ballistic/numba``), so only
+the first run on a machine compiles them (a few seconds).
 """
 
 from __future__ import annotations
 
-import contextlib
-import math
 import os
 import threading
 import warnings
 
-__all__ = ["available", "disabled", "kernels", "threads", "unavailable_reason", "warm_up"]
+__all__ = ["available", "cache_dir", "kernels", "threads", "unavailable_reason", "use", "warm_up"]
 
-# status codes of the kernels
-OK = 0
-BAD_INPUT = 1  # a non-finite value in θ, u, τ, v or P
-BAD_PARAMETER = 2  # a parameter out of range (ε ∉ [0, 1], or ε′, σ, σ′ < 0, or non-finite)
-
-_WEIGHT_FLOOR = 1e-24  # weights below this are taken as 0 (see the module docstring)
-_AXIS_FLOOR = math.log(_WEIGHT_FLOOR)  # an axis factor below the floor makes every product below it
-
-_state = {"off": 0, "env_off": None}
 _lock = threading.Lock()
 _kernels = None
 _error: BaseException | None = None
+_env: dict[str, bool] = {}
+
+
+def _env_off() -> bool:
+    """Whether ``TORCH_BALLISTIC_NO_COMPILE`` switches the kernels off (read once)."""
+    if "off" not in _env:
+        value = os.environ.get("TORCH_BALLISTIC_NO_COMPILE", "").strip().lower()
+        _env["off"] = value not in ("", "0", "false", "no", "off")
+    return _env["off"]
 
 
 def available() -> bool:
-    """Whether the compiled kernels run on CPU tensors now: numba imports, and neither
-    :func:`disabled` nor ``TORCH_BALLISTIC_NO_COMPILE=1`` in the environment switches
-    them off."""
-    if _state["env_off"] is None:
-        _state["env_off"] = os.environ.get("TORCH_BALLISTIC_NO_COMPILE", "") not in ("", "0")
-    if _state["env_off"] or _state["off"]:
+    """Whether the compiled kernels can run: numba imports (and compiles here), and
+    ``TORCH_BALLISTIC_NO_COMPILE`` is not set to a true value."""
+    if _env_off():
         return False
     return _kernels is not None or kernels() is not None
 
 
-@contextlib.contextmanager
-def disabled():
-    """Run the torch operations instead of the compiled kernels inside the block
-    (for comparisons and benchmarks)::
-
-        with torch_ballistic.compiled.disabled():
-            lattice.update_(...)  # the torch execution of the rule
-    """
-    _state["off"] += 1
-    try:
-        yield
-    finally:
-        _state["off"] -= 1
+def use(compiled: bool | None) -> bool:
+    """Whether a lattice with the choice ``compiled`` runs the kernels: None where they are
+    :func:`available`, False never, True always (RuntimeError where they are not available)."""
+    if compiled is None:
+        return available()
+    if compiled is True:
+        if not available():
+            raise RuntimeError(f"compiled=True, but the compiled kernels cannot run here: {unavailable_reason()}")
+        return True
+    if compiled is False:
+        return False
+    raise TypeError(f"compiled must be None, True or False; got {compiled!r}")
 
 
 def kernels():
@@ -104,16 +100,40 @@ def kernels():
 
 
 def unavailable_reason() -> str | None:
-    """Why the compiled kernels cannot run (numba missing, or failing here), or None."""
+    """Why the compiled kernels cannot run (switched off, numba missing, or failing here), or None."""
+    if _env_off():
+        return "TORCH_BALLISTIC_NO_COMPILE is set"
     kernels()
     return None if _error is None else f"{type(_error).__name__}: {_error}"
 
 
-def _build():
-    from . import _kernels  # imports numba (about 0.1 s); machine code is loaded or compiled on first use
+def cache_dir() -> str:
+    """Where the kernels' machine code is cached: ``$NUMBA_CACHE_DIR`` if set, else
+    ``$XDG_CACHE_HOME/torch_ballistic/numba``, else ``~/.cache/torch_ballistic/numba``."""
+    user = os.environ.get("NUMBA_CACHE_DIR")
+    if user:
+        return user
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "torch_ballistic", "numba")
 
-    _kernels.learn_serial(*_probe_args("float64"))  # compiles (or loads) now, so that a failure falls back
+
+def _load():
+    """The kernels' module, imported with numba's cache directory at :func:`cache_dir`."""
+    import numba.core.config as config  # imports numba (about 0.1 s)
+
+    previous = config.CACHE_DIR
+    config.CACHE_DIR = cache_dir()  # read when the kernels are decorated: never the package folder
+    try:
+        from . import _kernels  # machine code is loaded or compiled on first use
+    finally:
+        config.CACHE_DIR = previous  # other numba code in the process keeps its own cache
     return _kernels
+
+
+def _build():
+    K = _load()
+    K.learn_serial(*_probe_args("float64"))  # compiles (or loads) now, so that a failure falls back
+    return K
 
 
 def _probe_args(dtype: str) -> tuple:
@@ -157,20 +177,20 @@ def warm_up(dtype: str = "float64", ensemble: bool = False, per_trial: bool = Fa
     import time
 
     t0 = time.perf_counter()
-    K = kernels()
-    if K is None or not available():
+    if not available():
         return time.perf_counter() - t0
+    K = kernels()
     args = _probe_args(dtype)
     if per_trial:
         import numpy as np
 
         w, A, theta, u, _, params, shape = args[:7]
         one = theta[0]  # (1, 3)
-        tau = np.zeros((1, 3), one.dtype)
-        K.forward_one(w, A, one, one, tau)
-        K.update_scalars(w, A, one, one, one, one, 0.0, 0.0, 0.0, 0.0, shape, np.zeros(1, np.bool_), True)
-        K.hold_one(w, w, one, tau)
-        K.update_gravity(w, A, w.copy(), one, one, np.zeros((1, 2)), 1.0, shape, True)
+        s = np.zeros((1, 1), np.int64)
+        K.forward(w, A, theta, u, s, True, np.zeros((1, 1, 3), one.dtype))
+        K.update_scalars(w, A, one, one, one, one, 0.0, 0.0, 0.0, 0.0, shape, s, True, np.zeros(1, np.bool_), True)
+        K.hold(w, w, theta, s, True, np.zeros((1, 1, 3), one.dtype))
+        K.gravity(w, A, w.copy(), one, one, np.zeros((1, 2)), 1.0, shape, s, True, True)
         return time.perf_counter() - t0
     K.learn_serial(*args)
     if ensemble:

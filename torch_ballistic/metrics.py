@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from . import compiled as _compiled
+from . import rule
 from .lattice import ExtendedKohonenMap
 from .plants import noiseless
 
@@ -76,8 +77,10 @@ def fibonacci_sphere(n: int, *, dtype: torch.dtype = torch.float64, device=None)
 
 
 def _check(lattice, arm, what: str) -> tuple[torch.dtype, torch.device]:
-    if not isinstance(lattice, ExtendedKohonenMap):
-        raise TypeError(f"lattice must be an ExtendedKohonenMap; got {type(lattice).__name__}")
+    if not callable(getattr(lattice, "members_view", None)):
+        raise TypeError(
+            f"lattice must be an ExtendedKohonenMap (a lattice with members_view()); got {type(lattice).__name__}"
+        )
     n_joints = getattr(arm, "n_joints", None)
     if n_joints != lattice.in_features or n_joints != lattice.out_features or lattice.velocity_features != 3:
         raise ValueError(
@@ -255,7 +258,11 @@ def map_quality(lattice: ExtendedKohonenMap, theta: Tensor) -> tuple[Tensor, Ten
     if not bool(torch.isfinite(theta).all()):
         raise ValueError("theta must be finite (evaluation points)")
     grid = lattice.grid
-    if w.device.type == "cpu" and w.dtype in (torch.float32, torch.float64) and _compiled.available():
+    if (
+        w.device.type == "cpu"
+        and w.dtype in (torch.float32, torch.float64)
+        and _compiled.use(getattr(lattice, "compiled", None))
+    ):
         K = _compiled.kernels()
         B = theta.shape[0]
         dist = torch.empty(E, B, dtype=torch.float64)
@@ -270,16 +277,10 @@ def map_quality(lattice: ExtendedKohonenMap, theta: Tensor) -> tuple[Tensor, Ten
         apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (E, B)
         quant, topo = dist.mean(-1).to(w.dtype), apart.to(w.dtype).mean(-1)
         return _members_out(lattice, quant), _members_out(lattice, topo)
-    wT = w.transpose(1, 2)  # (E, n, R)
-    thT = theta.T  # (n, B)
-    chunk = max(1, _EVAL_ELEMENTS // (theta.shape[0] * R))
+    chunk = max(1, _EVAL_ELEMENTS // (theta.shape[0] * R * n))
     quant, topo = [], []
     for e0 in range(0, E, chunk):
-        wc = wT[e0 : e0 + chunk]
-        d2 = (wc[:, 0, None, :] - thT[0][None, :, None]).square()  # (c, B, R), the sum over joints in order
-        for j in range(1, n):
-            d2 += (wc[:, j, None, :] - thT[j][None, :, None]).square()
-        best = d2.topk(2, dim=-1, largest=False)
+        best = rule.distances2(w[e0 : e0 + chunk], theta[None]).topk(2, dim=-1, largest=False)  # of (c, B, R)
         quant.append(best.values[..., 0].clamp_min(0).sqrt().mean(-1))
         first, second = best.indices[..., 0], best.indices[..., 1]
         apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (c, B)
@@ -447,7 +448,7 @@ def compliant_path_forces(lattice: ExtendedKohonenMap, plant, table=None) -> Ten
     f_d = torch.tensor(COMPLIANT_FORCE, dtype=dtype, device=device)
     w, B, g, _, _, bad = _plant_members(lattice, plant, "compliant_path_forces")
     E = w.shape[0]
-    s_idx = ((theta[None, :, None, :] - w[:, None, :, :]).square().sum(-1)).argmin(-1)  # (E, P) winners
+    s_idx = rule.winner(w, theta[None])  # (E, P) winners
     members = torch.arange(E, device=device)[:, None]
     tau = g[members, s_idx] + (B[members, s_idx] @ f_d)  # (E, P, n)
     f = noiseless(plant.contact, theta.expand(E, -1, -1).contiguous(), tau)
