@@ -9,7 +9,8 @@ import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import train
-from torch_ballistic.training import Trainer, load_checkpoint, save_checkpoint
+from torch_ballistic.checkpoints import load_checkpoint, save_checkpoint
+from torch_ballistic.training import Trainer
 
 
 def events(folder: Path) -> EventAccumulator:

@@ -17,8 +17,13 @@ import torch
 from helpers import assert_refused, events
 
 import train
+from torch_ballistic import cli, config
+from torch_ballistic.checkpoints import load_checkpoint, save_checkpoint
+from torch_ballistic.config import TrainConfig
 from torch_ballistic.dashboard import TensorBoardLogger
-from torch_ballistic.training import TrainConfig, Trainer, load_checkpoint, save_checkpoint
+from torch_ballistic.files import write_json_atomic
+from torch_ballistic.runs import MARKER_NAME
+from torch_ballistic.training import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "shape=(6,8)", "--set", "block=160", "--no-progress"]
@@ -129,6 +134,7 @@ def test_resume_from_the_command_line_equals_an_uninterrupted_run(tmp_path):
     for wr in logger.writers:
         wr.flush()
     save_checkpoint(tmp_path / "part" / "checkpoint.pt", part)
+    write_json_atomic(tmp_path / "part" / MARKER_NAME, {"run_id": part.run_id})  # the folder is the run's
     # ... continued by --resume
     assert train.main(["--resume", str(tmp_path / "part" / "checkpoint.pt"), "--no-progress"]) == 0
     full = load_checkpoint(tmp_path / "full" / "checkpoint.pt")
@@ -314,3 +320,21 @@ def test_compliant_run_logs_forces_and_its_figures(tmp_path, capsys):
     force = [e.value for e in acc.Scalars("eval/force_error")]
     assert [e.step for e in acc.Scalars("eval/force_error")] == [0, 100, 200, 300] and force[-1] < 0.5 * force[0]
     assert "compliant_path_00300.png" in {p.name for p in (tmp_path / "c" / "figures").glob("*.png")}
+
+
+def test_a_preset_sets_every_field_and_an_option_given_wins(monkeypatch):
+    """Options not given leave the preset's fields: a preset can set the seeds, the seed, the
+    evaluation interval and the floating type, which the command once always overrode."""
+    preset = {"eval_every": 500, "seeds": 3, "seed": 7, "dtype": "float32", "trials": 2000}
+    monkeypatch.setitem(config.PRESETS, "mine", preset)
+    cfg = cli.config_from_argv(["--preset", "mine"])
+    assert (cfg.eval_every, cfg.seeds, cfg.seed, cfg.dtype, cfg.trials) == (500, 3, 7, "float32", 2000)
+    assert cfg.preset == "mine" and cfg.ensemble == 3
+    cfg = cli.config_from_argv(["--preset", "mine", "--eval-every", "100", "--seed", "0", "--dtype", "float64"])
+    assert (cfg.eval_every, cfg.seeds, cfg.seed, cfg.dtype) == (100, 3, 0, "float64")  # given, with default values
+    cfg = cli.config_from_argv(["--preset", "mine", "--set", "seeds=2"])
+    assert cfg.seeds == 2 and cfg.eval_every == 500
+    assert cli.config_from_argv([]) == config.config_for("ballistic")  # no options: the preset as it stands
+    help_text = " ".join(cli.build_parser().format_help().split())
+    assert "trials between evaluations (default: 100; 500 for preset mine)" in help_text
+    assert "(default: impulse; mujoco for presets pulse and gravity; contact for preset compliant)" in help_text

@@ -15,8 +15,8 @@ from helpers import assert_refused
 
 import train
 from torch_ballistic import cli, metrics
+from torch_ballistic.checkpoints import load_checkpoint
 from torch_ballistic.config import config_for
-from torch_ballistic.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "figures_at=()", "--set", "shape=(4,5)", "--no-progress"]
@@ -121,7 +121,7 @@ def test_checkpoints_are_written_by_the_clock(tmp_path, monkeypatch):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--set", "sigma_out_i=(1,1)"], "sigma_out_i: the values of the shorthand repeat"),
+        (["--set", "sigma_out_i=(0.5,1)"], "sigma_out_i must be a finite number >= 0, got (0.5, 1)"),
         (["--resume", ""], "--resume needs the path of a checkpoint.pt, got an empty path"),
         (["--seed", "99999999999999999999"], "seed must be an int >= 0 and at most"),
         (["--threads", "100000"], "--threads must be in 1 …"),

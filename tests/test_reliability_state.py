@@ -17,9 +17,9 @@ from tensorboard.compat.tensorflow_stub.io import gfile
 import torch_ballistic as tb
 import train
 from torch_ballistic import checkpoints, dashboard
-from torch_ballistic.checkpoints import read_checkpoint
-from torch_ballistic.config import TrainConfig
-from torch_ballistic.training import Trainer, config_for, load_checkpoint, save_checkpoint
+from torch_ballistic.checkpoints import load_checkpoint, read_checkpoint, save_checkpoint
+from torch_ballistic.config import TrainConfig, config_for
+from torch_ballistic.training import Trainer
 
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "figures_at=()", "--set", "shape=(4,5)", "--no-progress"]
 TORCH_FULL = "[enforce fail at inline_container.cc:672] . unexpected pos 704 vs 598"  # what torch.save says
@@ -283,8 +283,10 @@ def test_unreadable_checkpoints_say_what_is_wrong(tmp_path, checkpoint_bytes):
         (tmp_path / name).write_bytes(data)
     torch.save(torch.zeros(3), tmp_path / "tensor.pt")
     torch.save({"format": "torch_ballistic.Trainer/99"}, tmp_path / "future.pt")
+    torch.save({"format": "torch_ballistic.Trainer/3"}, tmp_path / "previous.pt")
     marker = tmp_path / "code-ran"
     torch.save({"format": checkpoints.CHECKPOINT_FORMAT, "x": _Code(str(marker))}, tmp_path / "code.pt")
+    CHECKPOINT = checkpoints.CHECKPOINT_FORMAT
     expected = {
         "empty.pt": "is empty (0 bytes)",
         "half.pt": "is truncated or damaged",
@@ -292,6 +294,7 @@ def test_unreadable_checkpoints_say_what_is_wrong(tmp_path, checkpoint_bytes):
         "text.pt": "is not a checkpoint of torch_ballistic",
         "tensor.pt": "is not a checkpoint of torch_ballistic (a torch file of a Tensor)",
         "future.pt": "is a checkpoint of another version of torch_ballistic (format 'torch_ballistic.Trainer/99')",
+        "previous.pt": f"(format 'torch_ballistic.Trainer/3'); this version reads only {CHECKPOINT!r}: run it again",
         "code.pt": "holds code that would run on loading (os.makedirs)",
     }
     for name, message in expected.items():

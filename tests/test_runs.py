@@ -17,8 +17,8 @@ from arms import after_learn_calls
 
 import train
 from torch_ballistic import checkpoints, dashboard
+from torch_ballistic.checkpoints import CHECKPOINT_FORMAT, load_checkpoint
 from torch_ballistic.runs import LOCK_NAME, RunFolderError, RunLock, safe_name
-from torch_ballistic.training import load_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--trials", "300", "--eval-every", "100", "--set", "figures_at=()", "--set", "shape=(4,5)", "--no-progress"]
@@ -213,13 +213,14 @@ def test_safe_name_and_lock_api(tmp_path):
     assert safe_name("ballistic-20261214") == "ballistic-20261214"
     with pytest.raises(RunFolderError, match="path separator"):
         safe_name("a/b")
-    with RunLock(str(tmp_path)) as lock:
-        assert (tmp_path / LOCK_NAME).exists()
-        with pytest.raises(RunFolderError, match=f"in use by process {os.getpid()}"):
-            RunLock(str(tmp_path)).acquire()
-        lock.release()
-        lock.release()  # idempotent
+    lock = RunLock(str(tmp_path)).acquire()
+    assert (tmp_path / LOCK_NAME).exists() and lock.held
+    with pytest.raises(RunFolderError, match=f"in use by process {os.getpid()}"):
+        RunLock(str(tmp_path)).acquire()
+    lock.release()
     assert not (tmp_path / LOCK_NAME).exists()
+    lock.release()  # idempotent
+    assert not lock.held
 
 
 def test_a_damaged_checkpoint_is_refused_and_the_lock_released(tmp_path, capsys):
@@ -238,19 +239,42 @@ def test_a_damaged_checkpoint_is_refused_and_the_lock_released(tmp_path, capsys)
     assert not (tmp_path / "a" / LOCK_NAME).exists()
 
 
-def test_a_checkpoint_of_the_older_format_resumes_twice(tmp_path):
-    """A folder of an older version (no run.json, a checkpoint without run id) becomes its run's."""
-    assert run(tmp_path, "old", "--trials", "600", "--checkpoint-every", "200") == 0
-    folder = tmp_path / "old"
-    ckpt = folder / "checkpoint.pt"
+def test_a_checkpoint_of_another_format_is_refused_with_one_message(tmp_path, capsys):
+    assert run(tmp_path, "old") == 0
+    ckpt = tmp_path / "old" / "checkpoint.pt"
     state = torch.load(ckpt, weights_only=True)
-    state["format"] = "torch_ballistic.Trainer/1"
-    del state["run_id"]
-    state["trial"], state["config"]["trials"] = state["trial"], 600
+    assert state["format"] == CHECKPOINT_FORMAT != "torch_ballistic.Trainer/3"
+    state["format"] = "torch_ballistic.Trainer/3"  # the format before this one
     torch.save(state, ckpt)
-    (folder / "run.json").unlink()
-    assert train.main(["--resume", str(ckpt), "--no-progress"]) == 0
-    assert train.main(["--resume", str(ckpt), "--no-progress"]) == 0  # and again
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["--resume", str(ckpt), "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert "of another version of torch_ballistic (format 'torch_ballistic.Trainer/3')" in err
+    assert f"this version reads only {CHECKPOINT_FORMAT!r}: run it again from the start" in err
+    assert not (tmp_path / "old" / LOCK_NAME).exists()
+    torch.save(torch.load(ckpt, weights_only=True) | {"format": CHECKPOINT_FORMAT}, ckpt)
+    assert train.main(["--resume", str(ckpt), "--no-progress"]) == 0  # the same state in this format resumes
+
+
+def test_a_folder_without_run_json_resumes_only_a_checkpoint_alone_in_it(tmp_path, capsys):
+    assert run(tmp_path, "a", "--trials", "600", "--checkpoint-every", "200") == 0
+    folder = tmp_path / "a"
+    (folder / "run.json").unlink()  # a folder no run of this version owns: it holds the run's events
+    before = tree_digest(folder)
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["--resume", str(folder / "checkpoint.pt"), "--no-progress"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "holds files (config.json, events.out.tfevents." in err and "but no run.json" in err, err
+    assert "copy the checkpoint into an empty folder of its own" in err
+    assert tree_digest(folder) == before  # untouched
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    shutil.copy(folder / "checkpoint.pt", alone / "snapshot.pt")
+    assert train.main(["--resume", str(alone / "snapshot.pt"), "--no-progress"]) == 0
+    assert (alone / "run.json").exists() and load_checkpoint(alone / "checkpoint.pt").trial == 600
 
 
 def test_a_signal_during_set_up_still_checkpoints_and_releases(tmp_path, monkeypatch, capsys):

@@ -12,8 +12,8 @@ from helpers import assert_refused, events
 
 import train
 from torch_ballistic import plots
-from torch_ballistic.config import SWEEPABLE, TrainConfig
-from torch_ballistic.training import Trainer, config_for
+from torch_ballistic.config import SWEEPABLE, TrainConfig, config_for
+from torch_ballistic.training import Trainer
 
 SMALL = dict(trials=300, shape=(6, 8), block=160, eval_every=100, figures_at=())
 
@@ -64,14 +64,11 @@ def test_a_sweep_member_equals_the_single_run(preset, dtype):
         assert ens.history[-1]["velocity_error"][k] == one.history[-1]["velocity_error"][0]
 
 
-def test_lateral_range_is_a_sweep_with_the_old_results():
+def test_lateral_range_is_a_sweep_of_sigma_out_i():
     cfg = config_for("lateral-range")
     assert cfg.sweeps() == [("sigma_out_i", (0.5, 1.0, 2.0))] and cfg.alpha == 2.0
-    old = TrainConfig.from_dict({**cfg.to_dict(), "sweep": (), "sigma_out_i": (0.5, 1.0, 2.0)}).validate()
-    assert old.member_labels() == cfg.member_labels()  # the tuple shorthand is the same sweep
-    a = Trainer(dataclass_small(cfg)).run()
-    b = Trainer(dataclass_small(old)).run()
-    assert torch.equal(a.lattice.A, b.lattice.A)
+    assert cfg.member_labels() == ["sigma_out_i=0.5 seed 0", "sigma_out_i=1 seed 0", "sigma_out_i=2 seed 0"]
+    assert cfg.member_values("sigma_out_i") == [0.5, 1.0, 2.0]
 
 
 @pytest.mark.parametrize(
@@ -159,7 +156,8 @@ def test_phase_diagrams():
 
 def test_an_explicit_value_leaves_the_presets_sweep():
     assert config_for("lateral-range", sigma_out_i=1.0).ensemble == 1
-    assert config_for("lateral-range", sigma_out_i=(0.5, 1.0)).ensemble == 2  # the tuple shorthand replaces it
+    with pytest.raises(ValueError, match=r"sigma_out_i must be a finite number >= 0, got \(0.5, 1.0\)"):
+        config_for("lateral-range", sigma_out_i=(0.5, 1.0))  # a sweep is given as one, not as a tuple
     assert config_for("lateral-range", sweep=(("alpha", (1.0, 2.0)),)).sweeps() == [("alpha", (1.0, 2.0))]
     # the base value of a swept field is not the members': only theirs are checked
     cfg = config_for("ballistic", eps_i=2.0, sweep=(("eps_i", (0.5, 0.8)),))

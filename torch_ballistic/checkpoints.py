@@ -1,88 +1,29 @@
-"""Checkpoints and atomic files: what a run leaves on disk is always whole.
+"""Checkpoints: :func:`save_checkpoint` and :func:`load_checkpoint` store and restore a
+:class:`~torch_ballistic.training.Trainer` exactly.
 
-:func:`write_atomic` is the one way this package writes a file: into a hidden
-temporary file in the same folder, flushed to disk, then renamed over the
-target in one step, so a reader (or a crash) sees the old file or the new one,
-never a part. :func:`save_checkpoint` and :func:`load_checkpoint` store and
-restore a :class:`~torch_ballistic.training.Trainer` exactly.
+A checkpoint is written with :func:`torch_ballistic.files.write_atomic`, so a reader
+(or a crash) sees the previous checkpoint or the new one, never a part. A checkpoint
+of another format is refused with one message: it must be run again.
 """
 
 from __future__ import annotations
 
-import contextlib
 import errno
-import json
 import os
 import pickle
 import re
-import secrets
 import warnings
 import zipfile
-from collections.abc import Callable
 from typing import Any
 
 import torch
 
-__all__ = ["write_atomic", "write_json_atomic", "save_checkpoint", "load_checkpoint", "CHECKPOINT_FORMAT"]
+from .files import write_atomic
 
-CHECKPOINT_FORMAT = "torch_ballistic.Trainer/3"
-"""The ``format`` field of checkpoints written now (/2 added the run id, /3 the plant fields and g)."""
+__all__ = ["save_checkpoint", "load_checkpoint", "read_checkpoint", "CHECKPOINT_FORMAT"]
 
-_READABLE_FORMATS = (
-    "torch_ballistic.Trainer/1",
-    "torch_ballistic.Trainer/2",
-    CHECKPOINT_FORMAT,
-)  # older: refused by name
-
-
-def write_atomic(path: str | os.PathLike, write: Callable[[Any], None], binary: bool = True) -> None:
-    """Write the file ``path`` atomically with ``write(f)``.
-
-    The data goes to a hidden temporary file in the same folder (created with the
-    usual permissions, the umask applied), is flushed to disk, and then replaces
-    ``path`` in one rename. On any failure (a full disk, an exception in ``write``,
-    Ctrl-C) the temporary file is removed, the error is raised, and an existing
-    ``path`` is left untouched. Missing parent folders are created.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".{os.path.basename(path)}.{secrets.token_hex(6)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
-            fd = -1  # the file object owns it now
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_folder(folder)
-    except BaseException:
-        if fd >= 0:
-            with contextlib.suppress(OSError):
-                os.close(fd)
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def _fsync_folder(folder: str) -> None:
-    """Flush the folder's entry of the renamed file to disk (where the platform allows)."""
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def write_json_atomic(path: str | os.PathLike, data: Any) -> None:
-    """JSON (indented) to ``path`` with :func:`write_atomic`."""
-    write_atomic(path, lambda f: json.dump(data, f, indent=2), binary=False)
+CHECKPOINT_FORMAT = "torch_ballistic.Trainer/4"
+"""The ``format`` field of the checkpoints this version writes, and the only one it reads."""
 
 
 def save_checkpoint(path: str | os.PathLike, trainer) -> None:
@@ -147,18 +88,20 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not isinstance(state, dict) or not isinstance(state.get("format"), str):
         what = "a dict without a format" if isinstance(state, dict) else f"a {type(state).__name__}"
         raise ValueError(f"{path!r} is not a checkpoint of torch_ballistic (a torch file of {what})")
-    if state["format"] not in _READABLE_FORMATS:
-        if state["format"].startswith("torch_ballistic.Trainer/"):
+    if state["format"] != CHECKPOINT_FORMAT:
+        if state["format"].startswith("torch_ballistic."):
             raise ValueError(
                 f"{path!r} is a checkpoint of another version of torch_ballistic (format {state['format']!r}); "
-                f"this version reads {', '.join(_READABLE_FORMATS)}"
+                f"this version reads only {CHECKPOINT_FORMAT!r}: run it again from the start"
             )
         raise ValueError(f"{path!r} is not a checkpoint of torch_ballistic (format {state['format']!r})")
-    missing = sorted(set(Trainer.STATE_KEYS) - set(state))
+    missing = sorted({"run_id", *Trainer.STATE_KEYS} - set(state))
     if missing:
         raise ValueError(f"{path!r} is not a whole torch_ballistic checkpoint: it lacks {', '.join(missing)}")
     try:
-        check_run_id(state.get("run_id"))  # the run folder's owner is decided by it, before the state is loaded
+        check_run_id(state["run_id"])  # the run folder's owner is decided by it, before the state is loaded
+        if state["run_id"] is None:
+            raise ValueError("the state's run_id must be a string of 32 hex digits; got None")
     except ValueError as exc:
         raise ValueError(f"{path!r} is not a valid torch_ballistic checkpoint: {exc}") from None
     return state
@@ -223,8 +166,8 @@ def load_checkpoint(path: str | os.PathLike, arm=None, table=None):
                 spec["urdf"],
                 spec["end_link"],
                 root_link=spec["root_link"],
-                lock=spec.get("lock"),
-                home=spec.get("home"),
+                lock=spec["lock"],
+                home=spec["home"],
                 gravity=spec["gravity"],
                 dtype=dtype,
                 device=config.device,

@@ -17,12 +17,32 @@ from typing import Any
 import torch
 
 from . import compiled
-from .checkpoints import load_checkpoint, read_checkpoint, save_checkpoint, write_json_atomic
+from .checkpoints import load_checkpoint, read_checkpoint, save_checkpoint
 from .config import PRESETS, SWEEPABLE, TrainConfig, preset_fields
-from .runs import MARKER_NAME, RunFolderError, check_resume, folder_run_id, new_run_folder, safe_name
+from .files import write_json_atomic
+from .runs import RunFolderError, check_resume, new_run_folder, safe_name
 from .training import Trainer
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "config_from_argv"]
+
+CONFIG_OPTIONS = ("trials", "seeds", "seed", "device", "dtype", "eval_every", "plant", "robot", "urdf", "end_link",
+                  "home", "table")  # fmt: skip
+"""The options that set a field of :class:`TrainConfig` of the same name; given, they override the preset's."""
+
+COMMAND_DEFAULTS: dict[str, Any] = {
+    "preset": "ballistic",
+    "logdir": "runs",
+    "name": None,
+    "set": (),
+    "sweep": (),
+    "checkpoint_every": 0,
+    "checkpoint_seconds": 60.0,
+    "resume": None,
+    "save_png": False,
+    "no_progress": False,
+    "threads": None,
+}
+"""The values of the options that are not configuration fields, where they are not given."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,13 +53,34 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows defaults, except where there is none to show."""
+def _field_default(name: str) -> str:
+    """A configuration field's default as ``--help`` shows it: TrainConfig's, and the presets' own."""
+    base = getattr(TrainConfig, name)
+    own: dict[Any, list[str]] = {}
+    for preset, fields in PRESETS.items():
+        if name in fields and fields[name] != base:
+            own.setdefault(fields[name], []).append(preset)
+    by_preset = [f"{value} for preset{'s' * (len(names) > 1)} {' and '.join(names)}" for value, names in own.items()]
+    return "; ".join([str(base), *by_preset])
+
+
+class _Help(argparse.HelpFormatter):
+    """Shows the default an option stands for where it is not given: the command's own
+    (:data:`COMMAND_DEFAULTS`), or the configuration's (TrainConfig's and the presets'),
+    unless the help text says it already."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
-        if action.default is None or "default:" in (action.help or ""):
-            return action.help or ""
-        return super()._get_help_string(action)
+        text = action.help or ""
+        if "default" in text:
+            return text
+        if action.dest in COMMAND_DEFAULTS:
+            value = COMMAND_DEFAULTS[action.dest]
+            shown = None if value is None or value is False or value == () else str(value)
+        elif action.dest in CONFIG_OPTIONS:
+            shown = _field_default(action.dest) if getattr(TrainConfig, action.dest) not in ("", ()) else None
+        else:
+            shown = None
+        return text if shown is None else f"{text} (default: {shown.replace('%', '%%')})"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -47,14 +88,15 @@ def build_parser() -> argparse.ArgumentParser:
         prog="train.py",
         description=(
             "Learn ballistic movements of the three-link arm with an extended Kohonen map "
-            "(Ritter, Martinetz & Schulten, ch. 13) and log the run to TensorBoard."
+            "(Ritter, Martinetz & Schulten, ch. 13) and log the run to TensorBoard. A preset gives the "
+            "configuration; the options given change its fields."
         ),
         formatter_class=_Help,
+        argument_default=argparse.SUPPRESS,  # an option not given is absent: the preset's value stands
     )
     p.add_argument(
         "--preset",
         choices=sorted(PRESETS),
-        default="ballistic",
         help="ballistic: Figs 13.1-13.8; no-lateral: Fig 13.9 (sigma'=0); "
         "lateral-range: Fig 13.10 (alpha=2, sigma'_i in {0.5, 1, 2}); beyond the chapter, on the MuJoCo arm "
         "with 20 ms pulses under gravity: pulse (no compensation), gravity (learned compensation); compliant: "
@@ -62,50 +104,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--plant",
-        default=None,
         help="what executes the trials: impulse (the chapter's ideal pulse), pulse (equations of motion in "
-        "torch), mujoco (MuJoCo), contact (forces on a handle: compliant motion) (default: the preset's)",
+        "torch), mujoco (MuJoCo), contact (forces on a handle: compliant motion)",
     )
     p.add_argument(
         "--robot",
-        default=None,
         help="a real arm from its own URDF, with its workspace: ur5 or panda (needs the extra: pip install -e "
         '".[robots]"); default: the chapter\'s three-link arm',
     )
-    p.add_argument("--urdf", default=None, metavar="PATH", help="your own arm: the path of its URDF file")
-    p.add_argument("--end-link", default=None, metavar="NAME", help="with --urdf: the link whose origin is the tip")
+    p.add_argument("--urdf", metavar="PATH", help="your own arm: the path of its URDF file")
+    p.add_argument("--end-link", metavar="NAME", help="with --urdf: the link whose origin is the tip (default: tip)")
     p.add_argument(
         "--home",
-        default=None,
         metavar="Q1,Q2,...",
         help="with --urdf: the home posture [rad], where the inverse kinematics starts and whose tool orientation "
         "it keeps (default: all zeros)",
     )
     p.add_argument(
         "--table",
-        default=None,
         metavar="X0,X1,Y0,Y1,Z",
-        help="the working area [m] in the arm's base frame: x in [X0, X1], y in [Y0, Y1], at height Z",
+        help="the working area [m] in the arm's base frame: x in [X0, X1], y in [Y0, Y1], at height Z "
+        "(default: the arm's)",
     )
-    p.add_argument("--trials", type=int, default=None, help="number of trial movements t_max (default: 10000)")
-    p.add_argument("--seeds", type=int, default=1, help="seeds per setting, run together as one ensemble")
-    p.add_argument("--seed", type=int, default=0, help="seed of the first member (members use seed, seed+1, ...)")
-    p.add_argument("--logdir", default="runs", help="folder that holds the run folders")
-    p.add_argument("--name", default=None, help="run folder name (default: <preset>-<timestamp>)")
-    p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
-    p.add_argument("--dtype", choices=["float32", "float64"], default="float64", help="floating type")
-    p.add_argument("--eval-every", type=int, default=100, help="trials between evaluations")
+    p.add_argument("--trials", type=int, help="number of trial movements t_max")
+    p.add_argument("--seeds", type=int, help="seeds per setting, run together as one ensemble")
+    p.add_argument("--seed", type=int, help="seed of the first member (members use seed, seed+1, ...)")
+    p.add_argument("--logdir", help="folder that holds the run folders")
+    p.add_argument("--name", help="run folder name (default: <preset>-<timestamp>)")
+    p.add_argument("--device", help="torch device, e.g. cpu or cuda")
+    p.add_argument("--dtype", choices=["float32", "float64"], help="floating type")
+    p.add_argument("--eval-every", type=int, help="trials between evaluations")
     p.add_argument(
         "--set",
         action="append",
-        default=[],
         metavar="KEY=VALUE",
         help="override any configuration field, e.g. --set alpha=0.5 --set shape=10,16; repeatable",
     )
     p.add_argument(
         "--sweep",
         action="append",
-        default=[],
         metavar="FIELD=V1,V2,...",
         help="run every value of FIELD as one ensemble (one TensorBoard run per member); repeatable, the values of "
         f"several sweeps are crossed, each setting runs --seeds seeds; FIELD is one of {', '.join(SWEEPABLE)}",
@@ -113,22 +150,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--checkpoint-every",
         type=int,
-        default=0,
         help="write checkpoint.pt every N trials (0: only at the end and on Ctrl-C)",
     )
     p.add_argument(
         "--checkpoint-seconds",
         type=float,
-        default=60.0,
         help="also write checkpoint.pt whenever this many seconds passed since the last one (0: never by the clock)",
     )
-    p.add_argument("--resume", default=None, metavar="PATH", help="continue from a checkpoint.pt")
+    p.add_argument("--resume", metavar="PATH", help="continue from a checkpoint.pt")
     p.add_argument("--save-png", action="store_true", help="also save the figures as PNG in the run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--threads",
         type=int,
-        default=None,
         help="torch's CPU threads for the run (default: 1 for runs of fewer than 16 lattices, whose tensor "
         "operations are small: more threads only wait for each other, and spin when another process "
         "loads the CPU; torch's own default for larger ensembles)",
@@ -158,7 +192,7 @@ def _overrides(parser: argparse.ArgumentParser, items: Sequence[str]) -> dict[st
         v = _parse_value(value.strip())
         if key in ("shape", "figures_at", "home") and isinstance(v, (int, float)):
             v = (v,)
-        if key in ("shape", "figures_at", "sigma_out_i", "home", "table") and isinstance(v, list):
+        if key in ("shape", "figures_at", "home", "table") and isinstance(v, list):
             v = tuple(v)
         out[key] = v
     return out
@@ -259,6 +293,58 @@ class _Interrupted(Exception):
         self.signum = signum
 
 
+def _parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """The options given, checked, with ``args.given`` the set of those given on the command
+    line; the command's own options not given take :data:`COMMAND_DEFAULTS`, the configuration
+    options not given stay absent (the preset's values, or TrainConfig's, stand)."""
+    args = parser.parse_args(_numbers_attached(list(argv) if argv is not None else sys.argv[1:]))
+    args.given = set(vars(args))
+    for name, value in COMMAND_DEFAULTS.items():
+        if name not in args.given:
+            setattr(args, name, list(value) if isinstance(value, tuple) else value)
+    for name in ("trials", "seeds", "eval_every"):
+        v = getattr(args, name, None)
+        if v is not None and v <= 0:
+            parser.error(f"--{name.replace('_', '-')} must be > 0, got {v}")
+    if getattr(args, "seed", 0) < 0:
+        parser.error(f"--seed must be >= 0, got {args.seed}")
+    if args.name is not None:
+        try:
+            safe_name(args.name)
+        except RunFolderError as exc:
+            parser.error(str(exc))
+    return args
+
+
+def _config(parser: argparse.ArgumentParser, args: argparse.Namespace) -> TrainConfig:
+    """The configuration of a new run: the preset's fields, with the options given over them."""
+    fields = {name: getattr(args, name) for name in CONFIG_OPTIONS if name in args.given}
+    if "home" in fields:
+        fields["home"] = _numbers(parser, "--home", fields["home"])
+    if "table" in fields:
+        fields["table"] = _numbers(parser, "--table", fields["table"], 5)
+    settings = _overrides(parser, args.set)
+    over = preset_fields(args.preset, {**fields, **settings})  # a field given leaves the preset's sweep
+    if args.sweep:
+        given = _sweeps(parser, args.sweep)
+        both = [f for f, _ in given if f in settings]
+        if both:
+            parser.error(f"--set {both[0]}=... and --sweep {both[0]}=... give the same field: choose one")
+        kept = tuple((f, v) for f, v in tuple(over.get("sweep", ())) if f not in dict(given))
+        over["sweep"] = kept + given  # a --sweep field replaces the preset's sweep of it
+    try:
+        return TrainConfig.from_dict(over).validate()
+    except (ValueError, TypeError) as exc:
+        parser.error(str(exc))
+
+
+def config_from_argv(argv: Sequence[str]) -> TrainConfig:
+    """The configuration that ``train.py`` with the options ``argv`` would run (a new run, not
+    ``--resume``), without running it; bad options exit as the command does (SystemExit 2)."""
+    parser = build_parser()
+    return _config(parser, _parse(parser, argv))
+
+
 def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> int:
     """Run the command; returns the exit status: 0 done, 1 a failed write, 2 bad options or
     a run folder that cannot be used, 130 stopped by Ctrl-C (SIGINT), 143 by SIGTERM.
@@ -276,15 +362,7 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
     if startup is not None and startup > 1.0:  # the process ran something else before Python (an exec)
         startup = None
     parser = build_parser()
-    argv = _numbers_attached(list(argv) if argv is not None else sys.argv[1:])
-    args = parser.parse_args(argv)
-    args.argv = argv
-    for name in ("trials", "seeds", "eval_every"):
-        v = getattr(args, name)
-        if v is not None and v <= 0:
-            parser.error(f"--{name.replace('_', '-')} must be > 0, got {v}")
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
+    args = _parse(parser, argv)
     if args.checkpoint_every < 0:
         parser.error(f"--checkpoint-every must be >= 0, got {args.checkpoint_every}")
     if not (math.isfinite(args.checkpoint_seconds) and args.checkpoint_seconds >= 0):
@@ -294,11 +372,6 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         parser.error(f"--threads must be in 1 … {most} (4 per CPU of this machine), got {args.threads}")
     if not args.logdir.strip():
         parser.error("--logdir needs a folder, got an empty path")
-    if args.name is not None:
-        try:
-            safe_name(args.name)
-        except RunFolderError as exc:
-            parser.error(str(exc))
     try:
         return _run(parser, args, t_main, startup, started)
     except RunFolderError as exc:
@@ -350,29 +423,13 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
             torch.set_num_threads(phase["threads_before"])
 
 
-def _given_options(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> set[str]:
-    """The destinations of the options given on the command line, whatever their values."""
-
-    class Unset(list):  # a list, so that append options can add to it; each default its own object
-        pass
-
-    probe = build_parser()
-    defaults = {}
-    for action in probe._actions:
-        action.default = defaults[action.dest] = Unset()
-    given = probe.parse_args(argv)
-    return {k for k, v in vars(given).items() if v is not defaults.get(k)}
-
-
 def _start(parser: argparse.ArgumentParser, args: argparse.Namespace, phase: dict):
     """The trainer and its run folder, a new run's or a resumed one's, taken and locked (the lock
     in ``phase["lock"]`` as soon as it is held, so that it is released whatever comes next)."""
     phase["t_imported"] = time.perf_counter()
     if args.resume is not None:
-        run_options = ("preset", "trials", "seeds", "seed", "logdir", "name", "device", "dtype", "eval_every",
-                       "set", "sweep", "plant", "robot", "urdf", "end_link", "home", "table")  # fmt: skip
-        named = _given_options(parser, args.argv)
-        given = [f"--{k.replace('_', '-')}" for k in run_options if k in named]
+        run_options = ("preset", *CONFIG_OPTIONS, "logdir", "name", "set", "sweep")
+        given = [f"--{k.replace('_', '-')}" for k in run_options if k in args.given]
         if not args.resume.strip():
             parser.error("--resume needs the path of a checkpoint.pt, got an empty path")
         if not os.path.isfile(args.resume):
@@ -385,43 +442,14 @@ def _start(parser: argparse.ArgumentParser, args: argparse.Namespace, phase: dic
         except (ValueError, TypeError) as exc:
             parser.error(f"--resume: {exc}")
         phase["setup"] = False  # taking the folder's lock is not abandoned half-way
-        run_dir, phase["lock"] = check_resume(args.resume, state.get("run_id"))
+        run_dir, phase["lock"] = check_resume(args.resume, state["run_id"])
         phase["setup"] = True
         try:
             trainer = load_checkpoint(args.resume)
         except ValueError as exc:
             parser.error(f"--resume: {exc}")
-        if folder_run_id(run_dir) is None:  # a folder of an older version: it is this run's from now on
-            write_json_atomic(os.path.join(run_dir, MARKER_NAME), {"run_id": trainer.run_id})
     else:
-        fields = dict(
-            trials=args.trials,
-            seeds=args.seeds,
-            seed=args.seed,
-            device=args.device,
-            dtype=args.dtype,
-            eval_every=args.eval_every,
-            plant=args.plant,
-            robot=args.robot,
-            urdf=args.urdf,
-            end_link=args.end_link,
-            home=_numbers(parser, "--home", args.home),
-            table=_numbers(parser, "--table", args.table, 5),
-        )
-        fields = {k: v for k, v in fields.items() if v is not None}
-        settings = _overrides(parser, args.set)
-        over = preset_fields(args.preset, {**fields, **settings})  # a --set field leaves the preset's sweep
-        if args.sweep:
-            given = _sweeps(parser, args.sweep)
-            both = [f for f, _ in given if f in settings]
-            if both:
-                parser.error(f"--set {both[0]}=... and --sweep {both[0]}=... give the same field: choose one")
-            kept = tuple((f, v) for f, v in tuple(over.get("sweep", ())) if f not in dict(given))
-            over["sweep"] = kept + given  # a --sweep field replaces the preset's sweep of it
-        try:
-            config = TrainConfig.from_dict(over).validate()
-        except (ValueError, TypeError) as exc:
-            parser.error(str(exc))
+        config = _config(parser, args)
         label = args.preset + (f"-{config.robot}" if config.robot else "")
         _set_threads(args, config, phase)
         if config.ensemble >= 256:  # set-up takes a while: say so
@@ -560,7 +588,7 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         ("learning loop", tm.loop),
         ("physics", tm.physics),
         ("evaluation", tm.evaluation - tm.plant_evaluation),
-        ("evaluation on the plant", tm.plant_evaluation if config.plant in ("pulse", "mujoco") else None),
+        ("evaluation on the plant", tm.plant_evaluation if getattr(trainer.plant, "simulated", False) else None),
         ("logging and figures", tm.logging),
     ]
     parts = [(name, x) for name, x in parts if x is not None]

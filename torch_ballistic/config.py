@@ -45,7 +45,7 @@ class TrainConfig:
     one lattice ensemble); the values of several fields are crossed (the first field
     varies slowest), and every setting runs ``seeds`` seeds. Members that share a seed
     share their initial state and trial stream, whatever their setting (as Fig. 13.10
-    needs). A tuple in ``sigma_out_i`` is the older shorthand for a sweep over it.
+    needs).
     """
 
     preset: str = "ballistic"  # the preset this configuration started from
@@ -58,7 +58,7 @@ class TrainConfig:
     eps_out_f: float = 0.5
     sigma_i: float = 3.0  # σ: neighbourhood range of w_r [lattice spacings]
     sigma_f: float = 0.2
-    sigma_out_i: float | tuple[float, ...] = 3.0  # σ′: range of h′ for A_r (13.7)
+    sigma_out_i: float = 3.0  # σ′: range of h′ for A_r (13.7)
     sigma_out_f: float = 0.2
     seed: int = 0  # seed of the first member; member seeds are seed, seed+1, …
     seeds: int = 1  # seeds per setting, run as one ensemble
@@ -87,11 +87,8 @@ class TrainConfig:
     sweep: tuple[tuple[str, tuple[float, ...]], ...] = ()  # ((field, values), …): one member per setting and seed
 
     def sweeps(self) -> list[tuple[str, tuple[float, ...]]]:
-        """The swept fields and their values, in order (the ``sigma_out_i`` tuple shorthand first)."""
-        out = [(str(f), tuple(float(v) for v in values)) for f, values in self.sweep]
-        if isinstance(self.sigma_out_i, (list, tuple)):
-            out.insert(0, ("sigma_out_i", tuple(float(v) for v in self.sigma_out_i)))
-        return out
+        """The swept fields and their values, in order."""
+        return [(str(f), tuple(float(v) for v in values)) for f, values in self.sweep]
 
     def settings(self) -> list[dict[str, float]]:
         """One dict {field: value} per setting of the sweep (``[{}]`` for an ordinary run)."""
@@ -158,25 +155,12 @@ class TrainConfig:
         need(ok, "shape", "1 to 3 positive ints, e.g. (15, 24)")
         need(math.prod(self.shape) >= 2, "shape", "a lattice of at least 2 sites (a map needs neighbours)")
         self._validate_sweep(number)
-        s = self.sigma_out_i
-        if isinstance(s, (list, tuple)) and len(set(s)) != len(s):
-            raise ValueError(f"sigma_out_i: the values of the shorthand repeat: {tuple(s)!r}")
         check_memory(self)  # before anything per setting: a huge sweep is refused at once
         # numbers here; their ranges below, as every member sees them (a swept field's own value is no member's)
-        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_f"):
+        for name in ("alpha", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f"):
             need(number(getattr(self, name)), name, "a finite number >= 0")
         for name in ("eps_i", "eps_f"):
             need(number(getattr(self, name)), name, "a number in [0, 1]")
-        s = self.sigma_out_i
-        values = list(s) if isinstance(s, (list, tuple)) else [s]
-        tuple_ok = not isinstance(s, (list, tuple)) or all(
-            number(x) and x >= 0 for x in values
-        )  # the shorthand's values
-        need(
-            bool(values) and all(number(x) for x in values) and tuple_ok,
-            "sigma_out_i",
-            "a number >= 0 or a tuple of them",
-        )
         need(self.plant in PLANTS, "plant", "one of " + ", ".join(repr(p) for p in PLANTS))
         for name in ("pulse_duration", "hold_time"):
             v = getattr(self, name)
@@ -262,7 +246,7 @@ class TrainConfig:
             isinstance(p, (tuple, list)) and len(p) == 2 and isinstance(p[0], str) for p in sweep
         ):
             raise ValueError(f"sweep must be {form}, got {sweep!r}")
-        seen = ["sigma_out_i"] if isinstance(self.sigma_out_i, (list, tuple)) else []
+        seen = []
         names = {f.name for f in dataclasses.fields(self)}
         for field, values in sweep:
             if field not in names:
@@ -300,12 +284,6 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         names = {f.name for f in dataclasses.fields(cls)}
-        if "physics" in d:
-            raise ValueError(
-                "this configuration is of an older form: its 'physics' field was replaced by 'plant' "
-                "(with 'pulse_duration', 'hold_time', 'learn_gravity' and 'sensor_noise'), so a run "
-                "saved with it cannot be continued; start a new run"
-            )
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"unknown configuration keys {unknown}; valid keys are {sorted(names)}")
@@ -313,8 +291,6 @@ class TrainConfig:
         for key in ("shape", "figures_at", "home", "table"):
             if isinstance(d.get(key), list):
                 d[key] = tuple(d[key])
-        if isinstance(d.get("sigma_out_i"), list):
-            d["sigma_out_i"] = tuple(d["sigma_out_i"])
         if isinstance(d.get("sweep"), list):
             d["sweep"] = tuple(
                 (p[0], tuple(p[1]) if isinstance(p[1], list) else p[1]) if isinstance(p, list) and len(p) == 2 else p

@@ -12,7 +12,8 @@ the folder over.
 - :func:`new_run_folder` refuses a folder that holds anything already (a run
   that died before its first checkpoint still left files there).
 - :func:`check_resume` lets a checkpoint continue in its own folder only when
-  that folder belongs to the checkpoint's run.
+  that folder belongs to the checkpoint's run (its ``run.json``), or holds
+  nothing but the checkpoint (a copy in an empty folder of its own).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import json
 import os
 import socket
 
-from .checkpoints import write_json_atomic
+from .files import write_json_atomic
 
 __all__ = ["RunFolderError", "RunLock", "safe_name", "new_run_folder", "check_resume", "LOCK_NAME", "MARKER_NAME"]
 
@@ -85,7 +86,7 @@ def _pid_alive(pid: int, start: int | None = None) -> bool:
 
 
 class RunLock:
-    """The exclusive lock of a run folder (a context manager; :meth:`release` is idempotent)."""
+    """The exclusive lock of a run folder (:meth:`release` is idempotent)."""
 
     def __init__(self, folder: str) -> None:
         self.folder = folder
@@ -152,12 +153,6 @@ class RunLock:
                 with contextlib.suppress(FileNotFoundError):
                     os.unlink(self.path)
 
-    def __enter__(self) -> RunLock:
-        return self.acquire() if not self.held else self
-
-    def __exit__(self, *exc) -> None:
-        self.release()
-
 
 def new_run_folder(logdir: str, name: str, run_id: str) -> tuple[str, RunLock]:
     """Create and lock the folder of a new run; returns (folder, held lock).
@@ -197,8 +192,8 @@ def new_run_folder(logdir: str, name: str, run_id: str) -> tuple[str, RunLock]:
     return folder, lock
 
 
-def folder_run_id(folder: str) -> str | None:
-    """The run id recorded in a run folder, or None (no marker: a folder of an older version)."""
+def _folder_run_id(folder: str) -> str | None:
+    """The run id recorded in a run folder, or None (no readable marker)."""
     try:
         with open(os.path.join(folder, MARKER_NAME), encoding="utf-8") as f:
             run_id = json.load(f)["run_id"]
@@ -207,31 +202,35 @@ def folder_run_id(folder: str) -> str | None:
     return None if run_id is None else str(run_id)
 
 
-def check_resume(checkpoint: str, run_id: str | None) -> tuple[str, RunLock]:
+def check_resume(checkpoint: str, run_id: str) -> tuple[str, RunLock]:
     """Lock the folder of ``checkpoint`` to continue its run there; returns (folder, lock).
 
-    Allowed when the folder's recorded run is the checkpoint's run, or, for a folder
-    without a record (older versions), when the checkpoint is the folder's own
-    ``checkpoint.pt``. Otherwise the folder holds another run, which continuing there
-    would overwrite and splice: RunFolderError says so and what to do instead.
+    Allowed when the folder's recorded run (``run.json``) is the checkpoint's run, or when
+    the folder has no record and holds nothing but the checkpoint (a copy in an empty
+    folder of its own, which becomes the run's). Otherwise the folder holds another run,
+    or files of no run, which continuing there would overwrite and splice: RunFolderError
+    says so and what to do instead.
     """
     folder = os.path.dirname(os.path.abspath(checkpoint))
     lock = RunLock(folder).acquire()
     try:
-        owner = folder_run_id(folder)
-        own_file = os.path.abspath(checkpoint) == os.path.join(folder, "checkpoint.pt")
+        owner = _folder_run_id(folder)
         if owner is not None and owner != run_id:
             raise RunFolderError(
                 f"--resume {checkpoint!r}: its folder {folder!r} holds another run (run {owner}, the checkpoint is "
                 f"of run {run_id}); continuing there would overwrite that run's checkpoint and mix the curves. "
                 f"Copy the checkpoint into an empty folder of its own and resume it there"
             )
-        if owner is None and not own_file and os.path.exists(os.path.join(folder, "checkpoint.pt")):
-            raise RunFolderError(
-                f"--resume {checkpoint!r}: its folder {folder!r} holds a run of its own (checkpoint.pt) that may be "
-                f"another run; copy the checkpoint into an empty folder of its own and resume it there"
-            )
-        if owner is None and run_id is not None:
+        if owner is None:
+            mine = os.path.basename(checkpoint)
+            others = sorted(e for e in os.listdir(folder) if e != mine and not e.startswith("."))
+            if others:
+                shown = ", ".join(others[:4]) + (", …" if len(others) > 4 else "")
+                raise RunFolderError(
+                    f"--resume {checkpoint!r}: its folder {folder!r} holds files ({shown}) but no {MARKER_NAME}, "
+                    f"so no run of this version owns it; copy the checkpoint into an empty folder of its own and "
+                    f"resume it there"
+                )
             write_json_atomic(os.path.join(folder, MARKER_NAME), {"run_id": run_id})
     except BaseException:
         lock.release()
