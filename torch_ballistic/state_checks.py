@@ -30,7 +30,7 @@ from .trials import TrialStream
 __all__ = ["trainer_state", "restore_trainer_state", "check_trainer_state", "check_run_id", "HISTORY_VALUES",
            "STATE_FORMAT", "STATE_KEYS"]  # fmt: skip
 
-STATE_FORMAT = "torch_ballistic.trainer/4"
+STATE_FORMAT = "torch_ballistic.Trainer/4"
 """The format of the states this version writes and continues (a learner's state, not a lattice's)."""
 STATE_KEYS = ("format", "run_id", "config", "arm", "table", "trial", "learner", "block_start",
               "stream_at_block_start", "stream_now", "skipped", "since_eval", "since_count", "since_saturated",
