@@ -33,13 +33,25 @@ RUNS: dict[str, tuple[str, dict[str, Any]]] = {
     "sensor-noise": ("ballistic", {"trials": 300, "sensor_noise": 0.01, "block": 256}),
     "pulse": ("pulse", {"trials": 200, "plant_every": 100, "block": 128, "figures_at": (0, 100)}),
     "gravity": ("gravity", {"trials": 200, "plant_every": 100, "block": 128, "figures_at": (0, 100)}),
-    "torch-pulse-gravity": ("gravity", {"trials": 120, "plant": "pulse", "plant_every": 60, "block": 64,
-                                        "figures_at": (0,), "sensor_noise": 0.005}),  # fmt: skip
+    "torch-pulse-gravity": (
+        "gravity",
+        {"trials": 120, "plant": "pulse", "plant_every": 60, "block": 64, "figures_at": (0,), "sensor_noise": 0.005},
+    ),  # fmt: skip
     "compliant": ("compliant", {"trials": 500, "block": 256, "figures_at": (0, 300)}),
     "compliant-noise": ("compliant", {"trials": 200, "block": 128, "sensor_noise": 0.05, "figures_at": (0,)}),
     "ur5": ("ballistic", {"trials": 300, "robot": "ur5", "shape": (6, 8), "block": 128, "map_every": 100}),
-    "ur5-mujoco": ("pulse", {"trials": 64, "robot": "ur5", "shape": (4, 5), "block": 32, "plant_every": 32,
-                             "figures_at": (0,), "eval_every": 32}),  # fmt: skip
+    "ur5-mujoco": (
+        "pulse",
+        {
+            "trials": 64,
+            "robot": "ur5",
+            "shape": (4, 5),
+            "block": 32,
+            "plant_every": 32,
+            "figures_at": (0,),
+            "eval_every": 32,
+        },
+    ),  # fmt: skip
 }
 
 
@@ -61,14 +73,11 @@ def run(name: str, compiled: bool):
 
 def trainer_on_path(config, compiled: bool):
     """A Trainer of ``config`` run to the end with the compiled kernels or the torch operations."""
-    import contextlib
-
-    from torch_ballistic import compiled as _compiled
     from torch_ballistic.training import Trainer
 
-    off = getattr(_compiled, "disabled", None)  # (the process-wide switch of the older layout)
-    with off() if off is not None and not compiled else contextlib.nullcontext():
-        return Trainer(config, compiled=compiled).run()
+    trainer = Trainer(config, compiled=compiled)
+    assert trainer.lattice.compiled is compiled
+    return trainer.run()
 
 
 def fingerprint(trainer) -> dict[str, Any]:
