@@ -588,7 +588,7 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         ("learning loop", tm.loop),
         ("physics", tm.physics),
         ("evaluation", tm.evaluation - tm.plant_evaluation),
-        ("evaluation on the plant", tm.plant_evaluation if getattr(trainer.plant, "simulated", False) else None),
+        ("evaluation on the plant", tm.plant_evaluation if trainer.plant.simulated else None),
         ("logging and figures", tm.logging),
     ]
     parts = [(name, x) for name, x in parts if x is not None]
