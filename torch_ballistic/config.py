@@ -357,7 +357,7 @@ def memory_estimate(config: TrainConfig, n_joints: int = 3, frames: int = 5) -> 
         + 2 * R * config.n_directions * 3 * item
         + min(R, 16_384) * frames * 16 * 8 * 4,
     }
-    if PLANTS[config.plant].simulated:
+    if getattr(PLANTS.get(config.plant), "simulated", False):
         out["a measurement on the plant"] = R * config.plant_directions * (2 * n + 6) * 8
     return out
 

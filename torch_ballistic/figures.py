@@ -192,7 +192,7 @@ def contact_figures(
     tips = arm.forward_kinematics(w)
     fd = torch.zeros(2, 3, dtype=w.dtype, device=w.device)
     fd[0, 0], fd[1, 2] = force, -force
-    f = noiseless(plant.contact, w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd))
+    f = noiseless(plant.pulse, w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd))
     figs = {
         "test_forces": plots.test_forces(
             tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, table, title=f"Test forces {what}"
