@@ -234,7 +234,7 @@ def test_a_damaged_checkpoint_is_refused_and_the_lock_released(tmp_path, capsys)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1  # one line
-    assert err.startswith("train.py: error: --resume:") and "lattice does not fit" in err
+    assert err.startswith("train.py: error: --resume:") and "learner does not fit" in err
     assert "Traceback" not in err
     assert not (tmp_path / "a" / LOCK_NAME).exists()
 

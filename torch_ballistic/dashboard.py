@@ -209,19 +209,21 @@ class TensorBoardLogger:
 
     def _log(self, trainer: Trainer, ev: Evaluation) -> None:
         t = ev.trial
-        se_mean = ev.site_errors.mean(-1)
-        se_max = ev.site_errors.amax(-1)
-        key = trainer.error_key  # velocity_error, or force_error on the contact plant
-        main = ev.velocity_error if ev.velocity_error is not None else ev.force_error
+        key = trainer.error_key  # velocity_error, force_error on the contact plant, table_velocity_error
+        main = getattr(ev, key)
+        train_key = "force_error" if trainer.contact else "velocity_error"
         for k, wr in enumerate(self.writers):
             wr.add_scalar(f"eval/{key}", float(main[k]), t)
-            wr.add_scalar("eval/site_error_mean", float(se_mean[k]), t)
-            wr.add_scalar("eval/site_error_max", float(se_max[k]), t)
-            e = ev.site_errors[k]
-            if bool(torch.isfinite(e).all()) and float(e.abs().max()) < 1e19:  # TensorBoard bins no larger values
-                wr.add_histogram("eval/site_error", ev.site_errors[k].cpu(), t)
+            if ev.site_errors is not None:  # the lattice's sites
+                e = ev.site_errors[k]
+                wr.add_scalar("eval/site_error_mean", float(e.mean()), t)
+                wr.add_scalar("eval/site_error_max", float(e.amax()), t)
+                if bool(torch.isfinite(e).all()) and float(e.abs().max()) < 1e19:  # TensorBoard bins no larger values
+                    wr.add_histogram("eval/site_error", e.cpu(), t)
+            if ev.table_velocity_error is not None and key != "table_velocity_error":
+                wr.add_scalar("eval/table_velocity_error", float(ev.table_velocity_error[k]), t)
             if ev.train_velocity_error is not None:
-                wr.add_scalar(f"train/{key}", float(ev.train_velocity_error[k]), t)
+                wr.add_scalar(f"train/{train_key}", float(ev.train_velocity_error[k]), t)
             wr.add_scalar("train/skipped", int(ev.skipped[k]), t)
             if ev.saturated is not None:
                 wr.add_scalar("train/saturated", float(ev.saturated[k]), t)
@@ -234,13 +236,13 @@ class TensorBoardLogger:
                 value = getattr(ev, name)
                 if value is not None:
                     wr.add_scalar(f"eval/{name}", float(value[k]), t)
-        if t in self.figure_at:
+        if t in self.figure_at and trainer.lattice is not None:  # the figures show a lattice
             self._figures(trainer, t, ev.site_errors)
 
     def figures(self, trainer: Trainer, t: int, site_errors: torch.Tensor | None = None) -> None:
         """Lattice map, test movements and error surface of the figure members at trial t
         (the lattice map and error surface only for 1- and 2-dimensional lattices)."""
-        if self.failed is not None:
+        if self.failed is not None or trainer.lattice is None:
             return
         with self._writing():
             self._figures(trainer, t, site_errors)
@@ -309,11 +311,10 @@ class TensorBoardLogger:
             flat = hparams_dict(cfg)
             for k, wr in enumerate(self.writers):
                 h = dict(flat, member=self.labels[k], seed=cfg.member_seeds()[k], **cfg.member_settings()[k])
-                metrics = {
-                    f"eval/{trainer.error_key}": last[trainer.error_key][k],
-                    "eval/site_error_mean": last["site_error_mean"][k],
-                    "eval/site_error_max": last["site_error_max"][k],
-                }
+                metrics = {f"eval/{trainer.error_key}": last[trainer.error_key][k]}
+                for name in ("site_error_mean", "site_error_max", "table_velocity_error"):
+                    if last.get(name) is not None:
+                        metrics[f"eval/{name}"] = last[name][k]
                 if last.get("quantization_error") is not None:
                     metrics["map/quantization_error"] = last["quantization_error"][k]
                     metrics["map/topographic_error"] = last["topographic_error"][k]

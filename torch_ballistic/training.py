@@ -147,7 +147,10 @@ class Trainer:
         self.learner = learner
         self.lattice = learner if isinstance(learner, ExtendedKohonenMap) else None
         self.contact = isinstance(self.task, Compliant)  # the compliant-motion task: forces, B_r ≈ Jᵀ
-        self.error_key = self.task.error_key  # the main measure's history key
+        if self.lattice is None and self.contact:
+            raise ValueError("the compliant task measures a lattice (its B_r); another learner needs a ballistic plant")
+        # the main measure's history key: the lattice's own, every other learner's on the table
+        self.error_key = self.task.error_key if self.lattice is not None else "table_velocity_error"
         # trials in fused stretches: v = P τ, noiseless, and a learner that runs such stretches
         self.linear = self.task.fused_on(self.plant) and callable(getattr(learner, "learn_linear_", None))
         self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype,
