@@ -27,6 +27,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
+from .files import write_atomic
+
 __all__ = [
     "Area",
     "DEFAULT_TABLE",
@@ -244,11 +246,9 @@ def save_figure(fig: Figure, path: str | os.PathLike[str]) -> None:
     """Write the figure as a PNG to ``path`` atomically.
 
     The image goes to a hidden temporary file in the same folder, which then
-    replaces ``path`` in one step (:func:`torch_ballistic.checkpoints.write_atomic`),
+    replaces ``path`` in one step (:func:`torch_ballistic.files.write_atomic`),
     so readers never see a partial file. Missing parent folders are created. On any
     failure the temporary file is removed and the error is raised; an existing
     ``path`` is left untouched. The file is PNG whatever the suffix of ``path``.
     """
-    from .checkpoints import write_atomic
-
     write_atomic(path, lambda handle: fig.savefig(handle, format="png", dpi="figure"))
