@@ -628,3 +628,56 @@ def test_nan_configurations_are_refused_not_sent_to_site_0(ensemble):
     with pytest.raises(ValueError, match="theta must be finite"):
         lat.update_(bad, u, u, u, eps=0.5, eps_out=0.5, sigma=1.0, sigma_out=1.0)
     assert torch.equal(lat.w, w0) and torch.equal(lat.A, A0)
+
+
+# ------------------------------------------------- a given winner, one member
+
+
+@pytest.mark.parametrize("ensemble", [None, 3])
+def test_a_given_winner_gives_what_the_search_gives(ensemble):
+    """forward, hold_torque, update_ and update_gravity_ take the winner that winner() returns
+    and give the same bits as when they search; a site the search would not pick is used as given."""
+    lat = random_lattice((4, 5), ensemble=ensemble, seed=30)
+    lat.g.normal_(generator=torch.Generator().manual_seed(31))
+    twin = random_lattice((4, 5), ensemble=ensemble, seed=30)
+    twin.g.copy_(lat.g)
+    lead = () if ensemble is None else (ensemble,)
+    g = torch.Generator().manual_seed(32)
+    batch = torch.randn(6, *lead, 3, generator=g, dtype=F64)
+    s = lat.winner(batch)
+    assert torch.equal(lat(batch, batch, winner=s), lat(batch, batch))
+    assert torch.equal(lat.hold_torque(batch, winner=s), lat.hold_torque(batch))
+    other = (s + 1) % lat.n_sites  # not the winners
+    tau = lat(batch, batch, winner=other)
+    for b, k in itertools.product(range(6), range(ensemble or 1)):
+        at = (b, k) if ensemble else (b,)
+        A_k = lat.A[k] if ensemble else lat.A
+        torch.testing.assert_close(tau[at], A_k[int(other[at])] @ batch[at], rtol=0, atol=1e-15)
+    par = dict(eps=0.5, eps_out=0.7, sigma=1.0, sigma_out=1.2)
+    for _ in range(3):
+        theta, u, tau, v = torch.randn(4, *lead, 3, generator=g, dtype=F64)
+        s = lat.winner(theta)
+        assert torch.equal(lat.update_(theta, u, tau, v, **par, winner=s), twin.update_(theta, u, tau, v, **par))
+        lat.update_gravity_(theta, v, hold_time=0.1, eps_out=0.5, sigma_out=1.0, winner=lat.winner(theta))
+        twin.update_gravity_(theta, v, hold_time=0.1, eps_out=0.5, sigma_out=1.0)
+    for name in ("w", "A", "g"):
+        assert torch.equal(getattr(lat, name), getattr(twin, name)), name
+    with pytest.raises(ValueError, match=r"winner must be int64 sites of shape"):
+        lat(batch, batch, winner=s)  # the winners of one trial, not of the batch
+    with pytest.raises(ValueError, match=r"winner must hold sites in \[0, 20\)"):
+        lat.hold_torque(batch, winner=torch.full_like(lat.winner(batch), 20))
+
+
+def test_member_is_a_single_lattice_holding_a_copy():
+    lat = random_lattice((3, 4), ensemble=3, seed=33)
+    lat.g.normal_(generator=torch.Generator().manual_seed(34))
+    one = lat.member(1)
+    assert one.ensemble is None and one.compiled is lat.compiled and one.shape == lat.shape
+    assert torch.equal(one.w, lat.w[1]) and torch.equal(one.A, lat.A[1]) and torch.equal(one.g, lat.g[1])
+    theta = torch.randn(5, 3, dtype=F64)
+    assert torch.equal(one(theta, theta), lat(theta[:, None, :], theta[:, None, :])[:, 1])
+    one.w.zero_()  # a copy: the ensemble keeps its member
+    assert lat.w[1].abs().sum() > 0
+    for k in (3, -1, 1.0):
+        with pytest.raises(IndexError, match=r"member must be an int in \[0, 3\)"):
+            lat.member(k)

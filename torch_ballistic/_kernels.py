@@ -1,5 +1,10 @@
 """The numba kernels behind :mod:`torch_ballistic.compiled` (see its docstring).
 
+The functions of :mod:`torch_ballistic.rule` written as loops, under the same names where
+one kernel is one of them (:func:`winner`, :func:`torque`, :func:`a_star`, :func:`rule`,
+:func:`gravity`), with the rule's constants. Imported by :mod:`torch_ballistic.compiled`
+only, with numba's cache folder set (never the package folder).
+
 Top-level functions, so that numba caches their machine code on disk. Arrays
 come from the lattice's buffers and the trial tensors (``Tensor.numpy()``
 views, written in place): w (E, R, n) and A flattened to (E, R, m·k). Along the

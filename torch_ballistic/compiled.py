@@ -39,6 +39,8 @@ import os
 import threading
 import warnings
 
+from . import rule
+
 __all__ = ["available", "cache_dir", "kernels", "threads", "unavailable_reason", "use", "warm_up"]
 
 _lock = threading.Lock()
@@ -196,3 +198,118 @@ def warm_up(dtype: str = "float64", ensemble: bool = False, per_trial: bool = Fa
     if ensemble:
         K.learn_parallel(*args)
     return time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------ the lattice's calls
+#
+# Member-first tensors on the CPU in, tensors out; None (or False) where a kernel refused its
+# inputs, for the caller to say why. ``views``: :func:`buffer_views` of the lattice.
+
+_KERNEL_DTYPES = ("float32", "float64")  # what the kernels take; lattices of other dtypes run on torch
+
+
+def buffer_views(cache: dict, w, A, g, shape: tuple[int, ...]):
+    """The kernels' numpy views of a lattice's buffers w (E', R, n), A, g: (w, A flattened to
+    (E, R, m·k), g, the lattice shape padded to 3 axes), kept in ``cache`` while the buffers stay;
+    None where the kernels cannot take them (not contiguous float32/float64 CPU tensors, or
+    requiring grad)."""
+    key = (w.data_ptr(), A.data_ptr(), g.data_ptr(), w.shape, A.shape, g.shape)
+    got = cache.get("views")
+    if got is None or got[0] is not w or got[1] is not A or got[2] is not g or got[3] != key:
+        views = None
+        ok = all(x.is_cpu and x.dtype is w.dtype and x.is_contiguous() and not x.requires_grad for x in (w, A, g))
+        if ok and str(w.dtype).removeprefix("torch.") in _KERNEL_DTYPES and g.shape == (*w.shape[:-1], A.shape[-2]):
+            import numpy as np
+
+            E, R = w.shape[0], w.shape[1]
+            shape3 = np.array([*([1] * (3 - len(shape))), *shape], dtype=np.int64)  # the last axis contiguous
+            views = (w.numpy().reshape(E, R, -1), A.numpy().reshape(E, R, -1), g.numpy().reshape(E, R, -1), shape3)
+        got = cache["views"] = (w, A, g, key, views)
+    return got[4]
+
+
+def _np(x):
+    return x.detach().contiguous().numpy()
+
+
+def _sites(s, E: int, B: int):
+    """The kernels' (E, B) winners: a copy of the given s, or an array to search into."""
+    import numpy as np
+
+    if s is not None:
+        return s.reshape(E, B).contiguous().numpy(), False
+    return np.empty((E, B), dtype=np.int64), True
+
+
+def _empty(views, *shape):
+    import numpy as np
+    import torch
+
+    return torch.from_numpy(np.empty(shape, dtype=views[0].dtype))
+
+
+def _param_table(params) -> object:
+    """The kernels' (E|1, p) float64 array of parameters given as floats or (E|1, 1) tensors."""
+    import torch
+
+    cols = [p if isinstance(p, torch.Tensor) else torch.tensor([[p]], dtype=torch.float64) for p in params]
+    return torch.cat(torch.broadcast_tensors(*(c.to("cpu", torch.float64) for c in cols)), dim=-1).numpy()
+
+
+def winners(views, theta):
+    """(E, B) winners of theta (E|1, B, n); None if θ is not finite."""
+    import torch
+
+    out = torch.empty(views[0].shape[0], theta.shape[1], dtype=torch.int64)
+    return out if kernels().winners(views[0], _np(theta), out.numpy()) else None
+
+
+def forward(views, theta, u, s, m: int):
+    """(13.4) τ = A_s u, (E, B, m), for theta (E|1, B, n), u (E|1, B|1, k), winners s (E, B) or
+    None; None if θ or u is not finite."""
+    E, B = views[0].shape[0], theta.shape[1]
+    sites, search = _sites(s, E, B)
+    tau = _empty(views, E, B, m)
+    return tau if kernels().forward(views[0], views[1], _np(theta), _np(u), sites, search, tau.numpy()) else None
+
+
+def hold(views, theta, s, m: int):
+    """The winners' holding torques g_s, (E, B, m), for theta (E|1, B, n); None if θ is not finite."""
+    E, B = views[0].shape[0], theta.shape[1]
+    sites, search = _sites(s, E, B)
+    out = _empty(views, E, B, m)
+    return out if kernels().hold(views[0], views[2], _np(theta), sites, search, out.numpy()) else None
+
+
+def update(views, theta, u, tau, v, params, s, validate: bool):
+    """(13.5)–(13.7) for one trial per member, (E|1, ·) inputs, parameters floats or (E|1, 1)
+    tensors; the (E,) skip flags, or None where the kernel refused the inputs or parameters."""
+    import torch
+
+    K, E = kernels(), views[0].shape[0]
+    sites, search = _sites(s, E, 1)
+    skipped = torch.empty(E, dtype=torch.bool)
+    arrays = (views[0], views[1], _np(theta), _np(u), _np(tau), _np(v))
+    if all(type(p) is float for p in params):
+        status = K.update_scalars(*arrays, *params, views[3], sites, search, skipped.numpy(), validate)
+    else:
+        status = K.update(*arrays, _param_table(params), views[3], sites, search, skipped.numpy(), validate)
+    return skipped if status == rule.OK else None
+
+
+def gravity(views, theta, drift, params, inv_hold: float, s, validate: bool) -> bool:
+    """The gravity rule for one trial per member; False where the kernel refused the call."""
+    sites, search = _sites(s, views[0].shape[0], 1)
+    status = kernels().gravity(views[0], views[1], views[2], _np(theta), _np(drift), _param_table(params), inv_hold,
+                               views[3], sites, search, validate)  # fmt: skip
+    return status == rule.OK
+
+
+def learn(views, theta, u, P, table, v_out, skipped_out, validate: bool) -> bool:
+    """N trials with a linear plant, (N, E, ·) inputs, table (N, E|1, 4); False where the
+    kernel refused the call. The members run in parallel threads where there are several."""
+    K = kernels()
+    kernel = K.learn_parallel if views[0].shape[0] > 1 and threads() > 1 else K.learn_serial
+    status = kernel(views[0], views[1], _np(theta), _np(u), _np(P), table.numpy(), views[3], v_out.numpy(),
+                    skipped_out.numpy(), validate)  # fmt: skip
+    return status == rule.OK

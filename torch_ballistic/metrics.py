@@ -277,7 +277,7 @@ def map_quality(lattice: ExtendedKohonenMap, theta: Tensor) -> tuple[Tensor, Ten
         apart = (grid[first] - grid[second]).abs().amax(-1) > 1  # (E, B)
         quant, topo = dist.mean(-1).to(w.dtype), apart.to(w.dtype).mean(-1)
         return _members_out(lattice, quant), _members_out(lattice, topo)
-    chunk = max(1, _EVAL_ELEMENTS // (theta.shape[0] * R * n))
+    chunk = max(1, _EVAL_ELEMENTS // (theta.shape[0] * R))
     quant, topo = [], []
     for e0 in range(0, E, chunk):
         best = rule.distances2(w[e0 : e0 + chunk], theta[None]).topk(2, dim=-1, largest=False)  # of (c, B, R)

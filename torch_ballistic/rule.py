@@ -47,6 +47,8 @@ __all__ = [
     "grid",
     "grid_distances2",
     "initial_matrices",
+    "initial_state",
+    "learn_",
     "rule_",
     "torque",
     "winner",
@@ -81,8 +83,12 @@ def grid_distances2(grid: Tensor, s: Tensor, dtype: torch.dtype, table: Tensor |
 
 
 def distances2(w: Tensor, theta: Tensor) -> Tensor:
-    """(E, B, R) squared joint-space distances ‖w_r − θ_b‖² for w (E, R, n), theta (E|1, B, n)."""
-    return (w[:, None] - theta[:, :, None, :]).square().sum(-1)
+    """(E, B, R) squared joint-space distances ‖w_r − θ_b‖² for w (E, R, n), theta (E|1, B, n),
+    summed over the joints in order (as the kernels sum)."""
+    d2 = (w[:, None, :, 0] - theta[:, :, None, 0]).square()
+    for j in range(1, w.shape[-1]):
+        d2 += (w[:, None, :, j] - theta[:, :, None, j]).square()
+    return d2
 
 
 def winner(w: Tensor, theta: Tensor) -> Tensor:
@@ -157,6 +163,45 @@ def initial_matrices(A_exact: Tensor, alpha: float, eta: Tensor) -> Tensor:
     """(13.8) A_r = A(w_r) + α ‖A(w_r)‖_F η for A_exact (R, m, k) and η (R, m, k) in [−1, 1]."""
     norm = torch.linalg.matrix_norm(A_exact)[:, None, None]  # (R, 1, 1) ‖A(w_r)‖_F
     return A_exact + alpha * norm * eta
+
+
+def initial_state(arm, table, R: int, alphas: list[float], gens: list, matrix, dims: tuple[int, int], dtype, device):
+    """The random initial state of Section 13.2 for E = len(gens) members: member k draws R table
+    points p_r, then η, from generator k; w_r = IK(p_r) by ``arm.inverse_kinematics`` and A_r by
+    (13.8) around ``matrix(w_r)`` (default ``arm.impulse_matrix``). Returns w (E, R, n) and
+    A (E, R, m, k) in ``dtype`` on ``device``; ValueError for shapes that do not fit or a state
+    that is not finite."""
+    arm_dtype = getattr(arm, "dtype", dtype)
+    arm_device = torch.device(getattr(arm, "device", device))
+    n, matrix_shape = arm.n_joints, (R, *dims)
+    ws, As = [], []
+    for k, g in enumerate(gens):
+        draw_device = g.device if g is not None else arm_device
+        points = table.sample(R, generator=g, dtype=arm_dtype, device=draw_device)
+        w_k = arm.inverse_kinematics(points.to(arm_device))
+        if tuple(w_k.shape) != (R, n):
+            raise ValueError(
+                f"arm.inverse_kinematics returned shape {tuple(w_k.shape)} for {R} table "
+                f"points of shape {tuple(points.shape)}; expected ({R}, {n})"
+            )
+        A_k = arm.impulse_matrix(w_k) if matrix is None else matrix(w_k)
+        if tuple(A_k.shape) != matrix_shape:
+            raise ValueError(
+                f"{'arm.impulse_matrix' if matrix is None else 'matrix'} returned shape {tuple(A_k.shape)} for {R} "
+                f"configurations; expected {matrix_shape} (out_features x velocity_features per site)"
+            )
+        w_k = w_k.to(device, dtype)
+        eta = torch.rand(matrix_shape, generator=g, dtype=dtype, device=draw_device)
+        eta = eta.to(device) * 2 - 1  # uniform in [−1, 1]
+        A_k = initial_matrices(A_k.to(device, dtype), alphas[k], eta)  # (13.8)
+        if not (bool(torch.isfinite(w_k).all()) and bool(torch.isfinite(A_k).all())):
+            raise ValueError(
+                f"initial state of member {k} is not finite: inverse kinematics or "
+                f"impulse_matrix gave nan/inf (table points outside the arm's reach?)"
+            )
+        ws.append(w_k)
+        As.append(A_k)
+    return torch.stack(ws), torch.stack(As)
 
 
 def learn_(w: Tensor, A: Tensor, d2_of, theta: Tensor, u: Tensor, P: Tensor, columns: tuple[Tensor, ...],
