@@ -27,6 +27,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
+from .files import write_atomic
+
 __all__ = [
     "Area",
     "DEFAULT_TABLE",
@@ -249,6 +251,4 @@ def save_figure(fig: Figure, path: str | os.PathLike[str]) -> None:
     failure the temporary file is removed and the error is raised; an existing
     ``path`` is left untouched. The file is PNG whatever the suffix of ``path``.
     """
-    from .files import write_atomic
-
     write_atomic(path, lambda handle: fig.savefig(handle, format="png", dpi="figure"))
