@@ -564,24 +564,6 @@ class ExtendedKohonenMap(nn.Module):
         return v_out, skipped_out
 
     @torch.no_grad()
-    # ------------------------------------------------ the Learner protocol (torch_ballistic.tasks)
-
-    def act(self, theta: Tensor, u: Tensor) -> Tensor:
-        """τ = A_s u (13.4): :meth:`forward`."""
-        return self(theta, u)
-
-    def observe(self, theta: Tensor, u: Tensor, tau: Tensor, v: Tensor, **par) -> Tensor:
-        """Learn from the trial (13.5)–(13.7): :meth:`update_`."""
-        return self.update_(theta, u, tau, v, **par)
-
-    def observe_hold(self, theta: Tensor, drift: Tensor, *, hold_time: float, eps_out, sigma_out) -> None:
-        """Learn the holding torque from the drift: :meth:`update_gravity_`."""
-        self.update_gravity_(theta, drift, hold_time=hold_time, eps_out=eps_out, sigma_out=sigma_out)
-
-    def learn_linear_(self, theta: Tensor, u: Tensor, P: Tensor, **kwargs) -> Tensor:
-        """Trials on the linear plant v = P τ in one call: :meth:`learn_`."""
-        return self.learn_(theta, u, P, **kwargs)
-
     def initialize_(self, arm, table, alpha=0.25, generator=None, matrix=None) -> ExtendedKohonenMap:
         """The random initial state of Section 13.2, in place (equation 13.8, :func:`rule.initial_state`):
         for every member and site w_r = IK(p_r) of a point p_r uniform on the table, g_r = 0, and
@@ -618,3 +600,13 @@ class ExtendedKohonenMap(nn.Module):
         self._AE.copy_(A)
         self._gE.zero_()
         return self
+
+    # the Learner protocol (torch_ballistic.tasks): the command, the trial's update, the gravity pair
+    # (hold_torque, observe_hold) and the fused stretch on a linear plant
+    def act(self, theta: Tensor, u: Tensor) -> Tensor:
+        """τ = A_s u (13.4): the module's call."""
+        return self(theta, u)
+
+    observe = update_
+    observe_hold = update_gravity_
+    learn_linear_ = learn_
