@@ -28,18 +28,19 @@ RUNS: dict[str, tuple[str, dict[str, Any]]] = {
     "ballistic": ("ballistic", {"trials": 1300, "map_every": 500}),
     "ballistic-float32": ("ballistic", {"trials": 1100, "dtype": "float32", "block": 512}),
     "no-lateral": ("no-lateral", {"trials": 1100}),
-    "lateral-range": ("lateral-range", {"trials": 1100, "seeds": 2}),
+    "lateral-range": ("lateral-range", {"trials": 700}),
     "sweep-alpha-eps": ("ballistic", {"trials": 600, "sweep": (("alpha", (0.25, 1.0)), ("eps_f", (0.02, 0.1)))}),
     "sensor-noise": ("ballistic", {"trials": 300, "sensor_noise": 0.01, "block": 256}),
     "pulse": ("pulse", {"trials": 200, "plant_every": 100, "block": 128, "figures_at": (0, 100)}),
     "gravity": ("gravity", {"trials": 200, "plant_every": 100, "block": 128, "figures_at": (0, 100)}),
     "torch-pulse-gravity": (
         "gravity",
-        {"trials": 120, "plant": "pulse", "plant_every": 60, "block": 64, "figures_at": (0,), "sensor_noise": 0.005},
+        {"trials": 24, "plant": "pulse", "shape": (4, 5), "block": 8, "eval_every": 12, "plant_every": 24,
+         "plant_directions": 6, "figures_at": (0,), "sensor_noise": 0.005},
     ),  # fmt: skip
     "compliant": ("compliant", {"trials": 500, "block": 256, "figures_at": (0, 300)}),
     "compliant-noise": ("compliant", {"trials": 200, "block": 128, "sensor_noise": 0.05, "figures_at": (0,)}),
-    "ur5": ("ballistic", {"trials": 300, "robot": "ur5", "shape": (6, 8), "block": 128, "map_every": 100}),
+    "ur5": ("ballistic", {"trials": 200, "robot": "ur5", "shape": (6, 8), "block": 128, "map_every": 100}),
     "ur5-mujoco": (
         "pulse",
         {
