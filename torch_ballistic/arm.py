@@ -28,9 +28,9 @@ import pytorch_kinematics as pk
 import torch
 
 from . import dynamics
+from ._checks import available_device
 from .chain import Chain, joint_axes, tip_jacobian
 from .ik import YawPitchPitchIK, check_options, solve
-from .lattice import available_device
 from .urdf import locked_urdf, parse_urdf, quiet_parser, read_urdf, serial_path, serial_urdf
 
 __all__ = ["Arm", "Table", "DEFAULT_GRAVITY"]

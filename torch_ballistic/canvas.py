@@ -92,7 +92,7 @@ def as_array(value: Any, name: str, finite: bool = True) -> np.ndarray:
 
 def check_shape(shape: Any) -> tuple[int, ...]:
     """A 1-D (R,) or 2-D (n, m) lattice shape of positive ints."""
-    from .lattice import lattice_shape
+    from ._checks import lattice_shape
 
     if isinstance(shape, np.ndarray | np.integer):
         shape = shape.tolist()
