@@ -35,9 +35,13 @@ the first run on a machine compiles them (a few seconds).
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import warnings
+
+import numpy as np
+import torch
 
 from . import rule
 
@@ -202,66 +206,67 @@ def warm_up(dtype: str = "float64", ensemble: bool = False, per_trial: bool = Fa
 
 # ------------------------------------------------------------------ the lattice's calls
 #
-# Member-first tensors on the CPU in, tensors out; None (or False) where a kernel refused its
-# inputs, for the caller to say why. ``views``: :func:`buffer_views` of the lattice.
+# numpy arrays in, numpy arrays out (None, or False, where a kernel refused its inputs, for the
+# caller to say why). ``views``: :func:`buffer_views` of the lattice's buffers.
 
 _KERNEL_DTYPES = ("float32", "float64")  # what the kernels take; lattices of other dtypes run on torch
 
 
-def buffer_views(cache: dict, w, A, g, shape: tuple[int, ...]):
-    """The kernels' numpy views of a lattice's buffers w (E', R, n), A, g: (w, A flattened to
-    (E, R, m·k), g, the lattice shape padded to 3 axes), kept in ``cache`` while the buffers stay;
-    None where the kernels cannot take them (not contiguous float32/float64 CPU tensors, or
-    requiring grad)."""
+def buffer_views(cache: dict, w, A, g, E: int, shape: tuple[int, ...]):
+    """The kernels' numpy views of a lattice's buffers w, A, g: (w (E, R, n), A flattened to
+    (E, R, m·k), g (E, R, m), the lattice shape padded to 3 axes), kept in ``cache`` while the
+    buffers stay; None where the kernels cannot take them (not contiguous float32/float64 CPU
+    tensors, or requiring grad)."""
     key = (w.data_ptr(), A.data_ptr(), g.data_ptr(), w.shape, A.shape, g.shape)
-    got = cache.get("views")
+    got = cache.get("_kernel_views")
     if got is None or got[0] is not w or got[1] is not A or got[2] is not g or got[3] != key:
         views = None
         ok = all(x.is_cpu and x.dtype is w.dtype and x.is_contiguous() and not x.requires_grad for x in (w, A, g))
         if ok and str(w.dtype).removeprefix("torch.") in _KERNEL_DTYPES and g.shape == (*w.shape[:-1], A.shape[-2]):
-            import numpy as np
-
-            E, R = w.shape[0], w.shape[1]
+            R = math.prod(shape)
             shape3 = np.array([*([1] * (3 - len(shape))), *shape], dtype=np.int64)  # the last axis contiguous
             views = (w.numpy().reshape(E, R, -1), A.numpy().reshape(E, R, -1), g.numpy().reshape(E, R, -1), shape3)
-        got = cache["views"] = (w, A, g, key, views)
+        got = cache["_kernel_views"] = (w, A, g, key, views)
     return got[4]
 
 
-def _np(x):
+def one_trial(x, dtype, E: int, f: int, single: bool):
+    """A numpy (E|1, f) view of a one-trial-per-member input that the kernels take as it is (a
+    C-contiguous CPU tensor of the lattice's dtype, of shape (E, f), (1, f) or (f,), only (f,)
+    for a ``single`` lattice, not requiring grad), else None."""
+    try:
+        a = x.numpy()
+    except (AttributeError, TypeError, RuntimeError):
+        return None
+    if a.dtype is not dtype or not a.flags.c_contiguous:
+        return None
+    if a.ndim == 2 and not single:
+        return a if a.shape[1] == f and a.shape[0] in (E, 1) else None
+    return a.reshape(1, f) if a.shape == (f,) else None
+
+
+def to_numpy(x):
+    """A C-contiguous numpy view (or copy) of a CPU tensor."""
     return x.detach().contiguous().numpy()
 
 
 def _sites(s, E: int, B: int):
-    """The kernels' (E, B) winners: a copy of the given s, or an array to search into."""
-    import numpy as np
-
-    if s is not None:
-        return s.reshape(E, B).contiguous().numpy(), False
-    return np.empty((E, B), dtype=np.int64), True
-
-
-def _empty(views, *shape):
-    import numpy as np
-    import torch
-
-    return torch.from_numpy(np.empty(shape, dtype=views[0].dtype))
+    """The kernels' (E, B) winners: the given sites s (a tensor), or an array to search into."""
+    return (to_numpy(s.reshape(E, B)), False) if s is not None else (np.empty((E, B), dtype=np.int64), True)
 
 
 def _param_table(params) -> object:
     """The kernels' (E|1, p) float64 array of parameters given as floats or (E|1, 1) tensors."""
-    import torch
-
+    if all(type(p) is float for p in params):
+        return np.array([params], dtype=np.float64)
     cols = [p if isinstance(p, torch.Tensor) else torch.tensor([[p]], dtype=torch.float64) for p in params]
     return torch.cat(torch.broadcast_tensors(*(c.to("cpu", torch.float64) for c in cols)), dim=-1).numpy()
 
 
 def winners(views, theta):
     """(E, B) winners of theta (E|1, B, n); None if θ is not finite."""
-    import torch
-
-    out = torch.empty(views[0].shape[0], theta.shape[1], dtype=torch.int64)
-    return out if kernels().winners(views[0], _np(theta), out.numpy()) else None
+    out = np.empty((views[0].shape[0], theta.shape[1]), dtype=np.int64)
+    return out if kernels().winners(views[0], theta, out) else None
 
 
 def forward(views, theta, u, s, m: int):
@@ -269,39 +274,38 @@ def forward(views, theta, u, s, m: int):
     None; None if θ or u is not finite."""
     E, B = views[0].shape[0], theta.shape[1]
     sites, search = _sites(s, E, B)
-    tau = _empty(views, E, B, m)
-    return tau if kernels().forward(views[0], views[1], _np(theta), _np(u), sites, search, tau.numpy()) else None
+    tau = np.empty((E, B, m), dtype=views[0].dtype)
+    return tau if kernels().forward(views[0], views[1], theta, u, sites, search, tau) else None
 
 
 def hold(views, theta, s, m: int):
     """The winners' holding torques g_s, (E, B, m), for theta (E|1, B, n); None if θ is not finite."""
     E, B = views[0].shape[0], theta.shape[1]
     sites, search = _sites(s, E, B)
-    out = _empty(views, E, B, m)
-    return out if kernels().hold(views[0], views[2], _np(theta), sites, search, out.numpy()) else None
+    out = np.empty((E, B, m), dtype=views[0].dtype)
+    return out if kernels().hold(views[0], views[2], theta, sites, search, out) else None
 
 
 def update(views, theta, u, tau, v, params, s, validate: bool):
     """(13.5)–(13.7) for one trial per member, (E|1, ·) inputs, parameters floats or (E|1, 1)
     tensors; the (E,) skip flags, or None where the kernel refused the inputs or parameters."""
-    import torch
-
     K, E = kernels(), views[0].shape[0]
     sites, search = _sites(s, E, 1)
-    skipped = torch.empty(E, dtype=torch.bool)
-    arrays = (views[0], views[1], _np(theta), _np(u), _np(tau), _np(v))
+    skipped = np.empty(E, dtype=np.bool_)
     if all(type(p) is float for p in params):
-        status = K.update_scalars(*arrays, *params, views[3], sites, search, skipped.numpy(), validate)
+        status = K.update_scalars(views[0], views[1], theta, u, tau, v, *params, views[3], sites, search, skipped,
+                                  validate)  # fmt: skip
     else:
-        status = K.update(*arrays, _param_table(params), views[3], sites, search, skipped.numpy(), validate)
+        status = K.update(views[0], views[1], theta, u, tau, v, _param_table(params), views[3], sites, search,
+                          skipped, validate)  # fmt: skip
     return skipped if status == rule.OK else None
 
 
 def gravity(views, theta, drift, params, inv_hold: float, s, validate: bool) -> bool:
     """The gravity rule for one trial per member; False where the kernel refused the call."""
     sites, search = _sites(s, views[0].shape[0], 1)
-    status = kernels().gravity(views[0], views[1], views[2], _np(theta), _np(drift), _param_table(params), inv_hold,
-                               views[3], sites, search, validate)  # fmt: skip
+    status = kernels().gravity(views[0], views[1], views[2], theta, drift, _param_table(params), inv_hold, views[3],
+                               sites, search, validate)  # fmt: skip
     return status == rule.OK
 
 
@@ -310,6 +314,4 @@ def learn(views, theta, u, P, table, v_out, skipped_out, validate: bool) -> bool
     kernel refused the call. The members run in parallel threads where there are several."""
     K = kernels()
     kernel = K.learn_parallel if views[0].shape[0] > 1 and threads() > 1 else K.learn_serial
-    status = kernel(views[0], views[1], _np(theta), _np(u), _np(P), table.numpy(), views[3], v_out.numpy(),
-                    skipped_out.numpy(), validate)  # fmt: skip
-    return status == rule.OK
+    return kernel(views[0], views[1], theta, u, P, table, views[3], v_out, skipped_out, validate) == rule.OK

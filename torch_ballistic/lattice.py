@@ -43,6 +43,7 @@ from ._checks import (
     learn_checks,
     schedule_values,
 )
+from .compiled import to_numpy
 from .rule import SKIP_THRESHOLD
 
 __all__ = ["ExtendedKohonenMap", "SKIP_THRESHOLD", "available_device", "lattice_shape"]
@@ -200,6 +201,31 @@ def _trials(lat, theta, u, P, params: dict, out) -> tuple:
     return arrays, table, v_out, skipped_out
 
 
+def _ready(lat, views, *inputs) -> list | None:
+    """numpy views of one-trial inputs that are in the kernels' form already (CPU tensors of
+    the lattice's dtype, C-contiguous, of shape (E|1, f) or (f,)), or None: then the method
+    brings its inputs into that form (a per-trial loop thus pays for no copies)."""
+    arrays, dtype, single = [], views[0].dtype, lat.ensemble is None
+    for x, f in inputs:
+        a = _compiled.one_trial(x, dtype, lat._E, f, single)
+        if a is None:
+            return None
+        arrays.append(a)
+    return arrays
+
+
+def _d2(lat, s: Tensor) -> Tensor:
+    """(*s.shape, R) squared lattice distances ‖r − s‖² to the sites s."""
+    return rule.grid_distances2(lat.grid, s, lat.dtype, lat.grid_dist2)
+
+
+def _search(lat, theta: Tensor) -> Tensor:
+    """(E, *batch) winners of member-first theta (E|1, *batch, n), by torch operations."""
+    with torch.no_grad():
+        s = rule.winner(lat._wE, theta.reshape(theta.shape[0], -1, lat.in_features))
+    return s.reshape(lat._E, *theta.shape[1:-1])
+
+
 class ExtendedKohonenMap(nn.Module):
     """An ensemble of E extended Kohonen maps on a lattice of the given shape.
 
@@ -278,13 +304,8 @@ class ExtendedKohonenMap(nn.Module):
         _compiled.use(value)  # TypeError for another value, RuntimeError for True without the kernels
         self.__dict__["_compiled_choice"] = value
 
-    @property
-    def dtype(self) -> torch.dtype:
-        return self._buffers["w"].dtype
-
-    @property
-    def device(self) -> torch.device:
-        return self._buffers["w"].device
+    dtype = property(lambda self: self._buffers["w"].dtype, doc="The floating dtype of the buffers.")
+    device = property(lambda self: self._buffers["w"].device, doc="The device of the buffers.")
 
     def _members(self, name: str) -> Tensor:
         """Buffer ``name`` with a member axis: the buffer itself, or a view of it (E = 1)."""
@@ -332,21 +353,10 @@ class ExtendedKohonenMap(nn.Module):
 
     def _views(self):
         """The kernels' views of the buffers, or None where this lattice runs on torch."""
-        choice = self.__dict__["_compiled_choice"]
+        choice, b = self.__dict__["_compiled_choice"], self._buffers
         if choice is False or (choice is None and not _compiled.available()):
             return None
-        return _compiled.buffer_views(self.__dict__.setdefault("_kernel_cache", {}), self._wE, self._AE, self._gE,
-                                      self.shape)  # fmt: skip
-
-    def _d2(self, s: Tensor) -> Tensor:
-        """(*s.shape, R) squared lattice distances ‖r − s‖² to the sites s."""
-        return rule.grid_distances2(self.grid, s, self.dtype, self.grid_dist2)
-
-    def _search(self, theta: Tensor) -> Tensor:
-        """(E, *batch) winners of member-first theta (E|1, *batch, n), by torch operations."""
-        with torch.no_grad():
-            s = rule.winner(self._wE, theta.reshape(theta.shape[0], -1, self.in_features))
-        return s.reshape(self._E, *theta.shape[1:-1])
+        return _compiled.buffer_views(self.__dict__, b["w"], b["A"], b["g"], self._E, self.shape)
 
     # ------------------------------------------------------------ the learner
 
@@ -367,11 +377,11 @@ class ExtendedKohonenMap(nn.Module):
         views = self._views()
         if views is None:
             check_values({"theta": th}, {})
-            return _public(self, self._search(th), sites=True)
-        s = _compiled.winners(views, _flat(th))
+            return _public(self, _search(self, th), sites=True)
+        s = _compiled.winners(views, to_numpy(_flat(th)))
         if s is None:
             check_values({"theta": th}, {}, failed=True)
-        return _public(self, s.reshape(self._E, *th.shape[1:-1]), sites=True)
+        return _public(self, torch.from_numpy(s).reshape(self._E, *th.shape[1:-1]), sites=True)
 
     def forward(self, theta: Tensor, u: Tensor, *, winner: Tensor | None = None) -> Tensor:
         """The torque pulse of the winning site, τ = A_s u (13.4). Differentiable in u (the winner
@@ -387,6 +397,15 @@ class ExtendedKohonenMap(nn.Module):
             τ = A_s u [N·m·s]: (..., out_features) for a single lattice, (..., E, out_features)
             for an ensemble.
         """
+        views = self._views()
+        ready = views is not None and winner is None and _ready(self, views, (theta, self.in_features),
+                                                                     (u, self.velocity_features))  # fmt: skip
+        if (
+            ready
+            and (tau := _compiled.forward(views, ready[0][:, None], ready[1][:, None], None, self.out_features))
+            is not None
+        ):
+            return torch.from_numpy(tau[0, 0] if self.ensemble is None else tau[:, 0])
         th = _batch(self, theta, "theta", self.in_features, "joint")
         uu = _batch(self, u, "u", self.velocity_features, "velocity")
         batch, batch_u = tuple(th.shape[1:-1]), tuple(uu.shape[1:-1])
@@ -397,14 +416,13 @@ class ExtendedKohonenMap(nn.Module):
                 f"(batch {batch}) and u of shape {tuple(u.shape)} (batch {batch_u})"
             )
         s = _winner(self, winner, batch)
-        views = self._views()
         if views is not None and (batch_u in (batch, ())) and not (uu.requires_grad and torch.is_grad_enabled()):
-            tau = _compiled.forward(views, _flat(th), _flat(uu), s, self.out_features)
+            tau = _compiled.forward(views, to_numpy(_flat(th)), to_numpy(_flat(uu)), s, self.out_features)
             if tau is None:
                 check_values({"theta": th, "u": uu}, {}, failed=True)
-            return _public(self, tau.reshape(self._E, *batch, self.out_features))
+            return _public(self, torch.from_numpy(tau).reshape(self._E, *batch, self.out_features))
         check_values({"theta": th, "u": uu}, {})
-        A_s = _at(self, self._AE, self._search(th) if s is None else s)  # (E, *batch, out, vel)
+        A_s = _at(self, self._AE, _search(self, th) if s is None else s)  # (E, *batch, out, vel)
         if len(batch_u) > len(batch):  # align the batch axes of A_s and u (after the member axis)
             A_s = A_s.reshape(A_s.shape[0], *([1] * (len(batch_u) - len(batch))), *A_s.shape[1:])
         elif len(batch) > len(batch_u):
@@ -421,17 +439,13 @@ class ExtendedKohonenMap(nn.Module):
         torch operations agree to rounding.
 
         Args:
-            theta: the trial's joint configuration θ [rad]: (in_features,) for a single
-                lattice; (E, in_features), (1, in_features) or (in_features,) — one trial
-                per member — for an ensemble.
-            u: the desired velocity [m/s], likewise (only checked with the rest of the trial).
-            tau: the torque pulse τ that was executed [N·m·s], likewise.
-            v: the end-effector velocity it produced [m/s], likewise.
+            theta, u, tau, v: the trial's joint configuration θ [rad], desired velocity [m/s] (only
+                checked), executed torque pulse τ [N·m·s] and the velocity v it produced [m/s]:
+                (features,) for a single lattice; (E, ·), (1, ·) or (·,) for an ensemble.
             eps, eps_out, sigma, sigma_out: ε ∈ [0, 1], ε′, σ, σ′ ≥ 0 [σ, σ′ in lattice
                 spacings]: python numbers (or, for an ensemble, tensors of shape (E,)).
             validate: check θ, u, τ, v for non-finite values and tensor parameters for their
-                ranges (a loop that has checked its inputs in bulk may pass ``False``). Shapes,
-                dtypes and python-number parameters are always checked.
+                ranges; shapes, dtypes and python-number parameters are always checked.
             winner: optionally the winner of ``theta`` (0-d, or (E,) for an ensemble).
 
         Returns:
@@ -439,24 +453,31 @@ class ExtendedKohonenMap(nn.Module):
             single lattice, (E,) for an ensemble. Nothing is written unless every check passes.
         """
         n, k, m = self.in_features, self.velocity_features, self.out_features
+        views = self._views()
+        ready = views is not None and winner is None and _ready(self, views, (theta, n), (u, k), (tau, m), (v, k))
+        p = [eps, eps_out, sigma, sigma_out]
+        if ready and all(type(x) is float for x in p):
+            skipped = _compiled.update(views, *ready, p, None, validate)  # the kernel checks the parameters
+            if skipped is not None:
+                return torch.from_numpy(skipped.reshape(()) if self.ensemble is None else skipped)
         arrays = {"theta": _one(self, theta, "theta", n, "joint"), "u": _one(self, u, "u", k, "velocity"),
                   "tau": _one(self, tau, "tau", m, "torque"), "v": _one(self, v, "v", k, "velocity")}  # fmt: skip
         given = {"eps": eps, "eps_out": eps_out, "sigma": sigma, "sigma_out": sigma_out}
         params = {name: (_param(self, given[name], name, upper), upper) for name, upper in PARAMS}
         p = [x for x, _ in params.values()]
         s = _winner(self, winner, ())
-        views = self._views()
         if views is not None:
-            skipped = _compiled.update(views, *arrays.values(), p, s, validate)
+            skipped = _compiled.update(views, *map(to_numpy, arrays.values()), p, s, validate)
             if skipped is None:
                 check_values(arrays, params, failed=True)
+            skipped = torch.from_numpy(skipped)
         else:
             if validate:
                 check_values(arrays, params)
             with torch.no_grad():
-                s = self._search(arrays["theta"][:, None, :]).view(self._E) if s is None else s
+                s = _search(self, arrays["theta"][:, None, :]).view(self._E) if s is None else s
                 th, _, ta, vv = arrays.values()
-                skipped = rule.rule_(self._wE, self._AE, s, self._d2(s), th, ta, vv, *p)
+                skipped = rule.rule_(self._wE, self._AE, s, _d2(self, s), th, ta, vv, *p)
         return skipped[0] if self.ensemble is None else skipped
 
     @torch.no_grad()
@@ -470,18 +491,21 @@ class ExtendedKohonenMap(nn.Module):
         Returns:
             g_s: (..., out_features) for a single lattice, (..., E, out_features) for an ensemble.
         """
+        views = self._views()
+        ready = views is not None and winner is None and _ready(self, views, (theta, self.in_features))
+        if ready and (out := _compiled.hold(views, ready[0][:, None], None, self.out_features)) is not None:
+            return torch.from_numpy(out[0, 0] if self.ensemble is None else out[:, 0])
         th = _batch(self, theta, "theta", self.in_features, "joint")
         batch = tuple(th.shape[1:-1])
         s = _winner(self, winner, batch)
-        views = self._views()
         if views is not None:
-            out = _compiled.hold(views, _flat(th), s, self.out_features)
+            out = _compiled.hold(views, to_numpy(_flat(th)), s, self.out_features)
             if out is None:
                 check_values({"theta": th}, {}, failed=True)
-            return _public(self, out.reshape(self._E, *batch, self.out_features))
+            return _public(self, torch.from_numpy(out).reshape(self._E, *batch, self.out_features))
         if s is None:
             check_values({"theta": th}, {})
-        return _public(self, _at(self, self._gE, self._search(th) if s is None else s))
+        return _public(self, _at(self, self._gE, _search(self, th) if s is None else s))
 
     def update_gravity_(self, theta: Tensor, drift: Tensor, *, hold_time: float, eps_out, sigma_out,
                         validate: bool = True, winner: Tensor | None = None) -> None:  # fmt: skip
@@ -498,30 +522,31 @@ class ExtendedKohonenMap(nn.Module):
             hold_time: T_h > 0 [s], a python number.
             eps_out, sigma_out: ε′, σ′ ≥ 0, python numbers (or, for an ensemble, tensors of
                 shape (E,)).
-            validate: check θ and v_h for non-finite values (and tensor parameters for their
-                ranges); shapes and python numbers are always checked.
-            winner: optionally the winner of ``theta`` (0-d, or (E,) for an ensemble).
-
-        Nothing is written unless every check passes.
+            validate, winner: as for :meth:`update_`. Nothing is written unless every check passes.
         """
         if not is_real(hold_time) or not (math.isfinite(hold_time) and hold_time > 0):
             raise ValueError(f"hold_time must be a finite number > 0 [s]; got {hold_time!r}")
+        views = self._views()
+        ready = views is not None and winner is None and _ready(self, views, (theta, self.in_features),
+                                                                     (drift, self.velocity_features))  # fmt: skip
+        if ready and type(eps_out) is float and type(sigma_out) is float:
+            if _compiled.gravity(views, *ready, [eps_out, sigma_out], 1.0 / hold_time, None, validate):
+                return
         arrays = {"theta": _one(self, theta, "theta", self.in_features, "joint"),
                   "drift": _one(self, drift, "drift", self.velocity_features, "velocity")}  # fmt: skip
         params = {"eps_out": (_param(self, eps_out, "eps_out", None), None),
                   "sigma_out": (_param(self, sigma_out, "sigma_out", None), None)}  # fmt: skip
         p = [x for x, _ in params.values()]
         s = _winner(self, winner, ())
-        views = self._views()
         if views is not None:
-            if not _compiled.gravity(views, *arrays.values(), p, 1.0 / hold_time, s, validate):
+            if not _compiled.gravity(views, *map(to_numpy, arrays.values()), p, 1.0 / hold_time, s, validate):
                 check_values(arrays, params, failed=True)
             return
         if validate:
             check_values(arrays, params)
         with torch.no_grad():
-            s = self._search(arrays["theta"][:, None, :]).view(self._E) if s is None else s
-            rule.gravity_(self._gE, self._AE, s, self._d2(s), arrays["drift"], *p, 1.0 / float(hold_time))
+            s = _search(self, arrays["theta"][:, None, :]).view(self._E) if s is None else s
+            rule.gravity_(self._gE, self._AE, s, _d2(self, s), arrays["drift"], *p, 1.0 / float(hold_time))
 
     @torch.no_grad()
     def learn_(self, theta: Tensor, u: Tensor, P: Tensor, *, eps, eps_out, sigma, sigma_out, validate: bool = True,
@@ -554,13 +579,14 @@ class ExtendedKohonenMap(nn.Module):
         v3, s3 = (v_out.unsqueeze(1), skipped_out.unsqueeze(1)) if single else (v_out, skipped_out)
         views = self._views()
         if views is not None and v3.is_contiguous() and s3.is_contiguous():
-            if not _compiled.learn(views, *arrays.values(), table, v3, s3, validate):
+            if not _compiled.learn(views, *map(to_numpy, arrays.values()), table.numpy(), v3.numpy(), s3.numpy(),
+                                   validate):  # fmt: skip
                 learn_checks(arrays, table, failed=True)
         else:
             if validate:
                 learn_checks(arrays, table)
             columns = table.to(device=self.device, dtype=self.dtype).unbind(-1)  # 4 × (N, E|1)
-            rule.learn_(self._wE, self._AE, self._d2, *arrays.values(), columns, v3, s3)
+            rule.learn_(self._wE, self._AE, lambda s: _d2(self, s), *arrays.values(), columns, v3, s3)
         return v_out, skipped_out
 
     @torch.no_grad()
@@ -570,15 +596,12 @@ class ExtendedKohonenMap(nn.Module):
         (A_r)_ij = A(w_r)_ij + α ‖A(w_r)‖_F η_ij, η_ij uniform in [−1, 1], A(θ) = ``arm.impulse_matrix(θ)``.
 
         Args:
-            arm: provides ``n_joints``, ``inverse_kinematics(points (..., 3)) -> (..., n_joints)``
-                and ``impulse_matrix(theta) -> (..., n_joints, 3)`` (and optionally ``dtype``,
-                ``device`` for its computations).
+            arm: provides ``n_joints``, ``inverse_kinematics(points (..., 3)) -> (..., n_joints)``,
+                ``impulse_matrix(theta) -> (..., n_joints, 3)``, optionally ``dtype``, ``device``.
             table: provides ``sample(n, generator=, dtype=, device=) -> (n, 3)``.
             alpha: α ≥ 0, a python number or a tensor of shape (E,).
-            generator: ``None``, a ``torch.Generator`` or a sequence of E of them. Member k draws
-                its R table points, then its η, from generator k, so member k equals a single
-                lattice initialized with the same generator state; one generator is drawn from by
-                members 0 … E−1 in turn.
+            generator: ``None``, a ``torch.Generator`` or a sequence of E of them: member k draws
+                its R table points, then its η, from generator k (one generator: members in turn).
             matrix: what A_r starts near: a function θ (R, n) → (R, out_features,
                 velocity_features); default ``arm.impulse_matrix`` (the chapter). The
                 compliant-motion task passes θ ↦ J(θ)ᵀ (docs/science.md §8).
