@@ -33,7 +33,6 @@ Ratios: (a) loop / (c), (a) / (d).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import resource
@@ -58,7 +57,6 @@ EXAMPLE_SWEEP = (("sigma_out_i", (0.25, 0.5, 1.0, 2.0, 4.0)), ("alpha", (0.25, 1
 
 def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled_on: bool = True,
                    sweep: tuple = ()) -> dict:  # fmt: skip
-    from torch_ballistic import compiled
     from torch_ballistic.training import Trainer, config_for
 
     cfg = config_for(
@@ -66,11 +64,10 @@ def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled
         sweep=sweep,
     )  # fmt: skip
     ensemble = cfg.ensemble
-    tr = Trainer(cfg)
-    with compiled.disabled() if not compiled_on else contextlib.nullcontext():
-        tr.run(until=1)  # the first trial: loads the kernels, draws the first block
-        loop0 = tr.timing.loop
-        tr.run(until=trials)
+    tr = Trainer(cfg, compiled=None if compiled_on else False)
+    tr.run(until=1)  # the first trial: loads the kernels, draws the first block
+    loop0 = tr.timing.loop
+    tr.run(until=trials)
     if device == "cuda":
         torch.cuda.synchronize()
     # the loop without its first trial (kernel loading); the physics of every block drawn
@@ -160,7 +157,6 @@ def _compile_seconds() -> dict:
 
 def run_row(kind: str, dtype: str, device: str, ensemble: int, trials: int) -> dict:
     """Measure one row in this process."""
-    from torch_ballistic import compiled
     from torch_ballistic.training import config_for, plain_loop
 
     if device == "cuda":
@@ -169,11 +165,10 @@ def run_row(kind: str, dtype: str, device: str, ensemble: int, trials: int) -> d
     row: dict = {"row": kind, "dtype": dtype, "device": device, "ensemble": ensemble, "trials": trials}
     if kind == "plain":
         cfg = config_for("ballistic", dtype=dtype, device=device, trials=10_000)
-        with compiled.disabled():
-            plain_loop(cfg, until=20)  # warm up
-            t0 = time.perf_counter()
-            plain_loop(cfg, until=trials)
-            seconds = time.perf_counter() - t0
+        plain_loop(cfg, until=20, compiled=False)  # warm up
+        t0 = time.perf_counter()
+        plain_loop(cfg, until=trials, compiled=False)
+        seconds = time.perf_counter() - t0
         row.update(seconds=seconds, rate=trials / seconds)
     elif kind in ("step", "step1"):
         row.update(_step_us(dtype, trials, single=kind == "step1"))

@@ -35,8 +35,17 @@ RUNS: dict[str, tuple[str, dict[str, Any]]] = {
     "gravity": ("gravity", {"trials": 200, "plant_every": 100, "block": 128, "figures_at": (0, 100)}),
     "torch-pulse-gravity": (
         "gravity",
-        {"trials": 24, "plant": "pulse", "shape": (4, 5), "block": 8, "eval_every": 12, "plant_every": 24,
-         "plant_directions": 6, "figures_at": (0,), "sensor_noise": 0.005},
+        {
+            "trials": 24,
+            "plant": "pulse",
+            "shape": (4, 5),
+            "block": 8,
+            "eval_every": 12,
+            "plant_every": 24,
+            "plant_directions": 6,
+            "figures_at": (0,),
+            "sensor_noise": 0.005,
+        },
     ),  # fmt: skip
     "compliant": ("compliant", {"trials": 500, "block": 256, "figures_at": (0, 300)}),
     "compliant-noise": ("compliant", {"trials": 200, "block": 128, "sensor_noise": 0.05, "figures_at": (0,)}),

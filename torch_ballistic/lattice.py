@@ -317,8 +317,7 @@ class ExtendedKohonenMap(nn.Module):
     _gE = property(lambda self: self._members("g"), doc="g with a member axis, (E, R, out).")
 
     def members_view(self) -> tuple[Tensor, Tensor]:
-        """(w, A) with a member axis whatever the lattice: (E, R, in) and (E, R, out, vel) for
-        an ensemble, (1, R, in) and (1, R, out, vel) views of a single lattice's buffers."""
+        """(w, A) with a member axis whatever the lattice: (E, R, in), (E, R, out, vel) (views for E = 1)."""
         return self._wE, self._AE
 
     def member(self, k: int) -> ExtendedKohonenMap:
@@ -624,12 +623,6 @@ class ExtendedKohonenMap(nn.Module):
         self._gE.zero_()
         return self
 
-    # the Learner protocol (torch_ballistic.tasks): the command, the trial's update, the gravity pair
-    # (hold_torque, observe_hold) and the fused stretch on a linear plant
-    def act(self, theta: Tensor, u: Tensor) -> Tensor:
-        """τ = A_s u (13.4): the module's call."""
-        return self(theta, u)
-
-    observe = update_
-    observe_hold = update_gravity_
-    learn_linear_ = learn_
+    # the Learner protocol (torch_ballistic.tasks): the command, the trial's update, the gravity pair, a stretch
+    act = nn.Module.__call__
+    observe, observe_hold, learn_linear_ = update_, update_gravity_, learn_
