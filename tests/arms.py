@@ -164,11 +164,12 @@ class FakeTable:
 
 
 def after_learn_calls(monkeypatch, action) -> None:
-    """Patch ``ExtendedKohonenMap.learn_`` so that ``action(n)`` runs after its n-th call
-    returns (n = 1, 2, …): a trial-count hook for interrupting a run at a known point."""
+    """Patch ``ExtendedKohonenMap.learn_linear_`` (the fused stretch the Trainer calls) so that
+    ``action(n)`` runs after its n-th call returns (n = 1, 2, …): a trial-count hook for
+    interrupting a run at a known point."""
     from torch_ballistic.lattice import ExtendedKohonenMap
 
-    learn = ExtendedKohonenMap.learn_
+    learn = ExtendedKohonenMap.learn_linear_
     calls = {"n": 0}
 
     def learn_then_act(self, *args, **kwargs):
@@ -177,4 +178,4 @@ def after_learn_calls(monkeypatch, action) -> None:
         action(calls["n"])
         return out
 
-    monkeypatch.setattr(ExtendedKohonenMap, "learn_", learn_then_act)
+    monkeypatch.setattr(ExtendedKohonenMap, "learn_linear_", learn_then_act)
