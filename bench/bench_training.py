@@ -89,7 +89,7 @@ def _step_us(dtype: str, trials: int, single: bool = False) -> dict:
     """forward then update_ per trial, R = 360, ballistic schedules: an ensemble of one
     member (inputs (1, 3)), or with ``single`` a lattice without member axis (inputs (3,))."""
     import torch_ballistic as tb
-    from torch_ballistic.training import TrialStream, initial_generators, schedules
+    from torch_ballistic.trials import TrialStream, initial_generators, schedules
 
     cfg = tb.config_for("ballistic", dtype=dtype, trials=10_000)
     dt = getattr(torch, dtype)

@@ -30,7 +30,8 @@ import os
 from collections.abc import Callable
 
 from torch_ballistic import figures, plots
-from torch_ballistic.training import Evaluation, Trainer, config_for
+from torch_ballistic.records import Evaluation
+from torch_ballistic.training import Trainer, config_for
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 

@@ -64,3 +64,17 @@ def test_your_own_arm_example_runs(capsys):
     assert trainer.lattice.A.shape == (1, 360, 6, 3)
     assert trainer.history[-1]["velocity_error"][0] < trainer.history[0]["velocity_error"][0] / 5
     assert "tensor(" in capsys.readouterr().out
+
+
+def test_your_own_learner_example_runs(capsys, monkeypatch):
+    from torch_ballistic import learners
+
+    monkeypatch.setitem(learners.LEARNERS, "exact", None)  # what the example registers is removed afterwards
+    blocks = re.findall(r"```python\n(.*?)```", README, re.S)
+    code = next(b for b in blocks if 'LEARNERS["exact"]' in b)
+    namespace: dict = {}
+    exec(compile(code, "README learner example", "exec"), namespace)
+    trainer = namespace["trainer"]
+    assert trainer.lattice is None and trainer.trial == 300
+    assert max(trainer.history[-1]["table_velocity_error"]) < 1e-12
+    assert "[" in capsys.readouterr().out

@@ -236,7 +236,7 @@ def test_checkpoint_at_trial_zero_after_the_first_block_was_drawn(tmp_path, monk
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ExtendedKohonenMap, "learn_", interrupted)
+    monkeypatch.setattr(ExtendedKohonenMap, "learn_linear_", interrupted)
     with pytest.raises(KeyboardInterrupt):
         tr.run()
     monkeypatch.undo()

@@ -284,9 +284,10 @@ def _say(*args: Any, **kwargs: Any) -> None:
         os.close(devnull)
 
 
-class _Interrupted(Exception):
+class _Interrupted(BaseException):
     """Raised by the signal handler inside work that can be abandoned (set-up, a block's
-    physics, an evaluation), so that a run stops within a second of the signal."""
+    physics, an evaluation), so that a run stops within a second of the signal. Not an
+    ``Exception``, like KeyboardInterrupt: no ``except Exception`` on the way swallows it."""
 
     def __init__(self, signum: int) -> None:
         super().__init__(signum)

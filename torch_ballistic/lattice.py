@@ -301,7 +301,8 @@ class ExtendedKohonenMap(nn.Module):
 
     @compiled.setter
     def compiled(self, value: bool | None) -> None:
-        _compiled.use(value)  # TypeError for another value, RuntimeError for True without the kernels
+        if value is not None:  # None loads the kernels when first needed, not here
+            _compiled.use(value)  # TypeError for another value, RuntimeError for True without the kernels
         self.__dict__["_compiled_choice"] = value
 
     dtype = property(lambda self: self._buffers["w"].dtype, doc="The floating dtype of the buffers.")
@@ -333,11 +334,8 @@ class ExtendedKohonenMap(nn.Module):
         return one
 
     def extra_repr(self) -> str:
-        return (
-            f"shape={self.shape}, in_features={self.in_features}, out_features={self.out_features}, "
-            f"velocity_features={self.velocity_features}, ensemble={self.ensemble}, n_sites={self.n_sites}, "
-            f"dtype={self.dtype}, compiled={self.compiled}"
-        )
+        names = "shape in_features out_features velocity_features ensemble n_sites dtype compiled".split()
+        return ", ".join(f"{name}={getattr(self, name)}" for name in names)
 
     def _load_from_state_dict(self, state_dict, prefix, *args):
         grid = state_dict.get(prefix + "grid")
