@@ -194,3 +194,16 @@ def test_a_new_plant_is_a_class_and_a_registry_line(monkeypatch):
 def test_learner_protocol_is_checked():
     with pytest.raises(TypeError, match="Learner protocol"):
         Trainer(config_for("ballistic", trials=10), learner=object())
+
+
+def test_the_layering_in_the_docs_is_the_imports_order():
+    """docs/science.md §10 lists the modules bottom up: none imports one listed after it."""
+    text = (PACKAGE.parent / "docs" / "science.md").read_text()
+    listed = re.findall(r"`(\w+)`", text[text.index("The layering, bottom up") :].split("\n\n")[0])
+    order = [m for m in listed if (PACKAGE / f"{m}.py").exists()]
+    assert sorted(order) == sorted(p.stem for p in MODULES if p.stem != "__init__")  # every module, once
+    position = {m: i for i, m in enumerate(order)}
+    for path in MODULES:
+        if path.stem != "__init__":
+            later = sorted(m for m in _imports(path) - {"__init__"} if position[m] > position[path.stem])
+            assert not later, f"{path.stem} imports {later}, listed after it"
