@@ -238,30 +238,29 @@ def test_compiled_true_without_the_kernels_is_refused():
     assert "compiled=True, but the compiled kernels cannot run here" in out
 
 
-def test_the_kernel_cache_is_in_the_user_cache_folder(tmp_path):
+def test_the_kernel_cache_is_in_the_user_cache_folder(tmp_path, monkeypatch):
     """numba caches the kernels under $XDG_CACHE_HOME/torch_ballistic/numba (or $NUMBA_CACHE_DIR
-    where it is set), never in the package folder."""
+    where it is set, else ~/.cache/torch_ballistic/numba), never in the package folder."""
     import os
     import pathlib
     import subprocess
     import sys
 
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert compiled.cache_dir() == str(tmp_path / "home" / ".cache" / "torch_ballistic" / "numba")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
+    assert compiled.cache_dir() == str(tmp_path / "mine")
+    monkeypatch.delenv("NUMBA_CACHE_DIR")
+    # a kernel compiled in a fresh process lands in the XDG folder, nothing in the package's
     package = pathlib.Path(compiled.__file__).parent
     before = set(package.rglob("*.nb[ic]"))
-    code = (
-        "import numpy as np\n"
-        "from torch_ballistic import compiled\n"
-        "assert compiled._load().params_ok(0.5, 0.5, 1.0, 1.0)\n"
-    )
-    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
-    for name, extra, where in (
-        ("xdg", {"XDG_CACHE_HOME": str(tmp_path / "xdg")}, tmp_path / "xdg" / "torch_ballistic" / "numba"),
-        ("home", {"HOME": str(tmp_path / "home")}, tmp_path / "home" / ".cache" / "torch_ballistic" / "numba"),
-        ("numba", {"NUMBA_CACHE_DIR": str(tmp_path / "mine")}, tmp_path / "mine"),
-    ):
-        run_env = {k: v for k, v in env.items() if k != "XDG_CACHE_HOME"} | extra
-        subprocess.run([sys.executable, "-c", code], check=True, env=run_env, capture_output=True)
-        assert any(p.name.startswith("_kernels.params_ok") for p in where.rglob("*.nbi")), name
+    code = "from torch_ballistic import compiled\nassert compiled._load().params_ok(0.5, 0.5, 1.0, 1.0)\n"
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, capture_output=True)
+    where = tmp_path / "xdg" / "torch_ballistic" / "numba"
+    assert any(p.name.startswith("_kernels.params_ok") for p in where.rglob("*.nbi"))
     assert set(package.rglob("*.nb[ic]")) == before
 
 
