@@ -252,6 +252,11 @@ def test_the_kernel_cache_is_in_the_user_cache_folder(tmp_path, monkeypatch):
     assert compiled.cache_dir() == str(tmp_path / "home" / ".cache" / "torch_ballistic" / "numba")
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
     assert compiled.cache_dir() == str(tmp_path / "mine")
+    assert compiled._cache_folder() == str(tmp_path / "mine")
+    (tmp_path / "file").write_text("")  # a cache folder that cannot be made: a temporary one, never the package's
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "file" / "numba"))
+    chosen = pathlib.Path(compiled._cache_folder())
+    assert chosen.is_dir() and pathlib.Path(compiled.__file__).parent not in chosen.parents
     monkeypatch.delenv("NUMBA_CACHE_DIR")
     # a kernel compiled in a fresh process lands in the XDG folder, nothing in the package's
     package = pathlib.Path(compiled.__file__).parent

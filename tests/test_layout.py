@@ -152,15 +152,15 @@ def test_a_new_learner_runs_through_the_trainer_and_is_measured_on_the_table(tmp
         def act(self, theta, u):
             return 0.5 * super().act(theta, u)
 
-    half = float(table_velocity_error(Half(tr.arm, 1), theta, P)[0])
+    half = float(table_velocity_error(Half(tr.arm, 1), theta, P, 1)[0])
     assert half == pytest.approx(0.5, rel=1e-9)  # ⟨‖u/2 − u‖⟩ over unit u
     # chunked or not, the same mean (the lattice is asked in chunks that bound its memory)
     lat = Trainer(config_for("ballistic", trials=10, shape=(4, 5))).lattice
     from torch_ballistic import evaluation
 
-    whole = table_velocity_error(lat, theta, P)
+    whole = table_velocity_error(lat, theta, P, 1)
     monkeypatch.setattr(evaluation, "_ELEMENTS", 7 * 16 * 20)
-    torch.testing.assert_close(table_velocity_error(lat, theta, P), whole, rtol=1e-12, atol=0)
+    torch.testing.assert_close(table_velocity_error(lat, theta, P, 1), whole, rtol=1e-12, atol=0)
     from helpers import events
 
     acc = events(tmp_path)
@@ -173,8 +173,9 @@ def test_the_lattice_is_measured_on_the_table_too_and_learns_there():
     tr.run()
     first, last = tr.history[0]["table_velocity_error"][0], tr.history[-1]["table_velocity_error"][0]
     assert last < 0.5 * first
-    # the table measure and the chapter's site measure tell the same story at the end
-    assert last == pytest.approx(tr.history[-1]["velocity_error"][0], rel=1.0)
+    # the table measure and the chapter's site measure tell the same story: both fall by a like factor
+    site_first, site_last = tr.history[0]["velocity_error"][0], tr.history[-1]["velocity_error"][0]
+    assert 0.5 < (first / last) / (site_first / site_last) < 2
 
 
 def test_a_new_plant_is_a_class_and_a_registry_line(monkeypatch):
@@ -207,3 +208,48 @@ def test_the_layering_in_the_docs_is_the_imports_order():
         if path.stem != "__init__":
             later = sorted(m for m in _imports(path) - {"__init__"} if position[m] > position[path.stem])
             assert not later, f"{path.stem} imports {later}, listed after it"
+
+
+class PlainExact(ExactLearner):
+    """The exact learner with no ``ensemble`` attribute: the Trainer knows the members."""
+
+    def __init__(self, arm) -> None:
+        self.arm, self.observed = arm, 0
+
+
+def test_another_learner_of_several_members_checkpoints_resumes_and_tabulates(tmp_path, monkeypatch):
+    from torch_ballistic import cli, learners
+    from torch_ballistic.checkpoints import load_checkpoint, save_checkpoint
+
+    monkeypatch.setitem(learners.LEARNERS, "exact", lambda config, arm, table, task, compiled=None: PlainExact(arm))
+    cfg = config_for("ballistic", trials=200, eval_every=100, learner="exact", seeds=2, figures_at=())
+    full = Trainer(cfg).run()
+    assert [len(h["table_velocity_error"]) for h in full.history] == [2, 2, 2]
+    save_checkpoint(tmp_path / "c.pt", Trainer(cfg).run(until=150))
+    resumed = load_checkpoint(tmp_path / "c.pt").run()
+    assert resumed.history == full.history and resumed.learner.observed == 200  # 150 restored, 50 more
+    with pytest.raises(ValueError, match="compiled= chooses"):
+        Trainer(cfg, learner=PlainExact(full.arm), compiled=False)
+    rows = cli._member_rows(full)
+    assert len(rows) == 3 and rows[1][3] == "-"  # no site errors to show
+
+
+class AffinePlant(ImpulsePlant):
+    """The ideal arm with a constant offset in its reading: v = P τ + c."""
+
+    name = "affine"
+
+    def linear(self, theta):
+        P, _ = super().linear(theta)
+        return P, torch.full(P.shape[:-2] + (3,), 0.05, dtype=P.dtype, device=P.device)
+
+    def _pulse(self, th, ta, hold):
+        return super()._pulse(th, ta, hold) + 0.05
+
+
+def test_a_plant_with_an_offset_runs_trial_by_trial_as_the_plain_loop(monkeypatch):
+    monkeypatch.setitem(PLANTS, "affine", AffinePlant)
+    cfg = config_for("ballistic", trials=300, plant="affine", shape=(4, 5), eval_every=100, figures_at=())
+    tr = Trainer(cfg).run()
+    assert not tr.linear  # the offset rules the fused stretch out
+    assert torch.allclose(tr.lattice.A, plain_loop(cfg).A, rtol=0, atol=1e-10)

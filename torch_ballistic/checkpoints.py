@@ -143,12 +143,14 @@ def _unreadable(path: str, exc: Exception) -> str:
     return f"{path!r} is not a checkpoint of torch_ballistic (not a file that torch.save writes)"
 
 
-def load_checkpoint(path: str | os.PathLike, arm=None, table=None):
+def load_checkpoint(path: str | os.PathLike, arm=None, table=None, *, learner=None, compiled: bool | None = None):
     """A trainer continued from a checkpoint written by :func:`save_checkpoint`.
 
     The arm and table are rebuilt from the checkpoint unless given (given ones must
-    match the checkpoint's). Raises ValueError for a file that is not a whole
-    checkpoint of this package, or one that does not fit the arm or table given.
+    match the checkpoint's); so is the configuration's learner, unless ``learner`` is given
+    (a learner of the run's kind, that takes its state). ``compiled``: the lattice's execution
+    (:class:`~torch_ballistic.training.Trainer`). Raises ValueError for a file that is not a
+    whole checkpoint of this package, or one that does not fit the arm, table or learner given.
     """
     path = os.fspath(path)
     state = read_checkpoint(path)
@@ -171,7 +173,7 @@ def load_checkpoint(path: str | os.PathLike, arm=None, table=None):
         if table is None:
             spec = state["table"]
             table = Table(x=tuple(spec["x"]), y=tuple(spec["y"]), z=spec["z"])
-        trainer = Trainer(config, arm=arm, table=table)
+        trainer = Trainer(config, arm=arm, table=table, learner=learner, compiled=compiled)
         trainer.load_state_dict(state)
     except (KeyError, TypeError, IndexError, AttributeError, RuntimeError) as exc:
         raise ValueError(f"{path!r} is not a valid torch_ballistic checkpoint ({type(exc).__name__}: {exc})") from exc

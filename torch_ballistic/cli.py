@@ -505,7 +505,7 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         _say(f"the run in {run_dir} is complete ({trainer.trial} of {config.trials} trials); nothing to do")
         return 0
     kernels_s = 0.0
-    if config.device == "cpu":
+    if config.device == "cpu" and trainer.lattice is not None and trainer.lattice.compiled is not False:
         trainer.interruptible = True  # loading (or compiling) the kernels may be abandoned: nothing ran yet
         try:
             kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)
@@ -625,14 +625,15 @@ def _member_rows(trainer) -> list[tuple[str, ...]]:
     on_plant = last.get("plant_velocity_error") is not None and first.get("plant_velocity_error") is not None
     if on_plant:
         rows[0] += ("plant velocity error: initial", "final", "gravity error [N·m]", "drift [m/s]")
+    site_mean, site_max = last.get("site_error_mean"), last.get("site_error_max")  # None: not a lattice
     for k, label in enumerate(config.member_labels()):
         quant, topo = last.get("quantization_error"), last.get("topographic_error")
         row = (
             label,
             _fmt(first[key][k]),
             _fmt(last[key][k]),
-            _fmt(last["site_error_mean"][k]),
-            _fmt(last["site_error_max"][k]),
+            "-" if site_mean is None else _fmt(site_mean[k]),
+            "-" if site_max is None else _fmt(site_max[k]),
             "-" if quant is None else _fmt(quant[k]),
             "-" if topo is None else _fmt(topo[k]),
             f"{last['skipped'][k]}",
@@ -684,7 +685,7 @@ def _sweep_rows(trainer) -> list[tuple[str, ...]]:
             median(err),
             _fmt(min(err)) if err else "-",
             _fmt(max(err)) if err else "-",
-            median([last["site_error_mean"][k] for k in members]),
+            "-" if last.get("site_error_mean") is None else median([last["site_error_mean"][k] for k in members]),
             "-" if quant is None else median([quant[k] for k in members]),
             "-" if topo is None else median([topo[k] for k in members]),
             str(sum(bool(trainer.diverged[k]) for k in members)),

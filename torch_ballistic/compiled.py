@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 import threading
 import warnings
 
@@ -123,12 +124,29 @@ def cache_dir() -> str:
     return os.path.join(base, "torch_ballistic", "numba")
 
 
+def _writable(folder: str) -> bool:
+    try:
+        os.makedirs(folder, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def _cache_folder() -> str:
+    """:func:`cache_dir` where it is writable, else a fresh temporary folder."""
+    folder = cache_dir()
+    return folder if _writable(folder) else tempfile.mkdtemp(prefix="torch_ballistic-numba-")
+
+
 def _load():
-    """The kernels' module, imported with numba's cache directory at :func:`cache_dir`."""
+    """The kernels' module, imported with numba's cache directory at :func:`cache_dir` (a fresh
+    temporary folder where that is not writable: numba would fall back to the package folder)."""
     import numba.core.config as config  # imports numba (about 0.1 s)
 
+    folder = _cache_folder()
     previous = config.CACHE_DIR
-    config.CACHE_DIR = cache_dir()  # read when the kernels are decorated: never the package folder
+    config.CACHE_DIR = folder  # read when the kernels are decorated: never the package folder
     try:
         from . import _kernels  # machine code is loaded or compiled on first use
     finally:

@@ -32,11 +32,12 @@ TABLE_SEED = 27_182
 
 
 @torch.no_grad()
-def table_velocity_error(learner, theta: Tensor, P: Tensor, n_directions: int = TABLE_DIRECTIONS) -> Tensor:
-    """⟨‖v − u‖⟩ of any learner over the configurations θ (B, n) and ``n_directions`` unit
-    directions u: τ = ``learner.act(θ, u)`` for every member at once, v = P(θ) τ with P (B, 3, n)
-    the plant's response matrix. Returns (E,)."""
-    E = int(getattr(learner, "ensemble", None) or 1)
+def table_velocity_error(learner, theta: Tensor, P: Tensor, ensemble: int,
+                         n_directions: int = TABLE_DIRECTIONS) -> Tensor:  # fmt: skip
+    """⟨‖v − u‖⟩ of any learner of ``ensemble`` members over the configurations θ (B, n) and
+    ``n_directions`` unit directions u: τ = ``learner.act(θ, u)`` for every member at once,
+    v = P(θ) τ with P (B, 3, n) the ideal arm's response matrix. Returns (E,)."""
+    E = int(ensemble)
     u = metrics.fibonacci_sphere(n_directions, dtype=theta.dtype, device=theta.device)  # (D, 3)
     B, D, n = theta.shape[0], u.shape[0], theta.shape[-1]
     sites = int(getattr(learner, "n_sites", 1))
@@ -106,7 +107,8 @@ def measure(trainer) -> Evaluation:
         _lattice_measures(trainer, ev)
     if not trainer.contact:
         theta, P = _table(trainer)
-        ev.table_velocity_error = table_velocity_error(trainer.learner, theta, P).to(trainer.dtype)
+        ev.table_velocity_error = table_velocity_error(trainer.learner, theta, P, trainer.config.ensemble)
+        ev.table_velocity_error = ev.table_velocity_error.to(trainer.dtype)
     if trainer._any_diverged:  # a frozen member's measures say nothing: NaN
         d, nan = trainer.diverged, float("nan")
         for name in Evaluation.MEASURES:

@@ -83,9 +83,11 @@ readings is of this relative order."""
 
 @runtime_checkable
 class Plant(Protocol):
-    """What the trainer needs of a plant (see the module docstring); ``linear`` is optional."""
+    """What the trainer needs of a plant (see the module docstring); ``linear(theta) -> (P, c)``
+    is optional, and a plant that has it also reads through ``read(v, noise)`` (its sensor)."""
 
     name: str
+    arm: Arm  # the arm it moves (the measures evaluate its model)
     task: str  # the task its readings serve: "ballistic" (velocities) or "compliant" (forces)
     simulated: bool  # it integrates the equations of motion: measured on the plant too
     pulse_duration: float  # Δt [s]

@@ -196,7 +196,7 @@ def _check_history(trainer, history: Any) -> None:
         raise ValueError(f"the state's history must be a list of dicts; got {_shown(history)}")
     E = trainer.config.ensemble
     known = {"trial", "skipped", "path_forces", *HISTORY_VALUES, *Evaluation.MEASURES}
-    needed = ["site_error_mean", "site_error_max", trainer.error_key]
+    needed = [trainer.error_key] + (["site_error_mean", "site_error_max"] if trainer.lattice is not None else [])
     if trainer.contact:
         needed += ["zero_force_error", "gravity_error"]
     previous, skipped = -1, [0] * E
@@ -277,7 +277,8 @@ def _check_frozen_in_history(trainer, history: list[dict[str, Any]], diverged: t
     """A member whose recorded measures are NaN was frozen at that evaluation, and stays frozen."""
     key = trainer.error_key
     for h in history:
-        for k, (e, s) in enumerate(zip(h[key], h["site_error_mean"], strict=True)):
+        sites = h["site_error_mean"] if h.get("site_error_mean") is not None else h[key]  # another learner: its own
+        for k, (e, s) in enumerate(zip(h[key], sites, strict=True)):
             if math.isnan(e) and math.isnan(s) and not bool(diverged[k]):
                 raise ValueError(
                     f"the state's diverged says {_member(trainer.config, k)} is not frozen, but its history "

@@ -41,11 +41,12 @@ __all__ = ["Learner", "Task", "Ballistic", "Compliant", "Trial", "make_task"]
 class Learner(Protocol):
     """What a task needs of a learner, members together (E the ensemble size).
 
-    - ``act(theta (E, n), u (E, 3)) -> tau (E, n)``: the command for target u at θ;
+    - ``act(theta (..., E, n), u (..., E, 3)) -> tau (..., E, n)``: the command for target u
+      at θ (a trial has no batch axes; the table measure asks many configurations at once);
     - ``observe(theta, u, tau, v, **par) -> skipped (E,) bool``: learn from the trial;
     - ``hold_torque(theta) -> (E, n)`` and ``observe_hold(theta, drift, *, hold_time, **par)``:
       the gravity pair, used by the tasks that learn gravity;
-    - ``state_dict()``: what a checkpoint keeps.
+    - ``state_dict()`` and ``load_state_dict(state)``: what a checkpoint keeps and restores.
 
     Optional: ``learn_linear_(theta (N, E, n), u (N, E, 3), P (N, E, 3, n), *, eps,
     eps_out, sigma, sigma_out, validate, out)``, N ballistic trials on the linear
@@ -61,6 +62,8 @@ class Learner(Protocol):
     def observe_hold(self, theta: Tensor, drift: Tensor, *, hold_time: float, **par: Any) -> None: ...
 
     def state_dict(self) -> dict[str, Any]: ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> Any: ...
 
 
 class Trial(NamedTuple):

@@ -137,11 +137,14 @@ class Trainer:
             )
         self.task = make_task(self.plant, learn_gravity=config.learn_gravity, force_max=config.force_max)
         if learner is None:
-            name = getattr(config, "learner", "kohonen")
-            learner = make_learner(name, config, self.arm, self.table, self.task, compiled=compiled)
+            learner = make_learner(config.learner, config, self.arm, self.table, self.task, compiled=compiled)
+        elif compiled is not None:
+            raise ValueError("compiled= chooses the execution of the lattice the Trainer builds; a learner given is "
+                             "used as it is (set ExtendedKohonenMap(compiled=...) on it)")  # fmt: skip
         elif not isinstance(learner, Learner):
             raise TypeError(
-                f"learner must have the Learner protocol (act, observe, hold_torque, observe_hold, state_dict); "
+                f"learner must have the Learner protocol (act, observe, hold_torque, observe_hold, state_dict, "
+                f"load_state_dict); "
                 f"got {type(learner).__name__}"
             )
         self.learner = learner
@@ -208,7 +211,8 @@ class Trainer:
         pts, u = pts.to(self.device), u.to(self.device)
         n = self.arm.n_joints
         theta = torch.empty(N, E, n, dtype=self.dtype, device=self.device)
-        linear = self.linear or self.task.linear_readings  # the plant's linear form at each trial's θ
+        # the plant's linear form at each trial's θ, where the stretch is fused or the task reads it so
+        linear = (self.linear or self.task.linear_readings) and callable(getattr(self.plant, "linear", None))
         P = c = None
         group = max(1, ARM_BATCH // N)  # members per batched call, bounding memory
         for e0 in range(0, E, group):
@@ -217,6 +221,8 @@ class Trainer:
             theta[:, e0:e1] = th.reshape(e1 - e0, N, n).transpose(0, 1)
             if linear:
                 P_g, c_g = self.plant.linear(th)  # ((e1-e0) N, 3, n), ((e1-e0) N, 3) or None
+                if c_g is not None and self.linear:  # v = P τ + c: no fused stretch, the trials one by one
+                    self.linear = False
                 if P is None:
                     P = torch.empty(N, E, *P_g.shape[1:], dtype=self.dtype, device=self.device)
                     c = None if c_g is None else torch.empty(N, E, 3, dtype=self.dtype, device=self.device)
@@ -488,7 +494,7 @@ def plain_loop(
     plant = make_plant(config.plant, arm, pulse_duration=config.pulse_duration, hold_time=config.hold_time,
                        sensor_noise=config.sensor_noise)  # fmt: skip
     task = make_task(plant, learn_gravity=config.learn_gravity, force_max=config.force_max)
-    learner = make_learner(getattr(config, "learner", "kohonen"), config, arm, table, task, compiled=compiled)
+    learner = make_learner(config.learner, config, arm, table, task, compiled=compiled)
     stream = TrialStream(config.member_seeds(), table, config.block, dtype, noise=config.sensor_noise > 0)
     sched = schedules(config)
     until = config.trials if until is None else min(until, config.trials)
