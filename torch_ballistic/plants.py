@@ -603,7 +603,8 @@ class Linearized:
 
     def __init__(self, plant, P: Tensor, c: Tensor | None) -> None:
         self.plant, self.P, self.c = plant, P, c
-        self.hold_time = plant.hold_time
+
+    hold_time = property(lambda self: self.plant.hold_time)
 
     def _reading(self, torque: Tensor, noise: Tensor | None) -> Tensor:
         x = (self.P @ torque.unsqueeze(-1)).squeeze(-1)

@@ -37,11 +37,7 @@ STATE_KEYS = ("format", "run_id", "config", "arm", "table", "trial", "learner", 
               "pending_eval", "history", "diverged")  # fmt: skip
 """The keys of a state."""
 
-HISTORY_VALUES = (
-    "velocity_error", "force_error", "zero_force_error", "quantization_error", "topographic_error",
-    "gravity_error", "drift", "plant_velocity_error", "site_error_mean", "site_error_max", "train_velocity_error",
-    "saturated", "table_velocity_error",
-)  # fmt: skip
+HISTORY_VALUES = (*Evaluation.MEASURES, "site_error_mean", "site_error_max", "train_velocity_error", "saturated")
 """The keys of a history entry that hold one number per member (or None where not measured)."""
 
 _RUN_ID = re.compile(r"[0-9a-f]{32}")
@@ -195,7 +191,7 @@ def _check_history(trainer, history: Any) -> None:
     if not isinstance(history, list):
         raise ValueError(f"the state's history must be a list of dicts; got {_shown(history)}")
     E = trainer.config.ensemble
-    known = {"trial", "skipped", "path_forces", *HISTORY_VALUES, *Evaluation.MEASURES}
+    known = {"trial", "skipped", "path_forces", *HISTORY_VALUES}
     needed = [trainer.error_key] + (["site_error_mean", "site_error_max"] if trainer.lattice is not None else [])
     if trainer.contact:
         needed += ["zero_force_error", "gravity_error"]

@@ -372,12 +372,10 @@ class Trainer:
                     raise
                 done = stop - start
             else:  # one trial after another, through the task
-                noise = b.get("noise")
+                noise, P, c = b.get("noise"), b.get("P"), b.get("c")  # P: the plant's linear form, per trial
                 for i, p in enumerate(self._stretch_parameters(start, stop)):
                     k = start + i - self._block.start
-                    plant = self.plant
-                    if "P" in b:  # the plant's readings from its linear form at θ, computed with the block
-                        plant = Linearized(self.plant, b["P"][k], b["c"][k] if "c" in b else None)
+                    plant = self.plant if P is None else Linearized(self.plant, P[k], None if c is None else c[k])
                     trial = self.task.trial(self.learner, plant, b["theta"][k], b["u"][k], self._frozen(p),
                                             None if noise is None else noise[k], self._guard)  # fmt: skip
                     if self.saturating:
