@@ -25,8 +25,8 @@ from .training import Trainer, run_threads
 
 __all__ = ["main", "build_parser", "config_from_argv"]
 
-CONFIG_OPTIONS = ("trials", "seeds", "seed", "device", "dtype", "eval_every", "plant", "robot", "urdf", "end_link",
-                  "home", "table")  # fmt: skip
+CONFIG_OPTIONS = ("trials", "seeds", "seed", "device", "dtype", "eval_every", "plant", "learner", "readout", "robot",
+                  "urdf", "end_link", "home", "table")  # fmt: skip
 """The options that set a field of :class:`TrainConfig` of the same name; given, they override the preset's."""
 
 COMMAND_DEFAULTS: dict[str, Any] = {
@@ -114,6 +114,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--plant",
         help="what executes the trials: impulse (the chapter's ideal pulse), pulse (equations of motion in "
         "torch), mujoco (MuJoCo), contact (forces on a handle: compliant motion)",
+    )
+    p.add_argument(
+        "--learner",
+        help="what learns: map (the chapter's extended Kohonen map), mlp (a multilayer perceptron on a replay "
+        "buffer) or lwr (locally weighted regression on the stored trials); their options: --set mlp_width=..., "
+        "lwr_k=..., see docs/science.md section 11",
+    )
+    p.add_argument(
+        "--readout",
+        help="the map's command: winner (the chapter's: the winning site's A_s), blend (of the K nearest sites' "
+        "A_r) or linear (an affine fit of A_r over them); K: --set readout_k=...",
     )
     p.add_argument(
         "--robot",

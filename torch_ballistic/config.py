@@ -21,7 +21,7 @@ from .learners import LEARNERS
 from .plants import PLANTS
 from .schedules import ExponentialSchedule
 
-__all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES", "SWEEPABLE"]
+__all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES", "SWEEPABLE", "READOUTS"]
 
 SWEEPABLE = ("alpha", "eps_i", "eps_f", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f")
 """The fields that can differ between the members of one ensemble (a sweep): α of (13.8) and
@@ -32,6 +32,10 @@ MAX_SEED = 2**63 - 1
 """The largest member seed (torch generators take 64-bit seeds)."""
 MAX_ALPHA = 1000.0
 """The largest α of (13.8): A_r starts within α ‖A(w_r)‖_F of A(w_r); beyond this it is noise alone."""
+
+READOUTS = ("winner", "blend", "linear")
+"""The map's readouts: the winner's A_s (the chapter's), a blend of the K nearest sites' A_r,
+or an affine fit of A_r over them (docs/science.md §11)."""
 
 DEVICE_TYPES = ("cpu", "cuda")
 """Devices a run can use."""
@@ -66,7 +70,18 @@ class TrainConfig:
     eval_every: int = 100  # trials between evaluations
     n_directions: int = 128  # unit directions u in ⟨‖v − u‖⟩ (Fibonacci sphere)
     map_every: int = 1000  # trials between map-quality measurements (also at figures_at and the end)
-    learner: str = "kohonen"  # what learns: a name of torch_ballistic.learners.LEARNERS (the extended Kohonen map)
+    learner: str = "map"  # what learns: a name of torch_ballistic.learners.LEARNERS ("map": the extended Kohonen map)
+    readout: str = "winner"  # the map's command: "winner" (τ = A_s u, 13.4), "blend" or "linear" (docs/science.md §11)
+    readout_k: int = 0  # K nearest sites of the blend or linear readout (0: the readout's default)
+    readout_learning: str = "winner"  # the A* of (13.5): from A_s ("winner", the chapter's) or the readout's A(θ)
+    mlp_width: int = 64  # --learner mlp: hidden units per layer
+    mlp_depth: int = 2  # hidden layers
+    mlp_lr: float = 1e-3  # Adam's learning rate
+    mlp_batch: int = 64  # trials of the replay buffer per Adam step
+    lwr_k: int = 32  # --learner lwr: nearest stored trials of a query
+    lwr_bandwidth: float = 0.5  # Gaussian weights' width, relative to the k-th neighbour's distance
+    lwr_ridge: float = 1e-3  # ridge toward the prior's matrix
+    lwr_memory: int = 10_000  # stored trials per member at most (the oldest is replaced)
     plant: str = "impulse"  # what executes a trial: "impulse" (v = J M⁻¹ τ), "pulse" (torch), "mujoco";
     # "contact": the tip presses on a handle through a force sensor (compliant motion, docs/science.md §8)
     force_max: float = 10.0  # F_max: desired contact forces have magnitudes uniform in [0, F_max] [N]
@@ -165,6 +180,7 @@ class TrainConfig:
             need(number(getattr(self, name)), name, "a number in [0, 1]")
         need(self.plant in PLANTS, "plant", "one of " + ", ".join(repr(p) for p in PLANTS))
         need(self.learner in LEARNERS, "learner", "one of " + ", ".join(repr(p) for p in LEARNERS))
+        self._validate_learners(need, number)
         for name in ("pulse_duration", "hold_time"):
             v = getattr(self, name)
             need(number(v) and v > 0, name, "a finite number > 0 [s]")
@@ -241,6 +257,26 @@ class TrainConfig:
                 except ValueError as exc:
                     raise ValueError(f"{name}_i → {name}_f = {initial!r} → {final!r}{where}: {exc}") from None
         return self
+
+    def _validate_learners(self, need, number) -> None:
+        """The readout's and the baselines' fields (docs/science.md §11)."""
+        need(self.readout in READOUTS, "readout", "one of " + ", ".join(map(repr, READOUTS)))
+        sites = math.prod(self.shape)
+        k = self.readout_k
+        need(isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= sites, "readout_k",
+             f"an int in [0, {sites}] (0: the readout's default; at most the lattice's {sites} sites)")  # fmt: skip
+        need(self.readout_learning in ("winner", "readout"), "readout_learning", "'winner' or 'readout'")
+        if self.readout != "winner" or self.readout_learning != "winner":
+            need(LEARNERS.get(self.learner) is LEARNERS["map"], "readout",
+                 f"'winner' for learner {self.learner!r} (the readouts are the map's)")  # fmt: skip
+        for name in ("mlp_width", "mlp_depth", "mlp_batch", "lwr_k", "lwr_memory"):
+            v = getattr(self, name)
+            need(isinstance(v, int) and not isinstance(v, bool) and v > 0, name, "an int > 0")
+        need(number(self.mlp_lr) and 0 < self.mlp_lr <= 1, "mlp_lr", "a number in (0, 1]")
+        need(number(self.lwr_bandwidth) and self.lwr_bandwidth > 0, "lwr_bandwidth",
+             "a finite number > 0 (relative to the k-th neighbour's distance)")  # fmt: skip
+        need(number(self.lwr_ridge) and self.lwr_ridge >= 0, "lwr_ridge", "a finite number >= 0")
+        need(self.lwr_memory >= self.lwr_k, "lwr_memory", f"an int >= lwr_k ({self.lwr_k})")
 
     def _validate_sweep(self, number) -> None:
         sweep = self.sweep

@@ -6,6 +6,17 @@ compiled)`` with the run's configuration, arm, working area and task, returning 
 learner in its initial state, in the configuration's dtype and device, with one member per
 ensemble member (``config.ensemble``). A new learner is a module with its class and
 factory, and one line here.
+
+=========  ==================================================================================
+``map``    the chapter's extended Kohonen map (:mod:`torch_ballistic.lattice`); ``kohonen`` is
+           its former name, kept for the configurations and checkpoints that use it
+``mlp``    a multilayer perceptron θ ↦ A(θ) trained by Adam on a replay buffer
+           (:mod:`torch_ballistic.mlp`)
+``lwr``    locally weighted ridge regression on the stored trials (:mod:`torch_ballistic.lwr`)
+=========  ==================================================================================
+
+The baselines start from the map's initial state of (13.8) (same α, same seeds) and learn
+from the same training signal, A(θ) v ≈ τ after each trial (docs/science.md §11).
 """
 
 from __future__ import annotations
@@ -16,13 +27,13 @@ from typing import Any
 from .lattice import ExtendedKohonenMap
 from .trials import initial_generators, member_parameter
 
-__all__ = ["LEARNERS", "kohonen", "make_learner"]
+__all__ = ["LEARNERS", "initial_map", "kohonen", "mlp", "lwr", "make_learner"]
 
 
-def kohonen(config, arm, table, task, *, compiled: bool | None = None) -> ExtendedKohonenMap:
-    """The chapter's learner: an extended Kohonen map of ``config.shape`` sites per member, its
-    w_r on the table and A_r near the task's exact matrix with the relative error α (13.8),
-    each member drawn from its own seed."""
+def initial_map(config, arm, table, task, *, compiled: bool | None = None) -> ExtendedKohonenMap:
+    """The map's initial state of a run (13.8): ``config.shape`` sites per member, w_r on the
+    table and A_r near the task's exact matrix with the relative error α, each member drawn from
+    its own seed. The baselines start from it too."""
     lattice = ExtendedKohonenMap(config.shape, arm.n_joints, arm.n_joints, ensemble=config.ensemble,
                                  dtype=arm.dtype, device=arm.device, compiled=compiled)  # fmt: skip
     return lattice.initialize_(
@@ -34,8 +45,34 @@ def kohonen(config, arm, table, task, *, compiled: bool | None = None) -> Extend
     )
 
 
+def kohonen(config, arm, table, task, *, compiled: bool | None = None) -> ExtendedKohonenMap:
+    """The chapter's learner: the extended Kohonen map in its initial state
+    (:func:`initial_map`), acting with ``config.readout``."""
+    lattice = initial_map(config, arm, table, task, compiled=compiled)
+    if config.readout == "winner" and config.readout_learning == "winner":
+        return lattice
+    return lattice.set_readout_(config.readout, config.readout_k or None, learning=config.readout_learning)
+
+
+def mlp(config, arm, table, task, *, compiled: bool | None = None):
+    """The multilayer perceptron baseline (:class:`torch_ballistic.mlp.MLPLearner`)."""
+    from .mlp import build
+
+    return build(config, arm, table, task)
+
+
+def lwr(config, arm, table, task, *, compiled: bool | None = None):
+    """Locally weighted ridge regression (:class:`torch_ballistic.lwr.LWRLearner`)."""
+    from .lwr import build
+
+    return build(config, arm, table, task)
+
+
 LEARNERS: dict[str, Callable[..., Any]] = {
+    "map": kohonen,
     "kohonen": kohonen,
+    "mlp": mlp,
+    "lwr": lwr,
 }
 """Learners by name: ``factory(config, arm, table, task, *, compiled) -> learner``."""
 
