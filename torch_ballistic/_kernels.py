@@ -479,3 +479,115 @@ def hold(w, g, theta, s, search, out):
             for i in range(out.shape[2]):
                 out[e, b, i] = g[e, s_e, i]
     return True
+
+
+# ------------------------------------------------------------------ the readouts (torch_ballistic.readout)
+
+
+@jit
+def nearest_k(w_e, theta_t, best_d2, best_i):
+    """The K = best_d2.shape[0] sites of w_e (R, n) nearest to θ, ascending, ties to the lower
+    index (a stable sort's first K): squared distances into best_d2, sites into best_i."""
+    R, n = w_e.shape
+    K = best_d2.shape[0]
+    for j in range(K):
+        best_d2[j] = np.inf
+        best_i[j] = 0
+    for r in range(R):
+        d = 0.0
+        for c in range(n):
+            x = w_e[r, c] - theta_t[c]
+            d += x * x
+        if d < best_d2[K - 1]:
+            j = K - 1
+            while j > 0 and best_d2[j - 1] > d:
+                best_d2[j] = best_d2[j - 1]
+                best_i[j] = best_i[j - 1]
+                j -= 1
+            best_d2[j] = d
+            best_i[j] = r
+
+
+@jit
+def readout_matrix(w_e, A_e, theta_t, linear, bandwidth, ridge, best_d2, best_i, omega, G, rhs, out):
+    """A(θ) of the blend (``linear`` False) or linear readout over the K nearest sites into out
+    (m·k,) (torch_ballistic.readout.matrix, the same steps); scratch: best_d2, best_i, omega (K,),
+    G (n+1, n+1), rhs (n+1, m·k)."""
+    nearest_k(w_e, theta_t, best_d2, best_i)
+    K, n, f = best_d2.shape[0], w_e.shape[1], out.shape[0]
+    d_K = math.sqrt(max(best_d2[K - 1], 0.0))
+    h = d_K * bandwidth
+    total = 0.0
+    for j in range(K):
+        ratio = math.sqrt(max(best_d2[j], 0.0)) / h if h > 0 else 0.0
+        omega[j] = math.exp(-0.5 * ratio * ratio)
+        total += omega[j]
+    if not linear:
+        for q in range(f):
+            x = 0.0
+            for j in range(K):
+                x += omega[j] * A_e[best_i[j], q]
+            out[q] = x / total
+        return
+    p = n + 1
+    for a in range(p):
+        for b in range(p):
+            G[a, b] = 0.0
+        for q in range(f):
+            rhs[a, q] = 0.0
+    for j in range(K):
+        r = best_i[j]
+        for a in range(p):
+            xa = 1.0 if a == 0 else w_e[r, a - 1] - theta_t[a - 1]
+            wa = omega[j] * xa
+            for b in range(p):
+                xb = 1.0 if b == 0 else w_e[r, b - 1] - theta_t[b - 1]
+                G[a, b] += wa * xb
+            for q in range(f):
+                rhs[a, q] += wa * A_e[r, q]
+    scale = ridge * total * d_K * d_K
+    if not scale > 0:
+        scale = ridge
+    for a in range(1, p):
+        G[a, a] += scale
+    # Cholesky G = L Lᵀ in place (lower triangle), then L y = rhs, Lᵀ β = y; only β_0 is kept
+    for a in range(p):
+        for b in range(a + 1):
+            x = G[a, b]
+            for c in range(b):
+                x -= G[a, c] * G[b, c]
+            if a == b:
+                G[a, a] = math.sqrt(x) if x > 0 else 1e-300
+            else:
+                G[a, b] = x / G[b, b]
+    for q in range(f):
+        for a in range(p):
+            x = rhs[a, q]
+            for c in range(a):
+                x -= G[a, c] * rhs[c, q]
+            rhs[a, q] = x / G[a, a]
+        for a in range(p - 1, -1, -1):
+            x = rhs[a, q]
+            for c in range(a + 1, p):
+                x -= G[c, a] * rhs[c, q]
+            rhs[a, q] = x / G[a, a]
+        out[q] = rhs[0, q]
+
+
+@jit
+def readout_forward(w, A, theta, u, K, linear, bandwidth, ridge, tau_out, mat_out):
+    """τ = A(θ) u of the blend or linear readout over the K nearest sites, for theta (E|1, B, n)
+    and u (E|1, B|1, k), into tau_out (E, B, m) and the matrices into mat_out (E, B, m·k).
+    Returns False (and writes nothing) if θ or u is not finite."""
+    if not (all_finite(theta) and all_finite(u)):
+        return False
+    E, B, n, f = tau_out.shape[0], tau_out.shape[1], w.shape[2], A.shape[2]
+    best_d2, best_i, omega = np.empty(K), np.empty(K, dtype=np.int64), np.empty(K)
+    G, rhs = np.empty((n + 1, n + 1)), np.empty((n + 1, f))
+    for e in range(E):
+        th_e = theta[e if theta.shape[0] > 1 else 0]
+        u_e = u[e if u.shape[0] > 1 else 0]
+        for b in range(B):
+            readout_matrix(w[e], A[e], th_e[b], linear, bandwidth, ridge, best_d2, best_i, omega, G, rhs, mat_out[e, b])
+            torque(mat_out[e, b], u_e[b if u_e.shape[0] > 1 else 0], tau_out[e, b])
+    return True

@@ -30,6 +30,8 @@ import torch
 from torch import Tensor, nn
 
 from . import compiled as _compiled
+from . import holding as _holding
+from . import readout as _readout
 from . import rule
 from ._checks import (
     PARAMS,
@@ -38,10 +40,25 @@ from ._checks import (
     broadcasts,
     check_values,
     generators,
-    is_real,
     lattice_shape,
     learn_checks,
-    schedule_values,
+)
+from ._inputs import (
+    _base,
+    _batch,
+    _d2,
+    _flat,
+    _one,
+    _param,
+    _public,
+    _ready,
+    _search,
+    _step,
+    _torque,
+    _tracing,
+    _trials,
+    _values,
+    _winner,
 )
 from .compiled import to_numpy
 from .rule import SKIP_THRESHOLD
@@ -54,224 +71,7 @@ __all__ = ["ExtendedKohonenMap", "SKIP_THRESHOLD", "available_device", "lattice_
 _MAX_TABLE_SITES = 2048
 
 
-# ------------------------------------------------------- input normalisation
-#
-# A single lattice takes plain batch-first inputs (..., features), an ensemble a member axis
-# just before the features; each public method brings its inputs into the member-first form
-# (E|1, ..., features) of the rule's functions once, with these.
-
-
-def _cast(lat, x, name: str) -> Tensor:
-    """x as a tensor of the lattice's dtype and device; TypeError unless x is floating."""
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor; got {type(x).__name__}")
-    w = lat._buffers["w"]
-    if x.dtype is not w.dtype or x.device != w.device:
-        if not x.is_floating_point():
-            raise TypeError(
-                f"{name} must be a floating tensor (it is cast to the lattice's {w.dtype}); got dtype {x.dtype}"
-            )
-        x = x.to(device=w.device, dtype=w.dtype)
-    return x
-
-
-def _batch(lat, x, name: str, features: int, meaning: str) -> Tensor:
-    """A batch of inputs as member-first (E|1, *batch, features), cast."""
-    x = _cast(lat, x, name)
-    if x.ndim == 0 or x.shape[-1] != features:
-        got = x.shape[-1] if x.ndim else 0
-        want = f"(..., {features})" if lat.ensemble is None else f"(..., {lat._E}, {features}) or ({features},)"
-        raise ValueError(
-            f"{name} must have shape {want} ({features} {meaning} components); got shape {tuple(x.shape)} "
-            f"(meaning {got} components)"
-        )
-    if lat.ensemble is None or x.ndim == 1:
-        return x.unsqueeze(0)
-    if x.shape[-2] not in (1, lat._E):
-        raise ValueError(
-            f"{name} must have shape (..., {lat._E}, {features}): a member axis of size {lat._E} (or 1, for "
-            f"every member) just before the {features} {meaning} components; got shape {tuple(x.shape)}"
-        )
-    return x.movedim(-2, 0)
-
-
-def _public(lat, y: Tensor, sites: bool = False) -> Tensor:
-    """A member-first result (E, *batch, f), or (E, *batch) ``sites``, in the public form."""
-    if lat.ensemble is None:
-        return y[0]
-    return y.movedim(0, -1 if sites else -2) if y.ndim > (1 if sites else 2) else y
-
-
-def _one(lat, x, name: str, features: int, meaning: str) -> Tensor:
-    """One trial per member as (E|1, features), cast: (features,) for a single lattice;
-    (E, features), (1, features) or (features,) for an ensemble."""
-    if lat.ensemble is None and isinstance(x, Tensor) and tuple(x.shape) != (features,):
-        raise ValueError(
-            f"{name} must have shape ({features},) (one trial of a single lattice); got shape {tuple(x.shape)}"
-        )
-    x = _cast(lat, x, name).detach()
-    shape, E = x.shape, lat._E
-    if len(shape) == 2 and shape[1] == features and (shape[0] == E or shape[0] == 1):
-        return x
-    if len(shape) == 1 and shape[0] == features:
-        return x[None]
-    got = shape[-1] if len(shape) else 0
-    raise ValueError(
-        f"{name} must have shape (E, {features}) = ({E}, {features}), (1, {features}) or "
-        f"({features},) (one trial per member, {features} {meaning} components); got shape "
-        f"{tuple(shape)} (meaning {got} components" + (f" for {shape[0]} members)" if len(shape) == 2 else ")")
-    )
-
-
-def _param(lat, x, name: str, upper: float | None):
-    """A python float, or a column tensor of shape (E, 1) or (1, 1) in the lattice's dtype."""
-    if is_real(x):
-        x = float(x)
-        if not (0 <= x < math.inf and (upper is None or x <= upper)):  # comparisons only: traceable
-            valid = f"[0, {upper:g}]" if upper is not None else "[0, inf)"
-            raise ValueError(f"{name} must be a finite number in {valid}; got {x!r}")
-        return x
-    if not isinstance(x, Tensor):
-        raise TypeError(f"{name} must be a python number or a tensor of shape ({lat._E},); got {type(x).__name__}")
-    if lat.ensemble is None and x.numel() != 1:
-        raise ValueError(f"{name} of a single lattice must be a number; got a tensor of shape {tuple(x.shape)}")
-    if not x.is_floating_point():
-        raise TypeError(f"{name} must be a floating tensor; got dtype {x.dtype}")
-    if x.ndim > 1 or (x.ndim == 1 and x.shape[0] not in (1, lat._E)):
-        raise ValueError(
-            f"{name} must be a python number or a tensor of shape ({lat._E},) "
-            f"(one value per member) or (); got shape {tuple(x.shape)}"
-        )
-    return _cast(lat, x, name).reshape(-1, 1)
-
-
-_is_compiling = getattr(torch.compiler, "is_compiling", None) or (lambda: False)
-_interpreter = getattr(torch._C._functorch, "peek_interpreter_stack", None) or (lambda: None)
-
-
-def _tracing() -> bool:
-    """Whether torch.compile (or torch.export) traces this call or a torch.func transform (vmap,
-    grad, jacrev, functionalize, …) runs it. Then the torch execution runs (the kernels need the
-    tensors' storage) and the value checks that need a host sync are skipped; shapes and dtypes
-    are still checked."""
-    return _is_compiling() or _interpreter() is not None
-
-
-def _values(arrays: dict, params: dict) -> None:
-    """``check_values`` of the torch execution, skipped while ``_tracing()``."""
-    if not _tracing():
-        check_values(arrays, params)
-
-
-def _winner(lat, winner, batch: tuple[int, ...]) -> Tensor | None:
-    """A given ``winner=`` (as :meth:`winner` returns it) as member-first (E, *batch) sites, or None."""
-    if winner is None:
-        return None
-    expected = batch if lat.ensemble is None else (*batch, lat._E)
-    if not isinstance(winner, Tensor) or winner.dtype != torch.int64 or tuple(winner.shape) != expected:
-        got = f"{winner.dtype} of shape {tuple(winner.shape)}" if isinstance(winner, Tensor) else type(winner)
-        raise ValueError(f"winner must be int64 sites of shape {expected} (as winner() returns); got {got}")
-    if not _tracing() and bool(((winner < 0) | (winner >= lat.n_sites)).any()):
-        raise ValueError(f"winner must hold sites in [0, {lat.n_sites}); got {winner.tolist()}")
-    s = winner.to(lat.device)
-    return s[None] if lat.ensemble is None else s.movedim(-1, 0)
-
-
-def _at(lat, x: Tensor, s: Tensor) -> Tensor:
-    """x[e, s[e, ...]] for a buffer with a member axis x (E, R, ...) and sites s (E, *batch)."""
-    return x[torch.arange(lat._E, device=s.device).reshape(-1, *([1] * (s.ndim - 1))), s]
-
-
-def _flat(x: Tensor) -> Tensor:
-    """(E|1, *batch, f) as (E|1, B, f)."""
-    return x.reshape(x.shape[0], -1, x.shape[-1])
-
-
-def _trials(lat, theta, u, P, params: dict, out) -> tuple:
-    """learn_'s inputs: (θ, u, P) as (N, E, ·) tensors, the (N, E|1, 4) float64 table of ε, ε′,
-    σ, σ′, and the (v, skipped) tensors to write into, of the public shapes."""
-    E, n, m, k = lat._E, lat.in_features, lat.out_features, lat.velocity_features
-    single = lat.ensemble is None
-    N = theta.shape[0] if isinstance(theta, Tensor) and theta.ndim == (2 if single else 3) else None
-    lead = (N,) if single else (N, E)
-    arrays = {}
-    for name, x, rest, meaning in (("theta", theta, (n,), f"{n} joint components"),
-                                   ("u", u, (k,), f"{k} velocity components"),
-                                   ("P", P, (k, m), f"{k} x {m}: velocity per torque")):  # fmt: skip
-        if not isinstance(x, Tensor) or tuple(x.shape) != (*lead, *rest) or N is None:
-            got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
-            want = str((*lead, *rest)) if N is not None else f"(N, {'' if single else 'E, '}{str(rest)[1:-1]})"
-            what = "N trials of a single lattice" if single else f"N trials, E = {E} members"
-            raise ValueError(f"{name} must have shape {want.replace(',)', ')')} ({what}, {meaning}); got {got}")
-        arrays[name] = _cast(lat, x, name).unsqueeze(1) if single else _cast(lat, x, name)
-    table = torch.stack(torch.broadcast_tensors(*(schedule_values(params[name], name, upper, N, E)
-                                                  for name, upper in PARAMS)), dim=-1).contiguous()  # fmt: skip
-    if out is None:
-        out = (torch.empty(*lead, k, dtype=lat.dtype, device=lat.device),
-               torch.empty(*lead, dtype=torch.bool, device=lat.device))  # fmt: skip
-    v_out, skipped_out = out if isinstance(out, Sequence) and len(out) == 2 else (None, None)
-    if not (isinstance(v_out, Tensor) and isinstance(skipped_out, Tensor) and tuple(v_out.shape) == (*lead, k)
-            and tuple(skipped_out.shape) == lead and v_out.dtype == lat.dtype
-            and skipped_out.dtype == torch.bool and v_out.device == skipped_out.device == lat.device):  # fmt: skip
-        raise ValueError(
-            f"out must be (v, skipped) tensors of shapes {(*lead, k)} {lat.dtype} and {lead} bool on {lat.device}"
-        )
-    return arrays, table, v_out, skipped_out
-
-
-def _ready(lat, views, *inputs) -> list | None:
-    """numpy views of one-trial inputs that are in the kernels' form already (CPU tensors of
-    the lattice's dtype, C-contiguous, of shape (E|1, f) or (f,)), or None: then the method
-    brings its inputs into that form (a per-trial loop thus pays for no copies)."""
-    arrays, dtype, single = [], views[0].dtype, lat.ensemble is None
-    for x, f in inputs:
-        a = _compiled.one_trial(x, dtype, lat._E, f, single)
-        if a is None:
-            return None
-        arrays.append(a)
-    return arrays
-
-
-def _torque(lat, th: Tensor, uu: Tensor, s: Tensor | None) -> Tensor:
-    """(13.4) τ = A_s u by torch operations for member-first θ (E|1, *batch, n) and u (E|1,
-    *batch_u, k) whose batch shapes broadcast, the winners s (E, *batch) or None; public form."""
-    batch, batch_u = tuple(th.shape[1:-1]), tuple(uu.shape[1:-1])
-    _values({"theta": th, "u": uu}, {})
-    A_s = _at(lat, lat._AE, _search(lat, th) if s is None else s)  # (E, *batch, out, vel)
-    if len(batch_u) > len(batch):  # align the batch axes of A_s and u (after the member axis)
-        A_s = A_s.reshape(A_s.shape[0], *([1] * (len(batch_u) - len(batch))), *A_s.shape[1:])
-    elif len(batch) > len(batch_u):
-        uu = uu.reshape(uu.shape[0], *([1] * (len(batch) - len(batch_u))), *uu.shape[1:])
-    return _public(lat, rule.torque(A_s, uu))
-
-
-def _step(lat, arrays: dict, params: dict, s: Tensor | None, validate: bool, inv_hold: float | None = None):
-    """update_ (``inv_hold`` None: ``rule.rule_``, returns the (E,) skip flags) or update_gravity_
-    (``rule.gravity_``, ``inv_hold`` = 1 / T_h) by torch operations, in place, one trial per member."""
-    if validate:
-        _values(arrays, params)
-    p = [x for x, _ in params.values()]
-    with torch.no_grad():
-        s = _search(lat, arrays["theta"][:, None, :]).view(lat._E) if s is None else s
-        if inv_hold is not None:
-            return rule.gravity_(lat._gE, lat._AE, s, _d2(lat, s), arrays["drift"], *p, inv_hold)
-        th, _, ta, vv = arrays.values()
-        return rule.rule_(lat._wE, lat._AE, s, _d2(lat, s), th, ta, vv, *p)
-
-
-def _d2(lat, s: Tensor) -> Tensor:
-    """(*s.shape, R) squared lattice distances ‖r − s‖² to the sites s."""
-    return rule.grid_distances2(lat.grid, s, lat.dtype, lat.grid_dist2)
-
-
-def _search(lat, theta: Tensor) -> Tensor:
-    """(E, *batch) winners of member-first theta (E|1, *batch, n), by torch operations."""
-    with torch.no_grad():
-        s = rule.winner(lat._wE, theta.reshape(theta.shape[0], -1, lat.in_features))
-    return s.reshape(lat._E, *theta.shape[1:-1])
-
-
-class ExtendedKohonenMap(nn.Module):
+class ExtendedKohonenMap(_readout.Readouts, _holding.Holding, nn.Module):
     """An ensemble of E extended Kohonen maps on a lattice of the given shape.
 
     Args:
@@ -322,6 +122,7 @@ class ExtendedKohonenMap(nn.Module):
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype must be a floating torch.dtype; got {dtype!r}")
         self.compiled = compiled
+        self.__dict__["_readout"] = ("winner", 1, "winner", _readout.BANDWIDTH, _readout.RIDGE)
         self.shape = tuple(int(n) for n in shape)
         self.in_features, self.out_features, self.velocity_features = map(int, features.values())
         self.ensemble = None if ensemble is None else int(ensemble)
@@ -376,6 +177,7 @@ class ExtendedKohonenMap(nn.Module):
                                  compiled=self.compiled)  # fmt: skip
         for name in ("w", "A", "g"):
             one._buffers[name].copy_(self._members(name)[int(k)])
+        one.__dict__["_readout"] = self.__dict__["_readout"]
         return one
 
     def extra_repr(self) -> str:
@@ -427,10 +229,13 @@ class ExtendedKohonenMap(nn.Module):
             check_values({"theta": th}, {}, failed=True)
         return _public(self, torch.from_numpy(s).reshape(self._E, *th.shape[1:-1]), sites=True)
 
-    def forward(self, theta: Tensor, u: Tensor, *, winner: Tensor | None = None) -> Tensor:
+    def forward(self, theta: Tensor, u: Tensor, *, winner: Tensor | None = None, readout: str | None = None,
+                k: int | None = None) -> Tensor:  # fmt: skip
         """The torque pulse of the winning site, τ = A_s u (13.4): differentiable in u and in the
         buffer A. The winner s is piecewise constant in θ and w, so τ has no gradient path to them
-        (∂τ/∂θ = 0 away from the boundaries of the sites' Voronoi cells, where τ jumps). With a
+        (∂τ/∂θ = 0 away from the boundaries of the sites' Voronoi cells, where τ jumps). With
+        ``readout="blend"`` or ``"linear"``, τ = A(θ) u of that readout over the k nearest sites
+        instead (:meth:`readout_matrix`), differentiable in θ, w and A too. With a
         gradient to track, under torch.func transforms (vmap, grad, jacrev, …) and under
         torch.compile (``fullgraph=True`` too) the torch execution runs; while tracing, θ and u
         are not checked for non-finite values.
@@ -439,12 +244,18 @@ class ExtendedKohonenMap(nn.Module):
             theta: joint configurations θ [rad], finite, as for :meth:`winner`.
             u: desired end-effector velocities [m/s], finite, likewise with velocity_features;
                 the batch shapes of ``theta`` and ``u`` broadcast.
-            winner: optionally the winners of ``theta``, as :meth:`winner` returns them.
+            winner: optionally the winners of ``theta``, as :meth:`winner` returns them (the
+                winner's readout only).
+            readout, k: the readout and its K nearest sites (default: :meth:`set_readout_`'s,
+                "winner" unless set); ``readout="blend", k=1`` is the winner's τ, bit for bit.
 
         Returns:
             τ = A_s u [N·m·s]: (..., out_features) for a single lattice, (..., E, out_features)
             for an ensemble.
         """
+        if readout is not None or k is not None or self.__dict__["_readout"][0] != "winner":
+            if (tau := _readout.read_forward(self, theta, u, winner, readout, k)) is not None:
+                return tau
         views = self._views()
         ready = views is not None and winner is None and _ready(self, views, (theta, self.in_features),
                                                                      (u, self.velocity_features))  # fmt: skip
@@ -473,7 +284,8 @@ class ExtendedKohonenMap(nn.Module):
         return _public(self, torch.from_numpy(tau).reshape(self._E, *batch, self.out_features))
 
     def update_(self, theta: Tensor, u: Tensor, tau: Tensor, v: Tensor, *, eps, eps_out, sigma, sigma_out,
-                validate: bool = True, winner: Tensor | None = None) -> Tensor:  # fmt: skip
+                validate: bool = True, winner: Tensor | None = None,
+                matrix: Tensor | None = None) -> Tensor:  # fmt: skip
         """One learning step, in place: (13.5)–(13.7) for the winner s of θ (:func:`rule.rule_`).
 
         A* = A_s + ε′/‖v‖² (τ − A_s v) vᵀ (13.5), w_r ← w_r + ε h_rs (θ − w_r) (13.6),
@@ -499,13 +311,16 @@ class ExtendedKohonenMap(nn.Module):
             validate: check θ, u, τ, v for non-finite values and tensor parameters for their
                 ranges; shapes, dtypes and python-number parameters are always checked.
             winner: optionally the winner of ``theta`` (0-d, or (E,) for an ensemble).
+            matrix: optionally the matrix that A* of (13.5) starts from instead of A_s, e.g. the
+                readout's A(θ) (:meth:`readout_matrix`): (out_features, velocity_features), or
+                (E, ·, ·) for an ensemble; the torch execution runs then.
 
         Returns:
             whether the trial was skipped by the ‖v‖² ≤ 1e-12 rule: a 0-d bool tensor for a
             single lattice, (E,) for an ensemble. Nothing is written unless every check passes.
         """
         n, k, m = self.in_features, self.velocity_features, self.out_features
-        views = self._views()
+        views = self._views() if matrix is None else None
         ready = views is not None and winner is None and _ready(self, views, (theta, n), (u, k), (tau, m), (v, k))
         p = [eps, eps_out, sigma, sigma_out]
         if ready and all(type(x) is float for x in p):
@@ -517,8 +332,9 @@ class ExtendedKohonenMap(nn.Module):
         given = {"eps": eps, "eps_out": eps_out, "sigma": sigma, "sigma_out": sigma_out}
         params = {name: (_param(self, given[name], name, upper), upper) for name, upper in PARAMS}
         s = _winner(self, winner, ())
+        matrix = None if matrix is None else _base(self, matrix, validate)
         if views is None:
-            skipped = _step(self, arrays, params, s, validate)
+            skipped = _step(self, arrays, params, s, validate, base=matrix)
         else:
             p = [x for x, _ in params.values()]
             skipped = _compiled.update(views, *map(to_numpy, arrays.values()), p, s, validate)
@@ -526,69 +342,6 @@ class ExtendedKohonenMap(nn.Module):
                 check_values(arrays, params, failed=True)
             skipped = torch.from_numpy(skipped)
         return skipped[0] if self.ensemble is None else skipped
-
-    @torch.no_grad()
-    def hold_torque(self, theta: Tensor, *, winner: Tensor | None = None) -> Tensor:
-        """The learned holding torque g_s of the winning site [N·m] (docs/science.md §7).
-
-        Args:
-            theta: joint configurations θ [rad], as for :meth:`winner`.
-            winner: optionally their winners, as :meth:`winner` returns them.
-
-        Returns:
-            g_s: (..., out_features) for a single lattice, (..., E, out_features) for an ensemble.
-        """
-        views = self._views()
-        ready = views is not None and winner is None and _ready(self, views, (theta, self.in_features))
-        if ready and (out := _compiled.hold(views, ready[0][:, None], None, self.out_features)) is not None:
-            return torch.from_numpy(out[0, 0] if self.ensemble is None else out[:, 0])
-        th = _batch(self, theta, "theta", self.in_features, "joint")
-        batch = tuple(th.shape[1:-1])
-        s = _winner(self, winner, batch)
-        if views is not None:
-            out = _compiled.hold(views, to_numpy(_flat(th)), s, self.out_features)
-            if out is None:
-                check_values({"theta": th}, {}, failed=True)
-            return _public(self, torch.from_numpy(out).reshape(self._E, *batch, self.out_features))
-        if s is None:
-            _values({"theta": th}, {})
-        return _public(self, _at(self, self._gE, _search(self, th) if s is None else s))
-
-    def update_gravity_(self, theta: Tensor, drift: Tensor, *, hold_time: float, eps_out, sigma_out,
-                        validate: bool = True, winner: Tensor | None = None) -> None:  # fmt: skip
-        """One step of the learned gravity compensation, in place (docs/science.md §7,
-        :func:`rule.gravity_`).
-
-        The arm rests at θ holding g_s for T_h and drifts to the tip velocity v_h; then
-        g* = g_s − ε′ A_s v_h / T_h and g_r ← g_r + h′_rs (g* − g_r): A_s estimates the M J⁻¹ that
-        turns the drift into the torque missing (this project's rule). w and A are not changed.
-
-        Args:
-            theta: the trial's configuration θ [rad], one per member as for :meth:`update_`.
-            drift: the drift v_h [m/s], likewise with velocity_features.
-            hold_time: T_h > 0 [s], a python number.
-            eps_out, sigma_out: ε′, σ′ ≥ 0, python numbers (or, for an ensemble, tensors of
-                shape (E,)).
-            validate, winner: as for :meth:`update_`. Nothing is written unless every check passes.
-        """
-        if not is_real(hold_time) or not 0 < hold_time < math.inf:  # comparisons only: traceable
-            raise ValueError(f"hold_time must be a finite number > 0 [s]; got {hold_time!r}")
-        views = self._views()
-        ready = views is not None and winner is None and _ready(self, views, (theta, self.in_features),
-                                                                     (drift, self.velocity_features))  # fmt: skip
-        if ready and type(eps_out) is float and type(sigma_out) is float:
-            if _compiled.gravity(views, *ready, [eps_out, sigma_out], 1.0 / hold_time, None, validate):
-                return
-        arrays = {"theta": _one(self, theta, "theta", self.in_features, "joint"),
-                  "drift": _one(self, drift, "drift", self.velocity_features, "velocity")}  # fmt: skip
-        params = {"eps_out": (_param(self, eps_out, "eps_out", None), None),
-                  "sigma_out": (_param(self, sigma_out, "sigma_out", None), None)}  # fmt: skip
-        s = _winner(self, winner, ())
-        if views is None:
-            _step(self, arrays, params, s, validate, 1.0 / float(hold_time))
-        elif not _compiled.gravity(views, *map(to_numpy, arrays.values()), [x for x, _ in params.values()],
-                                   1.0 / hold_time, s, validate):  # fmt: skip
-            check_values(arrays, params, failed=True)
 
     @torch.no_grad()
     def learn_(self, theta: Tensor, u: Tensor, P: Tensor, *, eps, eps_out, sigma, sigma_out, validate: bool = True,
@@ -668,4 +421,4 @@ class ExtendedKohonenMap(nn.Module):
 
     # the Learner protocol (torch_ballistic.tasks): the command, the trial's update, the gravity pair, a stretch
     act = nn.Module.__call__
-    observe, observe_hold, learn_linear_ = update_, update_gravity_, learn_
+    observe_hold, learn_linear_ = _holding.Holding.update_gravity_, learn_

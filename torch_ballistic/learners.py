@@ -25,29 +25,14 @@ from collections.abc import Callable
 from typing import Any
 
 from .lattice import ExtendedKohonenMap
-from .trials import initial_generators, member_parameter
+from .trials import initial_map
 
-__all__ = ["LEARNERS", "initial_map", "kohonen", "mlp", "lwr", "make_learner"]
-
-
-def initial_map(config, arm, table, task, *, compiled: bool | None = None) -> ExtendedKohonenMap:
-    """The map's initial state of a run (13.8): ``config.shape`` sites per member, w_r on the
-    table and A_r near the task's exact matrix with the relative error α, each member drawn from
-    its own seed. The baselines start from it too."""
-    lattice = ExtendedKohonenMap(config.shape, arm.n_joints, arm.n_joints, ensemble=config.ensemble,
-                                 dtype=arm.dtype, device=arm.device, compiled=compiled)  # fmt: skip
-    return lattice.initialize_(
-        arm,
-        table,
-        alpha=member_parameter(config, "alpha"),
-        generator=initial_generators(config.member_seeds()),
-        matrix=task.initial_matrix(arm),
-    )
+__all__ = ["LEARNERS", "kohonen", "mlp", "lwr", "make_learner"]
 
 
 def kohonen(config, arm, table, task, *, compiled: bool | None = None) -> ExtendedKohonenMap:
     """The chapter's learner: the extended Kohonen map in its initial state
-    (:func:`initial_map`), acting with ``config.readout``."""
+    (:func:`~torch_ballistic.trials.initial_map`), acting with ``config.readout``."""
     lattice = initial_map(config, arm, table, task, compiled=compiled)
     if config.readout == "winner" and config.readout_learning == "winner":
         return lattice

@@ -130,14 +130,15 @@ def a_star(A_s: Tensor, tau: Tensor, v: Tensor, eps_out) -> tuple[Tensor, Tensor
 
 
 def rule_(w: Tensor, A: Tensor, s: Tensor, d2: Tensor, theta: Tensor, tau: Tensor, v: Tensor, eps, eps_out, sigma,
-          sigma_out) -> Tensor:  # fmt: skip
+          sigma_out, base: Tensor | None = None) -> Tensor:  # fmt: skip
     """(13.5)–(13.7) in place for the winners s (E,) with their lattice distances d2 (E, R).
 
     theta (E|1, n), tau (E|1, m), v (E|1, k); the parameters floats or (E|1, 1) tensors,
-    checked already. Returns the (E,) skip flags."""
+    checked already; ``base`` (E, m, k): the matrix A* starts from instead of A_s (an
+    interpolating readout's A(θ), docs/science.md §11). Returns the (E,) skip flags."""
     E, R = d2.shape
     members = torch.arange(E, device=s.device)
-    A_star, skipped = a_star(A[members, s], tau, v, eps_out)
+    A_star, skipped = a_star(A[members, s] if base is None else base, tau, v, eps_out)
     h = torch.mul(d2, coefficient(sigma, w.dtype)).exp_()  # (E, R) h_rs
     h_out = torch.mul(d2, coefficient(sigma_out, w.dtype)).exp_()  # (E, R) h′_rs
     w.lerp_(theta[:, None, :], (h * eps).view(E, R, 1))  # (13.6)

@@ -250,7 +250,10 @@ class Trainer:
         # the main measure's history key: the lattice's own, every other learner's on the table
         self.error_key = self.task.error_key if self.lattice is not None else "table_velocity_error"
         # trials in fused stretches: v = P τ, noiseless, and a learner that runs such stretches
-        self.linear = self.task.fused_on(self.plant) and callable(getattr(self.learner, "learn_linear_", None))
+        # (the map's stretch acts with the winner's readout and learns by the chapter's rule alone)
+        self.linear = (self.task.fused_on(self.plant) and callable(getattr(self.learner, "learn_linear_", None))
+                       and (self.lattice is None or (self.lattice.readout, self.lattice.readout_learning)
+                            == ("winner", "winner")))  # fmt: skip
         self.stream = TrialStream(config.member_seeds(), self.table, config.block, self.dtype,
                                   noise=config.sensor_noise > 0)  # fmt: skip
         self.schedules = schedules(config)

@@ -12,9 +12,10 @@ from collections.abc import Sequence
 import torch
 
 from .arm import Table
+from .lattice import ExtendedKohonenMap
 from .schedules import ExponentialSchedule
 
-__all__ = ["TrialStream", "initial_generators", "schedules", "member_parameter"]
+__all__ = ["TrialStream", "initial_generators", "initial_map", "schedules", "member_parameter"]
 
 
 class TrialStream:
@@ -79,3 +80,18 @@ def member_parameter(config, field: str) -> float | torch.Tensor:
     """A sweepable field's value: a python number if every member has it, else (E,) float64."""
     values = config.member_values(field)
     return values[0] if all(v == values[0] for v in values) else torch.tensor(values, dtype=torch.float64)
+
+
+def initial_map(config, arm, table, task, *, compiled: bool | None = None) -> ExtendedKohonenMap:
+    """The map's initial state of a run (13.8): ``config.shape`` sites per member, w_r on the
+    table and A_r near the task's exact matrix with the relative error α, each member drawn from
+    its own seed. The baselines start from it too."""
+    lattice = ExtendedKohonenMap(config.shape, arm.n_joints, arm.n_joints, ensemble=config.ensemble,
+                                 dtype=arm.dtype, device=arm.device, compiled=compiled)  # fmt: skip
+    return lattice.initialize_(
+        arm,
+        table,
+        alpha=member_parameter(config, "alpha"),
+        generator=initial_generators(config.member_seeds()),
+        matrix=task.initial_matrix(arm),
+    )
