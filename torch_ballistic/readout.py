@@ -45,7 +45,7 @@ READOUTS = ("winner", "blend", "linear")
 BANDWIDTH = 0.5
 """h / d_K of the Gaussian weights (chosen on seeds 100–102, docs/science.md §11)."""
 
-RIDGE = 1e-3
+RIDGE = 1e-4
 """λ of the linear readout's ridge on the slopes, relative to Σ_j ω_j d_K² (docs/science.md §11)."""
 
 DEFAULT_K = {"winner": "1", "blend": "2n", "linear": "4(n + 1)"}
@@ -116,18 +116,22 @@ def matrix(w: Tensor, A: Tensor, theta: Tensor, readout: str, k: int, bandwidth:
     A_j = _gather(A, idx)  # (E, B, K, m, kv)
     if readout == "blend":
         return (omega[..., None, None] * A_j).sum(2) / omega.sum(2)[..., None, None]
-    n = w.shape[-1]
-    X = torch.cat([torch.ones_like(d)[..., None], _gather(w, idx) - theta[:, :, None, :]], dim=-1)  # (E,B,K,n+1)
+    # the normal equations in float64 whatever the lattice's dtype (as the kernel has them): their
+    # condition grows with the square of the sites' spread
+    n, dtype = w.shape[-1], A.dtype
+    d, omega, A_j = d.double(), omega.double(), A_j.double()
+    offsets = (_gather(w, idx) - theta[:, :, None, :]).double()
+    X = torch.cat([torch.ones_like(d)[..., None], offsets], dim=-1)  # (E, B, K, n + 1)
     XtW = X.mT * omega[..., None, :]  # (E, B, n+1, K)
     G = XtW @ X
     scale = ridge * omega.sum(-1) * d[..., -1].square()  # λ Σ ω d_K²
     scale = torch.where(scale > 0, scale, torch.ones_like(scale) * ridge)  # every site at θ: the slopes are 0
-    eye = torch.eye(n + 1, dtype=w.dtype, device=w.device)
+    eye = torch.eye(n + 1, dtype=torch.float64, device=w.device)
     eye[0, 0] = 0
     G = G + scale[..., None, None] * eye
     Y = A_j.flatten(-2)  # (E, B, K, m·kv)
     beta = torch.linalg.solve(G, XtW @ Y)  # (E, B, n+1, m·kv)
-    return beta[..., 0, :].reshape(*A_j.shape[:2], *A.shape[-2:])
+    return beta[..., 0, :].reshape(*A_j.shape[:2], *A.shape[-2:]).to(dtype)
 
 
 # ------------------------------------------------------------------ a lattice's readout

@@ -567,7 +567,11 @@ def _block_data(tr: Trainer) -> dict[str, torch.Tensor]:
     n = tr.arm.n_joints
     theta = torch.empty(N, E, n, dtype=tr.dtype, device=tr.device)
     # the plant's linear form at each trial's θ, where the stretch is fused or the task reads it so
-    linear = (tr.linear or tr.task.linear_readings) and callable(getattr(tr.plant, "linear", None))
+    # (a learner that runs no fused stretch reads a linear, noiseless plant through it too: the
+    # physics of the block in one batched call, as the fused stretch has it)
+    linear = (tr.linear or tr.task.linear_readings or tr.task.fused_on(tr.plant)) and callable(
+        getattr(tr.plant, "linear", None)
+    )
     P = c = None
     group = max(1, ARM_BATCH // N)  # members per batched call, bounding memory
     for e0 in range(0, E, group):
