@@ -232,3 +232,42 @@ def test_linear_readout_of_the_learned_map_beats_the_winner_on_the_table():
         assert math.isfinite(linear)
         ratios.append(linear / winner)
     assert max(ratios) <= 0.6, ratios
+
+
+@pytest.mark.parametrize("compiled", [None, False], ids=["kernels", "torch"])
+def test_members_may_read_with_their_own_k(compiled):
+    lat = _lattice(3, compiled)
+    with torch.no_grad():
+        lat.A[1:] *= torch.tensor([1.5, 0.7], dtype=torch.float64)[:, None, None, None]
+    theta, u = _queries(lat, B=6)
+    th3, u3 = theta[:, None].expand(-1, 3, -1), u[:, None].expand(-1, 3, -1)
+    lat.set_readout_("linear", (1, 8, 16))
+    assert lat.readout_k == (1, 8, 16)
+    got = lat(th3, u3)
+    for e, k in enumerate((1, 8, 16)):
+        one = lat.member(e)
+        torch.testing.assert_close(got[:, e], one(theta, u, readout="linear", k=k), rtol=1e-12, atol=1e-14)
+    assert torch.equal(got[:, 0], lat.member(0)(theta, u))  # K = 1: the winner's readout, bit for bit
+    assert lat.set_readout_("blend", [4, 4, 4]).readout_k == 4  # one K for all: an int
+    with pytest.raises(ValueError, match=r"one per member \(3\); got 2 values"):
+        lat.set_readout_("blend", (4, 5))
+
+
+def test_k_is_swept_in_one_ensemble():
+    cfg = config_for("ballistic", trials=200, eval_every=100, shape=(6, 8), figures_at=(), readout="linear",
+                     sweep=(("readout_k", (1, 12)),))  # fmt: skip
+    tr = Trainer(cfg).run()
+    assert tr.lattice.readout_k == (1, 12)
+    winner = Trainer(config_for("ballistic", trials=200, eval_every=100, shape=(6, 8), figures_at=())).run()
+    # K = 1 learns and measures exactly as the winner's map (trial by trial here, fused there: to rounding)
+    torch.testing.assert_close(tr.lattice.A[0], winner.lattice.A, rtol=0, atol=1e-12)
+    first = [h["table_velocity_error"] for h in tr.history]
+    assert first[-1][0] == pytest.approx(winner.history[-1]["table_velocity_error"][0], rel=1e-9)
+    alone = Trainer(config_for("ballistic", trials=200, eval_every=100, shape=(6, 8), figures_at=(), readout="linear",
+                               readout_k=12)).run()  # fmt: skip
+    assert [h[1] for h in first] == pytest.approx([h["table_velocity_error"][0] for h in alone.history], rel=1e-12)
+    torch.testing.assert_close(tr.lattice.A[1], alone.lattice.A, rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="readout_k is the K of the blend or linear readout"):
+        config_for("ballistic", sweep=(("readout_k", (1, 12)),))
+    with pytest.raises(ValueError, match=r"'readout_k' must be ints in \[0, 48\]"):
+        config_for("ballistic", shape=(6, 8), readout="blend", sweep=(("readout_k", (1, 2.5)),))

@@ -485,11 +485,10 @@ def hold(w, g, theta, s, search, out):
 
 
 @jit
-def nearest_k(w_e, theta_t, best_d2, best_i):
-    """The K = best_d2.shape[0] sites of w_e (R, n) nearest to θ, ascending, ties to the lower
-    index (a stable sort's first K): squared distances into best_d2, sites into best_i."""
+def nearest_k(w_e, theta_t, K, best_d2, best_i):
+    """The K sites of w_e (R, n) nearest to θ, ascending, ties to the lower index (a stable
+    sort's first K): squared distances into best_d2[:K], sites into best_i[:K]."""
     R, n = w_e.shape
-    K = best_d2.shape[0]
     for j in range(K):
         best_d2[j] = np.inf
         best_i[j] = 0
@@ -509,12 +508,16 @@ def nearest_k(w_e, theta_t, best_d2, best_i):
 
 
 @jit
-def readout_matrix(w_e, A_e, theta_t, linear, bandwidth, ridge, best_d2, best_i, omega, G, rhs, out):
+def readout_matrix(w_e, A_e, theta_t, K, linear, bandwidth, ridge, best_d2, best_i, omega, G, rhs, out):
     """A(θ) of the blend (``linear`` False) or linear readout over the K nearest sites into out
-    (m·k,) (torch_ballistic.readout.matrix, the same steps); scratch: best_d2, best_i, omega (K,),
-    G (n+1, n+1), rhs (n+1, m·k)."""
-    nearest_k(w_e, theta_t, best_d2, best_i)
-    K, n, f = best_d2.shape[0], w_e.shape[1], out.shape[0]
+    (m·k,) (torch_ballistic.readout.matrix, the same steps; K = 1: A_s itself); scratch: best_d2,
+    best_i, omega (≥ K,), G (n+1, n+1), rhs (n+1, m·k)."""
+    nearest_k(w_e, theta_t, K, best_d2, best_i)
+    n, f = w_e.shape[1], out.shape[0]
+    if K == 1:
+        for q in range(f):
+            out[q] = A_e[best_i[0], q]
+        return
     d_K = math.sqrt(max(best_d2[K - 1], 0.0))
     h = d_K * bandwidth
     total = 0.0
@@ -575,19 +578,22 @@ def readout_matrix(w_e, A_e, theta_t, linear, bandwidth, ridge, best_d2, best_i,
 
 
 @jit
-def readout_forward(w, A, theta, u, K, linear, bandwidth, ridge, tau_out, mat_out):
-    """τ = A(θ) u of the blend or linear readout over the K nearest sites, for theta (E|1, B, n)
-    and u (E|1, B|1, k), into tau_out (E, B, m) and the matrices into mat_out (E, B, m·k).
-    Returns False (and writes nothing) if θ or u is not finite."""
+def readout_forward(w, A, theta, u, Ks, linear, bandwidth, ridge, tau_out, mat_out):
+    """τ = A(θ) u of the blend or linear readout over the K nearest sites (Ks (E|1,): K per
+    member), for theta (E|1, B, n) and u (E|1, B|1, k), into tau_out (E, B, m) and the matrices
+    into mat_out (E, B, m·k). Returns False (and writes nothing) if θ or u is not finite."""
     if not (all_finite(theta) and all_finite(u)):
         return False
     E, B, n, f = tau_out.shape[0], tau_out.shape[1], w.shape[2], A.shape[2]
-    best_d2, best_i, omega = np.empty(K), np.empty(K, dtype=np.int64), np.empty(K)
+    top = Ks.max()
+    best_d2, best_i, omega = np.empty(top), np.empty(top, dtype=np.int64), np.empty(top)
     G, rhs = np.empty((n + 1, n + 1)), np.empty((n + 1, f))
     for e in range(E):
         th_e = theta[e if theta.shape[0] > 1 else 0]
         u_e = u[e if u.shape[0] > 1 else 0]
+        K = Ks[e if Ks.shape[0] > 1 else 0]
         for b in range(B):
-            readout_matrix(w[e], A[e], th_e[b], linear, bandwidth, ridge, best_d2, best_i, omega, G, rhs, mat_out[e, b])
+            readout_matrix(w[e], A[e], th_e[b], K, linear, bandwidth, ridge, best_d2, best_i, omega, G, rhs,
+                           mat_out[e, b])  # fmt: skip
             torque(mat_out[e, b], u_e[b if u_e.shape[0] > 1 else 0], tau_out[e, b])
     return True

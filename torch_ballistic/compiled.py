@@ -297,15 +297,16 @@ def forward(views, theta, u, s, m: int):
     return tau if kernels().forward(views[0], views[1], theta, u, sites, search, tau) else None
 
 
-def readout(views, theta, u, k: int, linear: bool, bandwidth: float, ridge: float, m: int):
+def readout(views, theta, u, k, linear: bool, bandwidth: float, ridge: float, m: int):
     """τ = A(θ) u of the blend or linear readout over the k nearest sites (E, B, m), and the
-    matrices A(θ) (E, B, m, k_vel), for theta (E|1, B, n), u (E|1, B|1, k_vel); None if θ or u is
-    not finite."""
+    matrices A(θ) (E, B, m, k_vel), for theta (E|1, B, n), u (E|1, B|1, k_vel); k an int or one
+    per member; None if θ or u is not finite."""
     E, B, f = views[0].shape[0], theta.shape[1], views[1].shape[2]
     tau = np.empty((E, B, m), dtype=views[0].dtype)
     mat = np.empty((E, B, f), dtype=views[0].dtype)
-    ok = kernels().readout_forward(views[0], views[1], theta, u, int(k), bool(linear), float(bandwidth),
-                                   float(ridge), tau, mat)  # fmt: skip
+    Ks = np.array([k] if isinstance(k, int) else k, dtype=np.int64)
+    ok = kernels().readout_forward(views[0], views[1], theta, u, Ks, bool(linear), float(bandwidth), float(ridge),
+                                   tau, mat)  # fmt: skip
     return (tau, mat.reshape(E, B, m, f // m)) if ok else None
 
 

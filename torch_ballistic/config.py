@@ -23,9 +23,11 @@ from .schedules import ExponentialSchedule
 
 __all__ = ["TrainConfig", "PRESETS", "config_for", "DEVICE_TYPES", "SWEEPABLE", "READOUTS"]
 
-SWEEPABLE = ("alpha", "eps_i", "eps_f", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f")
-"""The fields that can differ between the members of one ensemble (a sweep): α of (13.8) and
-the ends of the four schedules (the lattice takes every learning parameter per member)."""
+SWEEPABLE = ("alpha", "eps_i", "eps_f", "eps_out_i", "eps_out_f", "sigma_i", "sigma_f", "sigma_out_i", "sigma_out_f",
+             "readout_k")  # fmt: skip
+"""The fields that can differ between the members of one ensemble (a sweep): α of (13.8), the
+ends of the four schedules (the lattice takes every learning parameter per member) and the K of
+the map's readout (K = 1: the winner's)."""
 _SWEEPABLE = ", ".join(SWEEPABLE)
 
 MAX_SEED = 2**63 - 1
@@ -78,9 +80,9 @@ class TrainConfig:
     mlp_depth: int = 2  # hidden layers
     mlp_lr: float = 1e-3  # Adam's learning rate
     mlp_batch: int = 64  # trials of the replay buffer per Adam step
-    lwr_k: int = 32  # --learner lwr: nearest stored trials of a query
-    lwr_bandwidth: float = 0.5  # Gaussian weights' width, relative to the k-th neighbour's distance
-    lwr_ridge: float = 1e-3  # ridge toward the prior's matrix
+    lwr_k: int = 64  # --learner lwr: nearest stored trials of a query (bench/tune_lwr.py chose these four)
+    lwr_bandwidth: float = 0.25  # Gaussian weights' width, relative to the k-th neighbour's distance
+    lwr_ridge: float = 0.0  # ridge toward the prior's matrix, relative to the weights' total (0: a √ε floor only)
     lwr_memory: int = 10_000  # stored trials per member at most (the oldest is replaced)
     plant: str = "impulse"  # what executes a trial: "impulse" (v = J M⁻¹ τ), "pulse" (torch), "mujoco";
     # "contact": the tip presses on a handle through a force sensor (compliant motion, docs/science.md §8)
@@ -265,6 +267,13 @@ class TrainConfig:
         k = self.readout_k
         need(isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= sites, "readout_k",
              f"an int in [0, {sites}] (0: the readout's default; at most the lattice's {sites} sites)")  # fmt: skip
+        swept = dict(self.sweeps()).get("readout_k", ())
+        for v in swept:
+            if not (v == int(v) and 0 <= v <= sites):
+                raise ValueError(f"sweep: the values of 'readout_k' must be ints in [0, {sites}], got {v!r}")
+        if swept and self.readout == "winner":
+            raise ValueError("sweep: readout_k is the K of the blend or linear readout; choose one (--readout "
+                             "blend or linear; K = 1 is the winner's readout)")  # fmt: skip
         need(self.readout_learning in ("winner", "readout"), "readout_learning", "'winner' or 'readout'")
         if self.readout != "winner" or self.readout_learning != "winner":
             need(LEARNERS.get(self.learner) is LEARNERS["map"], "readout",

@@ -177,7 +177,9 @@ class ExtendedKohonenMap(_readout.Readouts, _holding.Holding, nn.Module):
                                  compiled=self.compiled)  # fmt: skip
         for name in ("w", "A", "g"):
             one._buffers[name].copy_(self._members(name)[int(k)])
-        one.__dict__["_readout"] = self.__dict__["_readout"]
+        setting = self.__dict__["_readout"]
+        k = setting[1] if isinstance(setting[1], int) else setting[1][int(k)]  # a sweep's K: the member's own
+        one.__dict__["_readout"] = (setting[0], k, *setting[2:])
         return one
 
     def extra_repr(self) -> str:

@@ -59,13 +59,19 @@ def default_k(readout: str, n: int, sites: int) -> int:
     return min(sites, k)
 
 
-def check(readout, k, sites: int, n: int) -> tuple[str, int]:
+def check(readout, k, sites: int, n: int, members: int | None = None) -> tuple[str, int | tuple[int, ...]]:
     """(readout, K) checked, K filled in from the defaults where None: ValueError for an
-    unknown readout, TypeError or ValueError for a K that is no int in [1, sites]."""
+    unknown readout, TypeError or ValueError for a K that is no int in [1, sites]. An ensemble
+    of ``members`` members may take one K per member (a sequence of ints: a sweep of K)."""
     if readout not in READOUTS:
         raise ValueError(f"readout must be one of {', '.join(map(repr, READOUTS))}; got {readout!r}")
     if k is None:
         return readout, default_k(readout, n, sites)
+    if members is not None and isinstance(k, (list, tuple)):
+        if len(k) != members:
+            raise ValueError(f"k must be an int or one per member ({members}); got {len(k)} values")
+        ks = tuple(check(readout, x, sites, n)[1] for x in k)
+        return readout, ks[0] if len(set(ks)) == 1 else ks
     if not isinstance(k, numbers.Integral) or isinstance(k, bool):
         raise TypeError(f"k must be an int (the nearest sites of the readout); got {type(k).__name__} {k!r}")
     if not 1 <= k <= sites:
@@ -142,7 +148,7 @@ def choice(lat, readout, k) -> tuple:
     own = lat.__dict__["_readout"]
     if readout is None and k is None:
         return own[0], own[1], own[3], own[4]
-    readout, k = check(own[0] if readout is None else readout, k, lat.n_sites, lat.in_features)
+    readout, k = check(own[0] if readout is None else readout, k, lat.n_sites, lat.in_features, lat.ensemble)
     return readout, k, own[3], own[4]
 
 
@@ -156,10 +162,27 @@ def read_forward(lat, theta, u, winner, readout, k) -> Tensor | None:
     return read(lat, theta, u, how)[0]
 
 
+def _matrices(lat, theta: Tensor, readout: str, k, bandwidth: float, ridge: float) -> Tensor:
+    """:func:`matrix` of the lattice's members for θ (E|1, B, n); k an int or one per member
+    (the members of each K together)."""
+    if isinstance(k, int):
+        return matrix(lat._wE, lat._AE, theta, readout, k, bandwidth, ridge)
+    w, A = lat._wE, lat._AE
+    theta = theta.expand(w.shape[0], *theta.shape[1:])
+    parts, order = [], []
+    for K in sorted(set(k)):
+        members = [e for e, x in enumerate(k) if x == K]
+        idx = torch.tensor(members, device=w.device)
+        parts.append(matrix(w[idx], A[idx], theta[idx], readout, K, bandwidth, ridge))
+        order += members
+    out = torch.cat(parts)
+    return out[torch.tensor(order, device=w.device).argsort()]
+
+
 def read(lat, theta, u, how) -> tuple[Tensor, Tensor]:
     """(τ = A(θ) u, A(θ)) of the readout ``how`` (not the winner's), public forms."""
     readout, k, bandwidth, ridge = how
-    if k == 1:  # the winner's, exactly
+    if k == 1:  # the winner's, exactly (one K of several that is 1: the kernel's and matrix()'s own case)
         tau = lat.forward(theta, u, readout="winner")
         return tau, None
     views = lat._views()
@@ -188,8 +211,7 @@ def read(lat, theta, u, how) -> tuple[Tensor, Tensor]:
         mat = _public_matrix(lat, mat.reshape(lat._E, *batch, m, kv))
         return tau, mat
     _values({"theta": th} if uu is None else {"theta": th, "u": uu}, {})
-    flat = _flat(th)
-    mat = matrix(lat._wE, lat._AE, flat, readout, k, bandwidth, ridge)  # (E, B, m, kv)
+    mat = _matrices(lat, _flat(th), readout, k, bandwidth, ridge)  # (E, B, m, kv)
     mat = mat.reshape(lat._E, *batch, m, kv)
     if uu is None:
         return None, _public_matrix(lat, mat)
@@ -219,7 +241,8 @@ class Readouts:
         Args:
             readout: "winner" (τ = A_s u, the chapter's; the default), "blend" or "linear".
             k: its K nearest sites, an int in [1, n_sites] (None: the readout's default,
-                :func:`default_k`).
+                :func:`default_k`); for an ensemble also one int per member (a sweep of K; K = 1
+                is the winner's readout).
             learning: "winner": :meth:`observe` is the chapter's :meth:`update_`; "readout": its
                 A* of (13.5) starts from the readout's A(θ) instead of A_s (spread by h′ as usual).
             bandwidth: h / d_K of the Gaussian weights, > 0.
@@ -228,7 +251,7 @@ class Readouts:
         Returns:
             self. The setting is not part of the state dict (a run's configuration keeps it).
         """
-        readout, k = check(readout, k, self.n_sites, self.in_features)
+        readout, k = check(readout, k, self.n_sites, self.in_features, self.ensemble)
         if learning not in ("winner", "readout"):
             raise ValueError(f"learning must be 'winner' or 'readout'; got {learning!r}")
         if not (is_real(bandwidth) and 0 < bandwidth < math.inf):
