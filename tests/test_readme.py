@@ -79,3 +79,13 @@ def test_your_own_learner_example_runs(capsys, monkeypatch):
     assert trainer.lattice is None and trainer.trial == 300
     assert max(trainer.history[-1]["table_velocity_error"]) < 1e-12
     assert "[" in capsys.readouterr().out
+
+
+def test_readout_example_runs(capsys):
+    blocks = re.findall(r"```python\n(.*?)```", README, re.S)
+    code = next(b for b in blocks if 'readout="linear"' in b and "readout_matrix" not in b)
+    namespace: dict = {}
+    exec(compile(code, "README readout example", "exec"), namespace)
+    lat, theta, u = namespace["lat"], namespace["theta"], namespace["u"]
+    assert not torch.equal(lat(theta, u, readout="linear"), lat(theta, u))  # the readouts differ
+    assert capsys.readouterr().out.strip().endswith("True")
