@@ -60,13 +60,11 @@ def _state_bytes(state) -> int:
 
 
 def worker(row: str, seeds: list[int], trials: int) -> dict:
-    """One row in this process: every seed's table-error curve, µs per trial and state size."""
-    import torch
-
+    """One row in this process: every seed's table-error curve, µs per trial and state size
+    (torch on one thread while each trainer runs)."""
     from torch_ballistic.config import config_for
     from torch_ballistic.training import Trainer
 
-    torch.set_num_threads(1)
     out = {"row": row, "seeds": seeds, "curves": [], "us_per_trial": [], "state_mib": None}
     for seed in seeds:
         cfg = config_for("ballistic", seed=seed, trials=trials, figures_at=(), map_every=trials, **ROWS[row])

@@ -67,3 +67,26 @@ def test_bench_robots_reports_ratios():
     assert summary["chapter"]["loop_ratio"] == 1.0
     ur5 = summary["ur5"]
     assert ur5["loop_ratio"] == ur5["loop_us_per_trial"] / summary["chapter"]["loop_us_per_trial"] > 0
+
+
+def test_bench_learners_rows_tables_and_figure(tmp_path):
+    """Every learner's row runs on the same trials (small here) and the table and figure show them."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import bench_learners as bl
+    finally:
+        sys.path.remove(str(ROOT / "bench"))
+    results = [bl.worker(row, [0, 1], 200) for row in ("map", "map, linear readout", "lwr")]
+    for r in results:
+        assert [t for t, _ in r["curves"][0]][:3] == [0, 100, 200] and len(r["curves"]) == 2
+        assert r["us_per_trial"][0] > 0 and r["state_mib"] > 0 and r["peak_rss_mib"] > 0
+    # the same prior: the map and lwr start from the same initial state, the readout reads it otherwise
+    assert results[0]["curves"][0][0] == results[2]["curves"][0][0]
+    assert results[1]["curves"][0][0][1] != results[0]["curves"][0][0][1]
+    s = bl.summary(results[0], at=(100, 200))
+    errors = [e for t, e in results[0]["curves"][0] if t == 200] + [e for t, e in results[0]["curves"][1] if t == 200]
+    assert s["errors"][200]["min"] == min(errors) and s["errors"][200]["max"] == max(errors)
+    text = bl.table(results, at=(100, 200))
+    assert text.count("\n") == len(results) + 1 and "| map, linear readout |" in text
+    bl.figure(results, str(tmp_path / "learners.png"))
+    assert (tmp_path / "learners.png").stat().st_size > 10_000 and not list(tmp_path.glob("*.tmp.png"))
