@@ -8,11 +8,11 @@ import torch
 
 from torch_ballistic import cli
 from torch_ballistic.checkpoints import load_checkpoint, save_checkpoint
-from torch_ballistic.trials import initial_map
 from torch_ballistic.lwr import LWRLearner, build
 from torch_ballistic.rule import SKIP_THRESHOLD
 from torch_ballistic.tasks import Ballistic, Compliant
 from torch_ballistic.training import Trainer, config_for
+from torch_ballistic.trials import initial_map
 
 F64 = torch.float64
 

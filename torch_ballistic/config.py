@@ -76,10 +76,10 @@ class TrainConfig:
     readout: str = "winner"  # the map's command: "winner" (τ = A_s u, 13.4), "blend" or "linear" (docs/science.md §11)
     readout_k: int = 0  # K nearest sites of the blend or linear readout (0: the readout's default)
     readout_learning: str = "winner"  # the A* of (13.5): from A_s ("winner", the chapter's) or the readout's A(θ)
-    mlp_width: int = 64  # --learner mlp: hidden units per layer
-    mlp_depth: int = 2  # hidden layers
-    mlp_lr: float = 1e-3  # Adam's learning rate
-    mlp_batch: int = 64  # trials of the replay buffer per Adam step
+    mlp_width: int = 32  # --learner mlp: hidden units per layer
+    mlp_depth: int = 1  # hidden layers
+    mlp_lr: float = 3e-3  # Adam's learning rate
+    mlp_batch: int = 128  # trials of the replay buffer per Adam step
     lwr_k: int = 64  # --learner lwr: nearest stored trials of a query (bench/tune_lwr.py chose these four)
     lwr_bandwidth: float = 0.25  # Gaussian weights' width, relative to the k-th neighbour's distance
     lwr_ridge: float = 0.0  # ridge toward the prior's matrix, relative to the weights' total (0: a √ε floor only)
