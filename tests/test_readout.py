@@ -271,3 +271,24 @@ def test_k_is_swept_in_one_ensemble():
         config_for("ballistic", sweep=(("readout_k", (1, 12)),))
     with pytest.raises(ValueError, match=r"'readout_k' must be ints in \[0, 48\]"):
         config_for("ballistic", shape=(6, 8), readout="blend", sweep=(("readout_k", (1, 2.5)),))
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--learner", "xyz"], "learner must be one of 'map', 'kohonen', 'mlp', 'lwr', got 'xyz'"),
+        (["--readout", "cubic"], "readout must be one of 'winner', 'blend', 'linear', got 'cubic'"),
+        (["--readout", "linear", "--set", "readout_k=400"], "readout_k must be an int in [0, 360]"),
+        (["--learner", "lwr", "--readout", "linear"], "readout must be 'winner' for learner 'lwr'"),
+        (["--sweep", "readout_k=1,8"], "sweep: readout_k is the K of the blend or linear readout"),
+    ],
+)
+def test_bad_learner_and_readout_options_exit_2_with_one_line(argv, message, capsys, tmp_path):
+    from torch_ballistic import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main([*argv, "--logdir", str(tmp_path), "--no-progress"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not any(tmp_path.iterdir())

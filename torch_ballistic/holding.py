@@ -26,8 +26,8 @@ class Holding:
         """The learned holding torque g_s of the winning site [N·m] (docs/science.md §7).
 
         Args:
-            theta: joint configurations θ [rad], as for :meth:`winner`.
-            winner: optionally their winners, as :meth:`winner` returns them.
+            theta: joint configurations θ [rad], as for :meth:`~torch_ballistic.lattice.ExtendedKohonenMap.winner`.
+            winner: optionally their winners, as ``winner()`` returns them.
 
         Returns:
             g_s: (..., out_features) for a single lattice, (..., E, out_features) for an ensemble.
@@ -58,12 +58,14 @@ class Holding:
         turns the drift into the torque missing (this project's rule). w and A are not changed.
 
         Args:
-            theta: the trial's configuration θ [rad], one per member as for :meth:`update_`.
+            theta: the trial's configuration θ [rad], one per member as for
+                :meth:`~torch_ballistic.lattice.ExtendedKohonenMap.update_`.
             drift: the drift v_h [m/s], likewise with velocity_features.
             hold_time: T_h > 0 [s], a python number.
             eps_out, sigma_out: ε′, σ′ ≥ 0, python numbers (or, for an ensemble, tensors of
                 shape (E,)).
-            validate, winner: as for :meth:`update_`. Nothing is written unless every check passes.
+            validate, winner: as for :meth:`~torch_ballistic.lattice.ExtendedKohonenMap.update_`.
+                Nothing is written unless every check passes.
         """
         if not is_real(hold_time) or not 0 < hold_time < math.inf:  # comparisons only: traceable
             raise ValueError(f"hold_time must be a finite number > 0 [s]; got {hold_time!r}")

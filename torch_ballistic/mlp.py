@@ -344,7 +344,7 @@ class MLPLearner:
 
     def minibatch(self) -> tuple[Tensor, Tensor]:
         """The next update's (indices (E, B') into the memory, weights (E, B', 1): 2/count where drawn, 0 else),
-        B' the batch padded (:meth:`_padded`); draws from the members' generators. The tensors are the
+        B' the batch padded (``_padded``); draws from the members' generators. The tensors are the
         learner's own, overwritten by the next call."""
         E, B, C = self.ensemble, self.batch, self.capacity
         stored = [min(s, C) for s in self.seen]

@@ -19,7 +19,8 @@ K = 1 is the winner's readout, exactly (the nearest site, ties to the lowest ind
 Every function here works member first on an ensemble, like :mod:`torch_ballistic.rule`:
 w (E, R, n), A (E, R, m, k), θ (E|1, B, n). They are plain torch operations, batched and
 differentiable in θ, w and A (the choice of the K sites is piecewise constant); the numba
-kernel ``readout`` of :mod:`torch_ballistic._kernels` computes the same on the CPU.
+kernel ``readout_forward`` (``torch_ballistic._kernels``, behind :mod:`torch_ballistic.compiled`)
+computes the same on the CPU.
 """
 
 from __future__ import annotations
