@@ -530,8 +530,10 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
         purge_step=trainer.trial + 1 if args.resume else None,
     )
+    what = f"lattice(s) of {config.shape}" if trainer.lattice is not None else f"learner(s) {config.learner!r}"
+    readout = f", readout {config.readout!r}" if config.readout != "winner" else ""
     _say(
-        f"torch_ballistic: preset {config.preset!r}, {config.ensemble} lattice(s) of {config.shape}, "
+        f"torch_ballistic: preset {config.preset!r}, {config.ensemble} {what}{readout}, "
         f"{config.trials} trials, {config.dtype} on {config.device}\nrun folder: {run_dir}",
         flush=True,
     )
