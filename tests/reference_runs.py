@@ -1,10 +1,16 @@
 """Short runs of every preset, a sweep, the plants and a robot, fingerprinted bit for bit.
 
-``tests/data/reference_runs.json`` holds the fingerprints of these runs as the library computed
-them before its layout changed (module layout, plant protocol, learner seam): the final
-buffers of the lattice and every series of the evaluation history, as SHA-256 digests of their
-bytes, with a few plain numbers to read when a digest differs. ``test_reference_runs.py``
-runs them again and compares, on the compiled and on the torch execution of the rule.
+``tests/data/reference_runs.json`` holds the fingerprints of these runs: the final buffers of
+the lattice and every series of the evaluation history, as SHA-256 digests of their bytes, with
+a few plain numbers to read when a digest differs. ``test_reference_runs.py`` runs them again
+and compares, on the compiled and on the torch execution of the rule. They were computed before
+the library's layout changed (module layout, plant protocol, learner seam), and re-recorded once
+since, on 2026-12-17, when the impulse plant's linear form P = J M⁻¹ moved to the compiled
+physics (:mod:`torch_ballistic.fastphysics`): measured before re-recording, the runs on the
+impulse plant moved by at most 1e-15 (relative, final buffers and every history series) in
+float64 and 2.5e-7 in float32, the printed digits not at all, and every other run kept its bits
+(``test_the_compiled_physics_moves_the_runs_by_rounding_only`` keeps checking the float64
+bound); the table measure's series joined the fingerprints then.
 
 Regenerate (only when a change of results is intended and explained)::
 

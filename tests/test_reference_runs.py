@@ -1,8 +1,9 @@
 """Every preset, a sweep, each plant and a robot give the same bits as the stored reference.
 
 The reference (``tests/data/reference_runs.json``, see ``reference_runs.py``) was computed
-before the library's layout changed; the final lattice buffers and every series of the
-evaluation history that it holds must come out bit for bit, on both executions of the rule.
+before the library's layout changed (and re-recorded once, for the compiled physics: see there);
+the final lattice buffers and every series of the evaluation history that it holds must come out
+bit for bit, on both executions of the rule.
 """
 
 from __future__ import annotations
@@ -35,3 +36,25 @@ def test_run_is_bit_identical_to_the_stored_reference(name, path):
     assert got["numbers"]["trial"] == stored["numbers"]["trial"]
     differ = sorted(k for k in stored if k != "numbers" and got.get(k) != stored[k])
     assert not differ, (differ, got["numbers"], stored["numbers"])
+
+
+@pytest.mark.parametrize("name", ["ballistic", pytest.param("ur5", marks=pytest.mark.slow)])
+def test_the_compiled_physics_moves_the_runs_by_rounding_only(name, monkeypatch):
+    """The impulse plant's P from the compiled physics or from the arm's torch operations: the
+    same run to 1e-12 (relative; our measurement when the reference was re-recorded: ≤ 1e-15)."""
+    import torch
+
+    from torch_ballistic import fastphysics
+
+    if not fastphysics.available():
+        pytest.skip(f"the compiled physics is unavailable: {fastphysics.unavailable_reason()}")
+    fast = run(name, True)
+    monkeypatch.setattr(fastphysics, "applies", lambda theta: False)
+    slow = run(name, True)
+    for key in ("w", "A"):
+        a, b = getattr(fast.lattice, key), getattr(slow.lattice, key)
+        assert float((a - b).abs().max()) <= 1e-12 * float(b.abs().max())
+    assert not torch.equal(fast.lattice.A, slow.lattice.A)  # two computations indeed
+    for h_fast, h_slow in zip(fast.history, slow.history, strict=True):
+        for key in ("velocity_error", "table_velocity_error", "site_error_max"):
+            assert h_fast[key] == pytest.approx(h_slow[key], rel=1e-12, abs=0)

@@ -93,7 +93,7 @@ def test_an_exception_inside_a_block_leaves_the_trainer_consistent(monkeypatch):
     cfg = small(trials=700, eval_every=100, block=320)
     full = Trainer(cfg).run()
     tr = Trainer(cfg)
-    real = tr.arm.pulse_matrix
+    real = tr.plant.linear  # the block's physics reads the plant's linear form
     calls = {"n": 0}
 
     def flaky(theta):
@@ -102,7 +102,7 @@ def test_an_exception_inside_a_block_leaves_the_trainer_consistent(monkeypatch):
             raise KeyboardInterrupt
         return real(theta)
 
-    monkeypatch.setattr(tr.arm, "pulse_matrix", flaky)
+    monkeypatch.setattr(tr.plant, "linear", flaky)
     with pytest.raises(KeyboardInterrupt):
         tr.run()
     assert tr.trial == 320

@@ -54,6 +54,8 @@ from .chain import Chain
 __all__ = [
     "ChainArrays",
     "PARALLEL_MIN_BATCH",
+    "applies",
+    "arm_pulse_matrix",
     "available",
     "chain_arrays",
     "frames",
@@ -498,3 +500,29 @@ def frames(chain: Chain | ChainArrays, theta: torch.Tensor) -> tuple[torch.Tenso
     if failed:
         _raise_status(K, status, th, "theta", "frames")
     return _tensor(R, (F,), dtype), _tensor(o, (F,), dtype)
+
+
+def applies(theta) -> bool:
+    """Whether the compiled physics may compute at θ in place of the torch operations: a float CPU
+    tensor with no gradient to track, outside torch.compile and torch.func transforms, with the
+    kernels available (``TORCH_BALLISTIC_NO_COMPILE=1`` switches them off)."""
+    from ._inputs import _tracing
+
+    if not isinstance(theta, torch.Tensor) or theta.device.type != "cpu":
+        return False
+    if theta.dtype not in (torch.float32, torch.float64) or (theta.requires_grad and torch.is_grad_enabled()):
+        return False
+    return not _tracing() and available()
+
+
+def arm_pulse_matrix(arm, theta: torch.Tensor) -> torch.Tensor:
+    """P(θ) = J M⁻¹ of ``arm`` (..., 3, n): by the kernels where they apply (:func:`applies`; the
+    same to ~1e-15 relative), else, or where they refuse θ (not finite, a singular M), by the arm's
+    torch operations (``arm.pulse_matrix``), which compute or refuse it as they always did. What the
+    impulse plant's linear form, and so a run's block physics, uses."""
+    if applies(theta):
+        try:
+            return pulse_matrix(arm.chain, theta)
+        except (ValueError, torch.linalg.LinAlgError):
+            pass
+    return arm.pulse_matrix(theta)

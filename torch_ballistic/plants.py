@@ -54,6 +54,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from . import fastphysics
 from .arm import Arm
 
 __all__ = [
@@ -244,8 +245,8 @@ class ImpulsePlant(_Base):
         super().__init__(arm, pulse_duration, hold_time, sensor_noise, generator)
 
     def linear(self, theta: Tensor) -> tuple[Tensor, None]:
-        """(P, None): P(θ) = J M⁻¹ (..., 3, n), v = P τ."""
-        return self.arm.pulse_matrix(theta), None
+        """(P, None): P(θ) = J M⁻¹ (..., 3, n), v = P τ (:func:`torch_ballistic.fastphysics.arm_pulse_matrix`)."""
+        return fastphysics.arm_pulse_matrix(self.arm, theta), None
 
     def _pulse(self, th, ta, hold):
         return self.arm.pulse_response(th, ta)
