@@ -30,6 +30,8 @@ import math
 import numpy as np
 from numba import njit
 
+from ._kernels import all_finite
+
 jit = njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
 
 OK = 0
@@ -348,11 +350,7 @@ def physics_range(
     failed = 0
     for b in range(lo, hi):
         th = theta[b]
-        finite = True
-        for j in range(n):
-            if not math.isfinite(th[j]):
-                finite = False
-        if not finite:
+        if not all_finite(th):
             status[b] = BAD_THETA
             failed += 1
             continue
@@ -405,7 +403,6 @@ def physics_range(
 def frames_range(theta, lo, hi, origin_rot, origin_pos, frame_dof, revolute, axes, R_out, o_out, status):
     """Forward kinematics of configurations lo … hi−1 of theta (B, n): R_out (F, B, 3, 3), o_out (F, B, 3)."""
     F = origin_rot.shape[0]
-    n = axes.shape[0]
     R = np.empty((F, 3, 3))
     o = np.empty((F, 3))
     rot = np.empty((3, 3))
@@ -414,11 +411,7 @@ def frames_range(theta, lo, hi, origin_rot, origin_pos, frame_dof, revolute, axe
     failed = 0
     for b in range(lo, hi):
         th = theta[b]
-        finite = True
-        for j in range(n):
-            if not math.isfinite(th[j]):
-                finite = False
-        if not finite:
+        if not all_finite(th):
             status[b] = BAD_THETA
             failed += 1
             continue

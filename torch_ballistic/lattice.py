@@ -122,7 +122,7 @@ class ExtendedKohonenMap(_readout.Readouts, _holding.Holding, nn.Module):
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise TypeError(f"dtype must be a floating torch.dtype; got {dtype!r}")
         self.compiled = compiled
-        self.__dict__["_readout"] = ("winner", 1, "winner", _readout.BANDWIDTH, _readout.RIDGE)
+        self.__dict__["_readout"] = _readout.Setting()
         self.shape = tuple(int(n) for n in shape)
         self.in_features, self.out_features, self.velocity_features = map(int, features.values())
         self.ensemble = None if ensemble is None else int(ensemble)
@@ -178,8 +178,9 @@ class ExtendedKohonenMap(_readout.Readouts, _holding.Holding, nn.Module):
         for name in ("w", "A", "g"):
             one._buffers[name].copy_(self._members(name)[int(k)])
         setting = self.__dict__["_readout"]
-        k = setting[1] if isinstance(setting[1], int) else setting[1][int(k)]  # a sweep's K: the member's own
-        one.__dict__["_readout"] = (setting[0], k, *setting[2:])
+        if not isinstance(setting.k, int):  # a sweep's K: the member's own
+            setting = setting._replace(k=setting.k[int(k)])
+        one.__dict__["_readout"] = setting
         return one
 
     def extra_repr(self) -> str:
@@ -255,7 +256,7 @@ class ExtendedKohonenMap(_readout.Readouts, _holding.Holding, nn.Module):
             τ = A_s u [N·m·s]: (..., out_features) for a single lattice, (..., E, out_features)
             for an ensemble.
         """
-        if readout is not None or k is not None or self.__dict__["_readout"][0] != "winner":
+        if readout is not None or k is not None or self.__dict__["_readout"].readout != "winner":
             if (tau := _readout.read_forward(self, theta, u, winner, readout, k)) is not None:
                 return tau
         views = self._views()

@@ -36,15 +36,8 @@ def kohonen(config, arm, table, task, *, compiled: bool | None = None) -> Extend
     lattice = initial_map(config, arm, table, task, compiled=compiled)
     if config.readout == "winner" and config.readout_learning == "winner":
         return lattice
-    ks = [int(k) or None for k in config.member_values("readout_k")]  # per member where a sweep makes them differ
-    k = ks[0] if len(set(ks)) == 1 or lattice.ensemble is None else [x or _default(config, arm, lattice) for x in ks]
-    return lattice.set_readout_(config.readout, k, learning=config.readout_learning)
-
-
-def _default(config, arm, lattice) -> int:
-    from .readout import default_k
-
-    return default_k(config.readout, arm.n_joints, lattice.n_sites)
+    ks = [int(k) or None for k in config.member_values("readout_k")]  # one per member (None: the default)
+    return lattice.set_readout_(config.readout, ks, learning=config.readout_learning)
 
 
 def mlp(config, arm, table, task, *, compiled: bool | None = None):

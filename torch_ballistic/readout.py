@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import numbers
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -38,7 +39,8 @@ from ._checks import broadcasts, check_values, is_real
 from ._inputs import _at, _batch, _flat, _public, _public_matrix, _ready, _search, _values
 from .compiled import to_numpy
 
-__all__ = ["READOUTS", "DEFAULT_K", "BANDWIDTH", "RIDGE", "default_k", "check", "nearest", "weights", "matrix"]
+__all__ = ["READOUTS", "DEFAULT_K", "BANDWIDTH", "RIDGE", "Setting", "default_k", "check", "nearest", "weights",
+           "matrix"]  # fmt: skip
 
 READOUTS = ("winner", "blend", "linear")
 """The readouts, by name."""
@@ -52,6 +54,16 @@ RIDGE = 1e-4
 DEFAULT_K = {"winner": "1", "blend": "2n", "linear": "4(n + 1)"}
 """K of each readout when none is given, for configurations of n joints (:func:`default_k`;
 chosen on seeds 100–102 for n = 3, docs/science.md §11)."""
+
+
+class Setting(NamedTuple):
+    """A lattice's readout: what :meth:`Readouts.set_readout_` chose."""
+
+    readout: str = "winner"
+    k: int | tuple[int, ...] = 1  # K, or one per member (a sweep of K)
+    learning: str = "winner"  # where observe() takes A* (13.5) from: "winner" or "readout"
+    bandwidth: float = BANDWIDTH
+    ridge: float = RIDGE
 
 
 def default_k(readout: str, n: int, sites: int) -> int:
@@ -148,9 +160,9 @@ def choice(lat, readout, k) -> tuple:
     """(readout, K, bandwidth, ridge) of a call: the given ones, else the lattice's."""
     own = lat.__dict__["_readout"]
     if readout is None and k is None:
-        return own[0], own[1], own[3], own[4]
-    readout, k = check(own[0] if readout is None else readout, k, lat.n_sites, lat.in_features, lat.ensemble)
-    return readout, k, own[3], own[4]
+        return own.readout, own.k, own.bandwidth, own.ridge
+    readout, k = check(own.readout if readout is None else readout, k, lat.n_sites, lat.in_features, lat.ensemble)
+    return readout, k, own.bandwidth, own.ridge
 
 
 def read_forward(lat, theta, u, winner, readout, k) -> Tensor | None:
@@ -227,10 +239,10 @@ class Readouts:
     """The readout methods of :class:`~torch_ballistic.lattice.ExtendedKohonenMap` (a mixin:
     the lattice keeps its setting in ``__dict__["_readout"]``)."""
 
-    readout = property(lambda self: self.__dict__["_readout"][0],
+    readout = property(lambda self: self.__dict__["_readout"].readout,
                        doc="The readout that :meth:`forward` uses by default (:meth:`set_readout_`).")  # fmt: skip
-    readout_k = property(lambda self: self.__dict__["_readout"][1], doc="Its K nearest sites.")
-    readout_learning = property(lambda self: self.__dict__["_readout"][2],
+    readout_k = property(lambda self: self.__dict__["_readout"].k, doc="Its K nearest sites.")
+    readout_learning = property(lambda self: self.__dict__["_readout"].learning,
                                 doc="Where :meth:`observe` takes A* (13.5) from: 'winner' or 'readout'.")  # fmt: skip
 
     def set_readout_(self, readout: str = "winner", k: int | None = None, *, learning: str = "winner",
@@ -259,7 +271,7 @@ class Readouts:
             raise ValueError(f"bandwidth must be a finite number > 0 (h / d_K); got {bandwidth!r}")
         if not (is_real(ridge) and 0 <= ridge < math.inf):
             raise ValueError(f"ridge must be a finite number >= 0; got {ridge!r}")
-        self.__dict__["_readout"] = (readout, k, learning, float(bandwidth), float(ridge))
+        self.__dict__["_readout"] = Setting(readout, k, learning, float(bandwidth), float(ridge))
         return self
 
     def readout_matrix(self, theta: Tensor, *, readout: str | None = None, k: int | None = None) -> Tensor:
@@ -286,7 +298,7 @@ class Readouts:
     def observe(self, theta: Tensor, u: Tensor, tau: Tensor, v: Tensor, **par) -> Tensor:
         """A trial's update as a trainer calls it: :meth:`update_` (the chapter's), or with
         :meth:`set_readout_`'s ``learning="readout"`` its A* from the readout's A(θ)."""
-        if self.__dict__["_readout"][2] == "winner":
+        if self.__dict__["_readout"].learning == "winner":
             return self.update_(theta, u, tau, v, **par)
         th = theta.detach()
         return self.update_(theta, u, tau, v, matrix=self.readout_matrix(th), **par)

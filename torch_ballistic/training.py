@@ -569,9 +569,7 @@ def _block_data(tr: Trainer) -> dict[str, torch.Tensor]:
     # the plant's linear form at each trial's θ, where the stretch is fused or the task reads it so
     # (a learner that runs no fused stretch reads a linear, noiseless plant through it too: the
     # physics of the block in one batched call, as the fused stretch has it)
-    linear = (tr.linear or tr.task.linear_readings or tr.task.fused_on(tr.plant)) and callable(
-        getattr(tr.plant, "linear", None)
-    )
+    linear = (tr.task.linear_readings or tr.task.fused_on(tr.plant)) and callable(getattr(tr.plant, "linear", None))
     P = c = None
     group = max(1, ARM_BATCH // N)  # members per batched call, bounding memory
     for e0 in range(0, E, group):
