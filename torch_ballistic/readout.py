@@ -57,7 +57,7 @@ chosen on seeds 100–102 for n = 3, docs/science.md §11)."""
 
 
 class Setting(NamedTuple):
-    """A lattice's readout: what :meth:`Readouts.set_readout_` chose."""
+    """A lattice's readout: what :meth:`~torch_ballistic.lattice.ExtendedKohonenMap.set_readout_` chose."""
 
     readout: str = "winner"
     k: int | tuple[int, ...] = 1  # K, or one per member (a sweep of K)
