@@ -10,7 +10,11 @@ physics (:mod:`torch_ballistic.fastphysics`): measured before re-recording, the 
 impulse plant moved by at most 1e-15 (relative, final buffers and every history series) in
 float64 and 2.5e-7 in float32, the printed digits not at all, and every other run kept its bits
 (``test_the_compiled_physics_moves_the_runs_by_rounding_only`` keeps checking the float64
-bound); the table measure's series joined the fingerprints then.
+bound); the table measure's series joined the fingerprints then. That series was re-recorded
+alone once more, the same day, when the table measure came to sum each member's errors along
+a row of its own (so that a member of an ensemble measures as its single run, which a run in
+chunks on a cluster needs): it moved by at most 3.4e-16 relative in float64 and 1.7e-7 in
+float32; nothing else moved.
 
 Regenerate (only when a change of results is intended and explained)::
 

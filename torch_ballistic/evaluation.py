@@ -42,15 +42,17 @@ def table_velocity_error(learner, theta: Tensor, P: Tensor, ensemble: int,
     B, D, n = theta.shape[0], u.shape[0], theta.shape[-1]
     sites = int(getattr(learner, "n_sites", 1))
     chunk = max(1, _ELEMENTS // (D * E * sites))  # configurations per call, bounding its memory
-    total = torch.zeros(E, dtype=theta.dtype, device=theta.device)
+    per_point = torch.empty(E, B, dtype=theta.dtype, device=theta.device)
     for b0 in range(0, B, chunk):
         b1 = min(B, b0 + chunk)
         th = theta[b0:b1, None, None, :].expand(b1 - b0, D, E, n)
         uu = u[None, :, None, :].expand(b1 - b0, D, E, 3)
         tau = learner.act(th.reshape(-1, E, n), uu.reshape(-1, E, 3)).reshape(b1 - b0, D, E, n)
         v = (P[b0:b1, None, None] @ tau.unsqueeze(-1)).squeeze(-1)  # (b, D, E, 3)
-        total += (v - uu).norm(dim=-1).sum(dim=(0, 1))
-    return total / (B * D)
+        # summed along contiguous rows of a member, so that a member's sum does not depend on the
+        # ensemble's size or the chunks: a member of an ensemble measures as its single run
+        per_point[:, b0:b1] = (v - uu).norm(dim=-1).permute(2, 0, 1).contiguous().sum(-1)
+    return per_point.sum(-1) / (B * D)
 
 
 def _table(trainer) -> tuple[Tensor, Tensor]:
