@@ -41,6 +41,8 @@ COMMAND_DEFAULTS: dict[str, Any] = {
     "save_png": False,
     "no_progress": False,
     "threads": None,
+    "cluster": None,
+    "chunk": None,
 }
 """The values of the options that are not configuration fields, where they are not given."""
 
@@ -179,6 +181,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="PATH", help="continue from a checkpoint.pt")
     p.add_argument("--save-png", action="store_true", help="also save the figures as PNG in the run folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--cluster",
+        metavar="ADDRESS",
+        help='run the ensemble\'s members as Ray tasks (the extra: pip install -e ".[ray]"): ray starts a local '
+        "Ray instance with a worker per CPU; auto joins the cluster of RAY_ADDRESS; ray://HOST:PORT (Ray Client) "
+        "or HOST:PORT joins a running cluster. The same numbers as without it, bit for bit",
+    )
+    p.add_argument(
+        "--chunk",
+        type=int,
+        metavar="N",
+        help="with --cluster: members per Ray task at most (default: about two tasks per worker)",
+    )
     p.add_argument(
         "--threads",
         type=int,
@@ -382,6 +397,12 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
         parser.error(f"--threads must be in 1 … {most} (4 per CPU of this machine), got {args.threads}")
     if not args.logdir.strip():
         parser.error("--logdir needs a folder, got an empty path")
+    if args.chunk is not None and args.cluster is None:
+        parser.error("--chunk sets the members of a Ray task: it needs --cluster")
+    if args.chunk is not None and args.chunk < 1:
+        parser.error(f"--chunk must be >= 1 (members per task), got {args.chunk}")
+    if args.cluster is not None and not args.cluster.strip():
+        parser.error("--cluster needs an address: ray, auto, ray://HOST:PORT or HOST:PORT")
     try:
         return _run(parser, args, t_main, startup, started)
     except RunFolderError as exc:
@@ -414,6 +435,20 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
     old = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_STATUS}
     try:
         try:
+            if args.cluster is not None:
+                if args.resume is None:
+                    _config(parser, args)  # bad options are refused before Ray starts
+                from . import cluster
+
+                t_ray = time.perf_counter()
+                try:
+                    phase["ray_started"] = cluster.connect(args.cluster)
+                except cluster.ClusterError as exc:
+                    print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+                    return 2
+                for sig in _SIGNAL_STATUS:  # ray.init installs a SIGTERM handler of its own
+                    signal.signal(sig, on_signal)
+                args.ray_seconds = time.perf_counter() - t_ray
             trainer, run_dir = _start(parser, args, phase)
         except _Interrupted as exc:
             name = signal.Signals(exc.signum).name
@@ -422,9 +457,19 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
         finally:
             phase["setup"] = False
         phase["trainer"] = trainer
+        if args.cluster is not None:
+            from .cluster import RayRunner
+
+            phase["runner"] = RayRunner(trainer, chunk=args.chunk)
         return _train(args, trainer, run_dir, received, t_main, phase["t_imported"], startup, started, tqdm,
-                      TensorBoardLogger)  # fmt: skip
+                      TensorBoardLogger, phase.get("runner"))  # fmt: skip
     finally:
+        if phase.get("runner") is not None:
+            phase["runner"].close()
+        if "ray_started" in phase:
+            from . import cluster
+
+            cluster.disconnect(phase["ray_started"])
         if phase.get("lock") is not None:  # the run folder's, taken in _start
             phase["lock"].release()
         for sig, handler in old.items():
@@ -500,21 +545,23 @@ def _set_threads(args, config: TrainConfig, phase: dict) -> None:
         torch.set_num_threads(threads)
 
 
-def _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger) -> int:
+def _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger,
+           runner=None) -> int:  # fmt: skip
     t_ready = time.perf_counter()
     return _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
-                      TensorBoardLogger)  # fmt: skip
+                      TensorBoardLogger, runner)  # fmt: skip
 
 
 def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
-               TensorBoardLogger) -> int:  # fmt: skip
+               TensorBoardLogger, runner=None) -> int:  # fmt: skip
     config = trainer.config
     if trainer.trial >= config.trials and not trainer._pending_eval:
         save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), trainer)  # the same state, under this run's id
         _say(f"the run in {run_dir} is complete ({trainer.trial} of {config.trials} trials); nothing to do")
         return 0
     kernels_s = 0.0
-    if config.device == "cpu" and trainer.lattice is not None and trainer.lattice.compiled is not False:
+    lattice = trainer.lattice
+    if runner is None and config.device == "cpu" and lattice is not None and lattice.compiled is not False:
         trainer.interruptible = True  # loading (or compiling) the kernels may be abandoned: nothing ran yet
         try:
             kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)
@@ -537,9 +584,16 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         f"{config.trials} trials, {config.dtype} on {config.device}\nrun folder: {run_dir}",
         flush=True,
     )
-
+    if runner is not None:
+        _say(f"on Ray: {len(runner.chunks)} tasks of up to {max(runner.sizes)} member(s) at a time, on "
+             f"{runner.workers} CPU(s)", flush=True)  # fmt: skip
+    scale = 1 if runner is None else config.ensemble  # the bar counts member-trials on a cluster
     bar = tqdm(
-        total=config.trials, initial=trainer.trial, unit="trial", disable=args.no_progress or None, dynamic_ncols=True
+        total=config.trials * scale,
+        initial=trainer.trial * scale,
+        unit="trial" if runner is None else "member-trial",
+        disable=args.no_progress or None,
+        dynamic_ncols=True,
     )
     closed = False
     try:
@@ -555,9 +609,19 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         while trainer.trial < config.trials and not received:
             until = config.trials if not every else min(config.trials, (trainer.trial // every + 1) * every)
             try:
-                trainer.run(until=until, callback=logger, progress=bar, should_stop=should_stop)
+                (runner or trainer).run(until=until, callback=logger, progress=bar, should_stop=should_stop)
             except _Interrupted:
                 break  # physics or an evaluation abandoned, the trainer unchanged: checkpoint below
+            except Exception as exc:
+                if runner is None or type(exc).__name__ != "ClusterError":
+                    raise
+                bar.close()
+                save_checkpoint(ckpt, trainer)  # every member at the last evaluation all of them passed
+                closed = True
+                logger.close(trainer)
+                print(f"{_prog()}: error: {exc}; checkpoint of trial {trainer.trial} written to {ckpt} (continue "
+                      f"with: python train.py --resume {ckpt} --cluster {args.cluster})", file=sys.stderr)  # fmt: skip
+                return 1
             due = clock_due()
             if (every and trainer.trial % every == 0 or due) and trainer.trial < config.trials and not received:
                 save_checkpoint(ckpt, trainer)
@@ -596,6 +660,11 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         ("evaluation on the plant", tm.plant_evaluation if trainer.plant.simulated else None),
         ("logging and figures", tm.logging),
     ]
+    if runner is not None:  # the driver: Ray's start and the set-up, waiting for the workers, merging their states
+        ray_s = getattr(args, "ray_seconds", 0.0)
+        parts = [*parts[:1], ("imports", parts[1][1] - ray_s), ("Ray start-up", ray_s), parts[2],
+                 ("waiting for the workers", runner.waiting), ("merging states", runner.merging),
+                 parts[-1]]  # fmt: skip
     parts = [(name, x) for name, x in parts if x is not None]
     total = (now - started if started is not None else now - t_main) + (startup or 0.0)
     parts.append(("other", max(0.0, total - sum(x for _, x in parts))))

@@ -1,0 +1,206 @@
+"""Sweeps on a Ray cluster (``train.py --cluster``): a local Ray instance of 2 CPUs runs the
+members as tasks, and the run equals the one-process run bit for bit: with the default chunks,
+with one member per task, with a worker killed mid-run, and interrupted and resumed (on Ray or
+locally). Bad addresses and a missing Ray are one line; without ``--cluster`` Ray is not imported."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from helpers import events
+from test_chunks import assert_same
+
+import train
+from torch_ballistic import cluster
+from torch_ballistic.checkpoints import read_checkpoint
+
+ray = pytest.importorskip("ray", reason="the optional extra 'ray' (pip install -e \".[ray]\")")
+
+pytestmark = pytest.mark.slow  # Ray's start-up and its worker processes take seconds
+
+# the gravity preset's sweep of the issue, small: 3 settings × 2 seeds on the MuJoCo plant
+SWEEP = ["--preset", "gravity", "--sweep", "sigma_out_i=0.5,1,2", "--seeds", "2", "--trials", "120",
+         "--eval-every", "40", "--set", "shape=(6,8)", "--set", "block=64", "--set", "plant_directions=2",
+         "--set", "figures_at=()", "--no-progress"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray instance of 2 CPUs for the module (``--cluster ray`` uses a running one)."""
+    before = signal.getsignal(signal.SIGTERM)
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level="ERROR", log_to_driver=False)
+    signal.signal(signal.SIGTERM, before)  # ray.init installs its own
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    """The sweep run in one process: its folder."""
+    logdir = tmp_path_factory.mktemp("local")
+    assert train.main([*SWEEP, "--logdir", str(logdir), "--name", "run"]) == 0
+    return logdir / "run"
+
+
+def final_state(folder: Path) -> dict:
+    state = read_checkpoint(folder / "checkpoint.pt")
+    state.pop("run_id")
+    return state
+
+
+def scalars(folder: Path) -> dict:
+    """Every scalar of every member's, setting's and the sweep's events: {(run, tag): [(step, value)]}."""
+    out = {}
+    for path in sorted({p.parent for p in folder.rglob("events.out.tfevents.*")}):
+        acc = events(path)
+        for tag in acc.Tags()["scalars"]:
+            out[(str(path.relative_to(folder)), tag)] = [(e.step, e.value) for e in acc.Scalars(tag)]
+    return out
+
+
+def assert_same_run(got: Path, want: Path) -> None:
+    assert_same(final_state(want), final_state(got))
+    a, b = scalars(want), scalars(got)
+    assert a.keys() == b.keys() and len(a) > 50
+    assert a == b
+    final = [s[-1] for (run, tag), s in a.items() if tag == "eval/plant_velocity_error" and run.endswith("seed1")]
+    assert len(final) == 3  # three settings' second seeds, measured on the plant
+
+
+@pytest.mark.parametrize("chunk", [None, 1])
+def test_a_run_on_ray_equals_the_local_run(local_ray, local_run, tmp_path, chunk, capsys):
+    pids = []
+    argv = [*SWEEP, "--logdir", str(tmp_path), "--name", "run", "--cluster", "ray"]
+    argv += [] if chunk is None else ["--chunk", str(chunk)]
+    cluster_hook = cluster.ON_RESULT
+    cluster.ON_RESULT = lambda report: pids.append(report["pid"])
+    try:
+        assert train.main(argv) == 0
+    finally:
+        cluster.ON_RESULT = cluster_hook
+    out = capsys.readouterr().out
+    assert f"on Ray: {3 if chunk is None else 6} tasks of up to {2 if chunk is None else 1} member(s)" in out
+    assert os.getpid() not in pids and len(pids) == (3 if chunk is None else 6) * 3  # 3 stretches per chunk
+    assert_same_run(tmp_path / "run", local_run)
+
+
+def test_a_worker_killed_mid_run_is_retried_and_the_run_is_the_same(local_ray, local_run, tmp_path, monkeypatch):
+    reports, killed = [], []
+
+    def kill_the_first_worker(report):
+        reports.append(report)
+        if not killed:  # the worker that just reported takes the next task at once: kill it
+            os.kill(report["pid"], signal.SIGKILL)
+            killed.append(report["pid"])
+
+    monkeypatch.setattr(cluster, "ON_RESULT", kill_the_first_worker)
+    assert train.main([*SWEEP, "--logdir", str(tmp_path), "--name", "run", "--cluster", "ray"]) == 0
+    later = {r["pid"] for r in reports[1:]}
+    assert killed[0] not in later  # it is gone, and other workers ran the rest
+    assert len(reports) == 9
+    assert_same_run(tmp_path / "run", local_run)
+
+
+def test_the_driver_interrupted_checkpoints_every_member_and_resumes_on_ray_or_locally(
+    local_ray, local_run, tmp_path, monkeypatch, capsys
+):
+    at_80 = []
+
+    def interrupt(report):  # Ctrl-C once every chunk has reached trial 80
+        at_80.extend([report["chunk"]] * (report["trial"] == 80))
+        if len(at_80) == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(cluster, "ON_RESULT", interrupt)
+    assert train.main([*SWEEP, "--logdir", str(tmp_path), "--name", "run", "--cluster", "ray"]) == 130
+    out = capsys.readouterr().out
+    assert "interrupted (SIGINT) at trial" in out and "--resume" in out
+    state = read_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert state["trial"] == 80 and len(state["learner"]["w"]) == 6  # every member, at the evaluation all passed
+    assert [h["trial"] for h in state["history"]] == [0, 40, 80]
+    monkeypatch.setattr(cluster, "ON_RESULT", None)
+    shutil.copytree(tmp_path / "run", tmp_path / "copy")
+    assert train.main(["--resume", str(tmp_path / "run" / "checkpoint.pt"), "--cluster", "ray", "--no-progress"]) == 0
+    assert train.main(["--resume", str(tmp_path / "copy" / "checkpoint.pt"), "--no-progress"]) == 0
+    for folder in ("run", "copy"):
+        assert_same(final_state(local_run), final_state(tmp_path / folder))
+    assert scalars(tmp_path / "run") == scalars(local_run)
+
+
+@pytest.mark.parametrize(
+    "address, message",
+    [
+        ("ray://127.0.0.1:1", "cannot reach the Ray cluster at ray://127.0.0.1:1: Connection refused"),
+        ("127.0.0.1:1", "cannot reach the Ray cluster at 127.0.0.1:1: Connection refused"),
+        ("nowhere", "--cluster: expected ray, auto, ray://HOST:PORT or HOST:PORT, got 'nowhere'"),
+    ],
+)
+def test_an_unreachable_address_is_one_line_and_writes_nothing(address, message, tmp_path, capsys):
+    assert train.main([*SWEEP, "--logdir", str(tmp_path), "--cluster", address]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+    assert not any(tmp_path.iterdir())
+
+
+def test_without_ray_installed_the_option_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails
+    assert train.main([*SWEEP, "--logdir", str(tmp_path), "--cluster", "ray"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and 'pip install -e ".[ray]"' in err
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--chunk", "2"], "--chunk sets the members of a Ray task: it needs --cluster"),
+        (["--chunk", "0", "--cluster", "ray"], "--chunk must be >= 1 (members per task), got 0"),
+        (["--cluster", " "], "--cluster needs an address"),
+    ],
+)
+def test_bad_cluster_options_exit_with_status_2(argv, message, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        train.main([*SWEEP, "--logdir", str(tmp_path), *argv])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_ray_is_imported_only_with_the_cluster_option(tmp_path):
+    code = (
+        "import sys, train\n"
+        "status = train.main(['--trials', '20', '--set', 'shape=(4,5)', '--no-progress', '--logdir', "
+        f"{str(tmp_path)!r}])\n"
+        "assert status == 0, status\n"
+        "print('ray' in sys.modules)\n"
+    )
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_a_task_that_fails_is_one_line_with_a_checkpoint(local_ray, tmp_path, monkeypatch, capfd):
+    """An error inside a task (not a lost worker) is not retried: the run stops with one line and
+    a checkpoint of every member at the last evaluation all of them passed."""
+
+    def fail_late(config, start, stop, state, until, whole=None):
+        if until > 40 and start == 0:
+            raise ValueError("a deliberate failure")
+        return real(config, start, stop, state, until, whole)
+
+    real = cluster.run_chunk
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this file
+    monkeypatch.setattr(cluster, "run_chunk", fail_late)
+    monkeypatch.setenv("RAY_IGNORE_UNHANDLED_ERRORS", "1")  # as the command sets it where it starts Ray
+    assert train.main([*SWEEP, "--logdir", str(tmp_path), "--name", "run", "--cluster", "ray"]) == 1
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "failed on the cluster: ValueError: a deliberate failure" in err, err
+    state = read_checkpoint(tmp_path / "run" / "checkpoint.pt")  # where the slowest chunk was: trial 0 or 40
+    assert state["trial"] in (0, 40) and len(state["history"]) == state["trial"] // 40 + (state["trial"] > 0)
+    assert state["learner"]["w"].shape[0] == 6
