@@ -61,8 +61,10 @@ def test_bad_chunk_sizes_are_refused(size, workers):
 
 CASES = {
     "map, a sweep": ("ballistic", dict(sweep=(("sigma_out_i", (0.5, 2.0)), ("alpha", (0.25, 1.0))), seeds=2)),
-    "map on MuJoCo, learning g_r": ("gravity", dict(sweep=(("sigma_out_i", (0.5, 2.0)),), seeds=3,
-                                                    plant_directions=2, trials=60)),  # fmt: skip
+    "map on MuJoCo, learning g_r": (
+        "gravity",
+        dict(sweep=(("sigma_out_i", (0.5, 2.0)),), seeds=3, plant_directions=2, trials=60),
+    ),  # fmt: skip
     "mlp": ("ballistic", dict(learner="mlp", seeds=3)),
     "lwr": ("ballistic", dict(learner="lwr", seeds=2, lwr_k=8, lwr_memory=50)),  # the ring wraps
     "linear readout, K swept": ("ballistic", dict(readout="linear", sweep=(("readout_k", (8.0, 12.0)),), seeds=2)),
@@ -81,12 +83,15 @@ def test_chunks_merged_sliced_and_continued_equal_the_whole_run(case):
     whole.run()
     for size in (1, 2):  # single members (no member axis), and members of 2 and 1 where seeds=3
         cs = chunks.split(cfg, size)
-        states = [Trainer(c.config).run(until=half).state_dict() for c in cs]
-        merged = chunks.merge_states(template, states, [c.size for c in cs])
+        used = [Trainer(c.config).run(until=half) for c in cs]
+        merged = chunks.merge_states(template, [tr.state_dict() for tr in used], [c.size for c in cs])
         assert merged["run_id"] == template["run_id"] and merged["trial"] == half
         finished = []
-        for c in cs:
-            tr = Trainer(c.config)
+        for c, tr in zip(cs, used, strict=True):
+            if c.start % 2:  # a trainer that ran on past the state takes it as a new one does
+                tr.run(until=half + 7)
+            else:
+                tr = Trainer(c.config)
             tr.load_state_dict(chunks.member_slice(merged, tr.state_dict(), c.start, c.stop))
             finished.append(tr.run().state_dict())
         final = chunks.merge_states(template, finished, [c.size for c in cs])

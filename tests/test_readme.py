@@ -32,7 +32,7 @@ def test_two_setup_commands():
     assert commands[1].endswith("python -m pytest")
     ci = (Path(__file__).resolve().parents[1] / ".ci" / "run").read_text()
     assert "pip install --quiet torch==2.13.0" in ci and "python -m pytest" in ci
-    assert '".[test,robots' in commands[1] and '".[test,robots' in ci  # the robots' tests run in CI too
+    assert '".[test,robots,ray' in commands[1] and '".[test,robots,ray' in ci  # the robots' and Ray's tests run in CI
 
 
 def test_plant_example_runs(capsys):

@@ -35,7 +35,7 @@ import torch
 from .config import TrainConfig
 from .records import Evaluation
 
-__all__ = ["Chunk", "split", "merge_states", "member_slice", "merge_evaluations"]
+__all__ = ["Chunk", "split", "merge_states", "member_slice", "merge_evaluations", "OWN_KEYS"]
 
 OWN_KEYS = ("format", "run_id", "config", "arm", "table")
 """The entries of a trainer state that belong to the trainer as a whole: taken from the template."""

@@ -25,9 +25,12 @@ optional extra ``ray`` (``pip install -e ".[ray]"``).
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import socket
 import time
+import uuid
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -35,7 +38,7 @@ from .chunks import Chunk, member_slice, merge_evaluations, merge_states, split
 from .config import TrainConfig
 
 __all__ = ["ClusterError", "connect", "disconnect", "cluster_cpus", "run_chunk", "RayRunner", "RETRIES", "AHEAD",
-           "INSTALL", "ON_RESULT"]  # fmt: skip
+           "INSTALL", "ON_RESULT", "CACHED_TRAINERS"]  # fmt: skip
 
 RETRIES = 8
 """Times Ray runs a task again whose worker died (a killed process, a lost node)."""
@@ -136,26 +139,58 @@ def cluster_cpus() -> int:
 # ------------------------------------------------------------ the task
 
 
-def run_chunk(config: dict[str, Any], start: int, stop: int, state: dict | None, until: int,
-              whole: dict | None = None) -> tuple[dict, dict]:  # fmt: skip
-    """A chunk's stretch, in a worker: its trainer from ``state`` (None: from ``whole``, members
-    ``start … stop-1`` of the whole ensemble's state; both None: a new run) run to trial ``until``.
+CACHED_TRAINERS = 8
+"""Trainers a worker process keeps between its tasks (the last used first): a task of a chunk whose
+trainer it holds loads the state into it, or finds it at that state already, instead of building
+it again (building one fits the MLP's prior, for one)."""
 
-    Returns (the chunk's state at ``until``, a report: its evaluations meanwhile, the worker's
-    pid, the seconds taken)."""
+_trainers: OrderedDict[str, Any] = OrderedDict()  # a worker's trainers, by their chunk's configuration
+
+
+def _trainer(config: dict[str, Any], fresh: bool) -> Any:
+    """The worker's trainer of a chunk's configuration: a new one where ``fresh`` or none is held."""
     from .training import Trainer
 
+    key = json.dumps(config, sort_keys=True, default=str)
+    trainer = _trainers.pop(key, None)
+    if trainer is None or fresh:
+        trainer = Trainer(TrainConfig.from_dict(config))
+        trainer.cluster_token = None  # the state it is at (None: a new run's)
+    _trainers[key] = trainer
+    while len(_trainers) > CACHED_TRAINERS:
+        _trainers.popitem(last=False)
+    return trainer
+
+
+def run_chunk(config: dict[str, Any], start: int, stop: int, state: dict | None, until: int,
+              whole: dict | None = None) -> tuple[dict, dict]:  # fmt: skip
+    """A chunk's stretch, in a worker: its trainer from ``state`` (as returned by the previous
+    stretch; None: from ``whole``, members ``start … stop-1`` of the whole ensemble's state; both
+    None: a new run) run to trial ``until``.
+
+    Returns (the chunk's state at ``until``, with a token that names it; a report: its evaluations
+    meanwhile, the worker's pid, the seconds taken)."""
     t0 = time.perf_counter()
-    trainer = Trainer(TrainConfig.from_dict(config))
-    if state is not None:
-        trainer.load_state_dict(state)
-    elif whole is not None:
-        trainer.load_state_dict(member_slice(whole, trainer.state_dict(), start, stop))
-    evaluations: list[Any] = []
-    trainer.run(until=until, callback=lambda tr, ev: evaluations.append(ev))
+    trainer = _trainer(config, fresh=state is None and whole is None)
+    try:
+        if state is not None and trainer.cluster_token != state["token"]:
+            trainer.cluster_token = None
+            trainer.load_state_dict(state["state"])
+        elif state is None and whole is not None:
+            trainer.cluster_token = None
+            trainer.load_state_dict(member_slice(whole, trainer.state_dict(), start, stop))
+        evaluations: list[Any] = []
+        trainer.cluster_token = None
+        trainer.run(until=until, callback=lambda tr, ev: evaluations.append(ev))
+        token = uuid.uuid4().hex
+        out = {"token": token, "state": trainer.state_dict()}
+        trainer.cluster_token = token
+    except BaseException:
+        _trainers.pop(json.dumps(config, sort_keys=True, default=str), None)  # not kept half-way
+        raise
     report = {"trial": trainer.trial, "evaluations": evaluations, "pid": os.getpid(),
               "seconds": time.perf_counter() - t0}  # fmt: skip
-    return trainer.state_dict(), report
+    return out, report
 
 
 # ------------------------------------------------------------ the driver
@@ -276,7 +311,7 @@ class RayRunner:
         ray = _ray()
         done = self._done.pop(trial)
         t0 = time.perf_counter()
-        states = ray.get([done[c][0] for c in range(len(self.chunks))])
+        states = [out["state"] for out in ray.get([done[c][0] for c in range(len(self.chunks))])]
         reports = [done[c][1] for c in range(len(self.chunks))]
         if len({len(r["evaluations"]) for r in reports}) != 1:
             raise ClusterError(f"the chunks evaluated a different number of times up to trial {trial}")
