@@ -635,6 +635,7 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
             _say(
                 f"interrupted ({name}) at trial {trainer.trial}; checkpoint written to {ckpt}\n"
                 f"continue with: python train.py --resume {ckpt}"
+                + (f" --cluster {args.cluster} (or without --cluster, in one process)" if runner is not None else "")
             )
             return _SIGNAL_STATUS[received[0]]
         t_fig = time.perf_counter()
