@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from helpers import events
 from test_chunks import assert_same
 
@@ -76,9 +77,12 @@ def assert_same_run(got: Path, want: Path) -> None:
 
 @pytest.mark.parametrize("chunk", [None, 1])
 def test_a_run_on_ray_equals_the_local_run(local_ray, local_run, tmp_path, chunk, capsys):
+    """The default chunks (3 tasks of 2 members), and 6 of one member each with checkpoints between
+    the evaluations (every 60 trials: stretches 0-40-60-80-120) and by the clock (every stretch:
+    the runner returns to the command and is called again)."""
     pids = []
     argv = [*SWEEP, "--logdir", str(tmp_path), "--name", "run", "--cluster", "ray"]
-    argv += [] if chunk is None else ["--chunk", str(chunk)]
+    argv += [] if chunk is None else ["--chunk", str(chunk), "--checkpoint-every", "60", "--checkpoint-seconds", "1e-9"]
     cluster_hook = cluster.ON_RESULT
     cluster.ON_RESULT = lambda report: pids.append(report["pid"])
     try:
@@ -87,7 +91,7 @@ def test_a_run_on_ray_equals_the_local_run(local_ray, local_run, tmp_path, chunk
         cluster.ON_RESULT = cluster_hook
     out = capsys.readouterr().out
     assert f"on Ray: {3 if chunk is None else 6} tasks of up to {2 if chunk is None else 1} member(s)" in out
-    assert os.getpid() not in pids and len(pids) == (3 if chunk is None else 6) * 3  # 3 stretches per chunk
+    assert os.getpid() not in pids and len(pids) == (3 * 3 if chunk is None else 6 * 4)  # tasks × stretches
     assert_same_run(tmp_path / "run", local_run)
 
 
@@ -169,6 +173,14 @@ def test_bad_cluster_options_exit_with_status_2(argv, message, tmp_path, capsys)
     with pytest.raises(SystemExit) as exc:
         train.main([*SWEEP, "--logdir", str(tmp_path), *argv])
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_cuda_run_is_refused_before_ray_starts(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # as on a machine with a GPU
+    with pytest.raises(SystemExit) as exc:
+        train.main([*SWEEP, "--logdir", str(tmp_path), "--cluster", "ray", "--device", "cuda"])
+    assert exc.value.code == 2 and "it takes no --device cuda" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
 
 
 def test_ray_is_imported_only_with_the_cluster_option(tmp_path):

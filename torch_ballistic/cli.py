@@ -436,8 +436,8 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
     try:
         try:
             if args.cluster is not None:
-                if args.resume is None:
-                    _config(parser, args)  # bad options are refused before Ray starts
+                if args.resume is None and _config(parser, args).device != "cpu":  # bad options: before Ray starts
+                    parser.error("--cluster runs the members on the cluster's CPUs; it takes no --device cuda")
                 from . import cluster
 
                 t_ray = time.perf_counter()
@@ -613,7 +613,9 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
             except _Interrupted:
                 break  # physics or an evaluation abandoned, the trainer unchanged: checkpoint below
             except Exception as exc:
-                if runner is None or type(exc).__name__ != "ClusterError":
+                from .cluster import ClusterError  # (no Ray import)
+
+                if runner is None or not isinstance(exc, ClusterError):
                     raise
                 bar.close()
                 save_checkpoint(ckpt, trainer)  # every member at the last evaluation all of them passed
