@@ -224,6 +224,7 @@ class RayRunner:
         self._at = [trainer.trial] * len(self.chunks)  # per chunk: the trial of its latest state
         self._state: list[Any] = [None] * len(self.chunks)  # and that state (an object ref; None: the start)
         self._running: dict[Any, tuple[int, int, Any]] = {}  # report ref → (chunk, trial it runs to, state ref)
+        self._busy: set[int] = set()  # the chunks that have a task running
         self._done: dict[int, dict[int, tuple[Any, dict]]] = {}  # trial → chunk → (state ref, report)
         self._marks: set[int] = set()  # every trial a stretch was run to
         self.waiting = 0.0  # seconds the driver waited for the workers
@@ -247,12 +248,13 @@ class RayRunner:
         whole = self._whole if self._state[c] is None else None
         state_ref, report_ref = self._task.remote(ch.config.to_dict(), ch.start, ch.stop, self._state[c], stop, whole)
         self._running[report_ref] = (c, stop, state_ref)
+        self._busy.add(c)
         self._marks.add(stop)
 
     def _next(self, c: int, bounds: list[int], frontier: int) -> int | None:
         """The boundary chunk c runs to next (an index of ``bounds``), or None: running, done, or
         too far ahead of the slowest chunk."""
-        if any(rc == c for rc, _, _ in self._running.values()):
+        if c in self._busy:
             return None
         for i in range(frontier + 1, min(len(bounds), frontier + 2 + AHEAD)):
             t = bounds[i]
@@ -283,10 +285,16 @@ class RayRunner:
             if should_stop is not None and should_stop():
                 return tr
             t0 = time.perf_counter()
-            ready, _ = ray.wait(list(self._running), num_returns=1, timeout=0.1)
+            refs = list(self._running)
+            if not refs:  # cannot happen: a chunk behind the next boundary always has a task to run
+                raise ClusterError(f"no task runs and the chunks are not all at trial {bounds[frontier + 1]}")
+            ready, rest = ray.wait(refs, num_returns=1, timeout=0.1)
+            if ready and rest:  # and every other one that is ready too
+                ready += ray.wait(rest, num_returns=len(rest), timeout=0)[0]
             self.waiting += time.perf_counter() - t0
             for ref in ready:
                 c, stop, state_ref = self._running.pop(ref)
+                self._busy.discard(c)
                 try:
                     report = ray.get(ref)
                 except Exception as exc:  # failed for good: an error in the task, or retries used up
@@ -332,6 +340,7 @@ class RayRunner:
             with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
         self._running.clear()
+        self._busy.clear()
 
 
 def _first_line(exc: BaseException) -> str:
