@@ -90,7 +90,7 @@ def test_a_run_on_ray_equals_the_local_run(local_ray, local_run, tmp_path, chunk
     finally:
         cluster.ON_RESULT = cluster_hook
     out = capsys.readouterr().out
-    assert f"on Ray: {3 if chunk is None else 6} tasks of up to {2 if chunk is None else 1} member(s)" in out
+    assert ("on Ray: 3 tasks of up to 2 members" if chunk is None else "on Ray: 6 tasks of up to 1 member at") in out
     assert os.getpid() not in pids and len(pids) == (3 * 3 if chunk is None else 6 * 4)  # tasks × stretches
     assert_same_run(tmp_path / "run", local_run)
 

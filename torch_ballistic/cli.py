@@ -585,8 +585,9 @@ def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, st
         flush=True,
     )
     if runner is not None:
-        _say(f"on Ray: {len(runner.chunks)} tasks of up to {max(runner.sizes)} member(s) at a time, on "
-             f"{runner.workers} CPU(s)", flush=True)  # fmt: skip
+        tasks, most = len(runner.chunks), max(runner.sizes)
+        _say(f"on Ray: {tasks} task{'s' * (tasks != 1)} of up to {most} member{'s' * (most != 1)} at a time, on "
+             f"{runner.workers} CPU{'s' * (runner.workers != 1)}", flush=True)  # fmt: skip
     scale = 1 if runner is None else config.ensemble  # the bar counts member-trials on a cluster
     bar = tqdm(
         total=config.trials * scale,
