@@ -216,3 +216,29 @@ def test_a_task_that_fails_is_one_line_with_a_checkpoint(local_ray, tmp_path, mo
     state = read_checkpoint(tmp_path / "run" / "checkpoint.pt")  # where the slowest chunk was: trial 0 or 40
     assert state["trial"] in (0, 40) and len(state["history"]) == state["trial"] // 40 + (state["trial"] > 0)
     assert state["learner"]["w"].shape[0] == 6
+
+
+def test_the_runner_in_your_own_code_equals_the_trainer(local_ray):
+    """RayRunner on a trainer of your own (no command, no files): the callback sees the trainer as
+    a local run's callback sees it at every evaluation (its trial, lattice and history: what the
+    figures are drawn from), and the trainer ends as its own run."""
+    from torch_ballistic.config import config_for
+    from torch_ballistic.training import Trainer
+
+    cfg = config_for("ballistic", trials=200, shape=(6, 8), block=64, eval_every=50, figures_at=(),
+                     sweep=(("alpha", (0.25, 2.0)),), seeds=2)  # fmt: skip
+
+    def seen(into):
+        return lambda tr, ev: into.append((tr.trial, ev.trial, tr.lattice.A.clone(), [h["trial"] for h in tr.history]))
+
+    on_ray, local = [], []
+    trainer = Trainer(cfg)
+    runner = cluster.RayRunner(trainer, chunk=1)
+    assert runner.run(callback=seen(on_ray)) is trainer
+    local_trainer = Trainer(cfg).run(callback=seen(local))
+    assert [x[:2] for x in on_ray] == [(t, t) for t in (0, 50, 100, 150, 200)]
+    for a, b in zip(on_ray, local, strict=True):
+        assert a[:2] == b[:2] and torch.equal(a[2], b[2]) and a[3] == b[3]
+    for name in ("w", "A", "g"):
+        assert torch.equal(getattr(trainer.lattice, name), getattr(local_trainer.lattice, name))
+    assert trainer.history == local_trainer.history and len(runner.pids) >= 1

@@ -324,14 +324,27 @@ class RayRunner:
         if len({len(r["evaluations"]) for r in reports}) != 1:
             raise ClusterError(f"the chunks evaluated a different number of times up to trial {trial}")
         tr = self.trainer
-        tr.load_state_dict(merge_states(self._template, states, self.sizes))
+        merged = merge_states(self._template, states, self.sizes)
         self.merging += time.perf_counter() - t0
         for evs in zip(*(r["evaluations"] for r in reports), strict=True):
             ev = merge_evaluations(evs)
+            if ev.trial == trial:  # the stretch's last: the trainer takes the state there
+                t1 = time.perf_counter()
+                tr.load_state_dict(merged)
+                self.merging += time.perf_counter() - t1
+            elif ev.trial == tr.trial:  # the one due at its start (trial 0, a resumed run's): the trainer is there
+                tr.history.append(ev.record())
+                tr._pending_eval = False
+            else:
+                raise ClusterError(f"an evaluation at trial {ev.trial} inside the stretch {tr.trial}-{trial}")
             if callback is not None:
                 t1 = time.perf_counter()
                 callback(tr, ev)
                 tr.timing.logging += time.perf_counter() - t1
+        if tr.trial != trial:  # a stretch without an evaluation at its end (a checkpoint's trial)
+            t1 = time.perf_counter()
+            tr.load_state_dict(merged)
+            self.merging += time.perf_counter() - t1
 
     def close(self) -> None:
         """Cancel the tasks still running (their results are not needed)."""
