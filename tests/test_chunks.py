@@ -128,3 +128,25 @@ def test_states_that_do_not_fit_together_are_refused():
         chunks.merge_states(template, [a.state_dict()], [1, 1])
     with pytest.raises(ValueError, match="are not members of an ensemble of 2"):
         chunks.member_slice(template, a.state_dict(), 1, 3)
+
+
+def test_an_entry_that_grows_with_what_a_member_stored_is_padded_and_trimmed_back():
+    """The MLP stores no trial whose reading was skipped, so its memory is as wide as its fullest
+    member: chunks differ in width, the merge pads with zeros, a slice loads back as it was."""
+    cfg = config_for("ballistic", **{**SMALL, "trials": 60}, learner="mlp", seeds=2)
+    template = Trainer(cfg).state_dict()
+    cs = chunks.split(cfg, 1)
+    states = [Trainer(c.config).run(until=40).state_dict() for c in cs]
+    first = states[0]["learner"]  # member 0 as if its last trial had been skipped: one stored trial fewer
+    first["seen"], first["memory"] = [first["seen"][0] - 1], first["memory"][:, :-1].clone()
+    merged = chunks.merge_states(template, states, [1, 1])
+    memory = merged["learner"]["memory"]
+    assert memory.shape[1] == states[1]["learner"]["memory"].shape[1] and not memory[0, -1].any()
+    assert torch.equal(memory[1], states[1]["learner"]["memory"][0])
+    whole = Trainer(cfg)
+    whole.load_state_dict(merged)
+    assert_same(whole.state_dict()["learner"], merged["learner"])
+    for c, state in zip(cs, states, strict=True):
+        tr = Trainer(c.config)
+        tr.load_state_dict(chunks.member_slice(merged, tr.state_dict(), c.start, c.stop))
+        assert_same(tr.state_dict()["learner"], state["learner"])

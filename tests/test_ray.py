@@ -242,3 +242,33 @@ def test_the_runner_in_your_own_code_equals_the_trainer(local_ray):
     for name in ("w", "A", "g"):
         assert torch.equal(getattr(trainer.lattice, name), getattr(local_trainer.lattice, name))
     assert trainer.history == local_trainer.history and len(runner.pids) >= 1
+
+
+def test_the_runner_refuses_a_trainer_the_workers_would_not_rebuild(local_ray):
+    from torch_ballistic.arm import Table
+    from torch_ballistic.config import config_for
+    from torch_ballistic.training import Trainer
+
+    cfg = config_for("ballistic", trials=20, shape=(4, 5), figures_at=(), seeds=2)
+    own = Trainer(cfg)
+    with pytest.raises(cluster.ClusterError, match="given a learner of its own"):
+        cluster.RayRunner(Trainer(cfg, learner=own.learner))
+    with pytest.raises(cluster.ClusterError, match="the trainer's are other ones"):
+        cluster.RayRunner(Trainer(cfg, table=Table(x=(-0.2, 0.2), y=(0.2, 0.8))))
+
+
+def test_the_runner_evaluates_trial_0_and_refuses_to_go_back(local_ray):
+    from torch_ballistic.config import config_for
+    from torch_ballistic.training import Trainer
+
+    cfg = config_for("ballistic", trials=100, shape=(4, 5), block=32, eval_every=50, figures_at=(), seeds=2)
+    runner = cluster.RayRunner(Trainer(cfg), chunk=1)
+    seen = []
+    runner.run(until=0, callback=lambda tr, ev: seen.append(ev.trial))
+    assert seen == [0] and runner.trainer.trial == 0 and len(runner.trainer.history) == 1  # as Trainer.run(until=0)
+    runner.run(until=70)  # stretches end at 50 and at 70
+    assert runner.trainer.trial == 70
+    with pytest.raises(ValueError, match="until never goes back"):
+        runner.run(until=60)
+    local = Trainer(cfg).run()
+    assert runner.run().history == local.history

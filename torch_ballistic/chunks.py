@@ -113,6 +113,15 @@ def _same(parts: Sequence[Any], where: str) -> Any:
     return first
 
 
+def _padded(x: torch.Tensor, sizes: Sequence[int]) -> torch.Tensor:
+    """x (n, …) with zeros after its own entries up to ``sizes`` in every dimension but the first."""
+    if list(x.shape[1:]) == list(sizes):
+        return x
+    out = x.new_zeros((x.shape[0], *sizes))
+    out[(slice(None), *(slice(0, k) for k in x.shape[1:]))] = x
+    return out
+
+
 def _merge(template: Any, parts: Sequence[Any], sizes: Sequence[int], where: str) -> Any:
     E = sum(sizes)
     if isinstance(template, Mapping):
@@ -133,9 +142,12 @@ def _merge(template: Any, parts: Sequence[Any], sizes: Sequence[int], where: str
         if template.dim() >= 1 and template.shape[0] == E:
             members = [with_axis(p, n) for p, n in zip(parts, sizes, strict=True)]
             if all(m is not None for m in members):
-                if len({tuple(m.shape[1:]) for m in members}) != 1:
+                if len({m.dim() for m in members}) != 1:
                     raise ValueError(f"the chunks' states hold {where} of different shapes")
-                return torch.cat(members)
+                widest = [max(m.shape[d] for m in members) for d in range(1, template.dim())]
+                # an entry whose size follows what the members stored (the MLP's stored trials: as wide as
+                # its ensemble's fullest member, zeros beyond a member's own) is padded with zeros
+                return torch.cat([_padded(m, widest) for m in members])
         return _same(parts, where)
     if isinstance(template, (list, tuple)):
         per_member = all(isinstance(p, (list, tuple)) and len(p) == n for p, n in zip(parts, sizes, strict=True))

@@ -106,6 +106,7 @@ def connect(address: str) -> bool:
                            "--cluster auto runs on that connection")  # fmt: skip
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # no usage report from a run
     os.environ.setdefault("RAY_IGNORE_UNHANDLED_ERRORS", "1")  # a failed task is reported once, by the run
+    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")  # no warnings of Ray's C++ core on the terminal
     options: dict[str, Any] = {"logging_level": "ERROR", "log_to_driver": False}
     if address == "ray":
         options.update(address="local", include_dashboard=False)
@@ -119,6 +120,10 @@ def connect(address: str) -> bool:
             ray.init(**options)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         raise ClusterError(f"cannot connect to the Ray cluster at {address}: {' '.join(str(exc).split())}") from None
+    except BaseException:  # a signal meanwhile (ray.init's own SIGTERM handler exits): nothing left running
+        with contextlib.suppress(Exception):
+            ray.shutdown()
+        raise
     return True
 
 
@@ -201,8 +206,11 @@ class RayRunner:
     evaluation every chunk has passed (the driver's side of ``train.py --cluster``).
 
     Args:
-        trainer: the whole ensemble's trainer (new, or continued from a checkpoint); it is only
-            loaded with the merged states, never run.
+        trainer: the whole ensemble's trainer, built from its configuration alone
+            (``Trainer(config)``, or continued from a checkpoint): the workers build the same from
+            the configuration (a new run's state is not sent: changes made to its learner before
+            the run are not carried; a continued run's is). It is only loaded with the merged
+            states, never run.
         chunk: members per chunk at most (None: about two chunks per worker).
         workers: the workers to plan the chunks for (default: the cluster's CPUs).
 
@@ -212,6 +220,7 @@ class RayRunner:
 
     def __init__(self, trainer: Any, *, chunk: int | None = None, workers: int | None = None) -> None:
         ray = _ray()
+        _check_trainer(trainer)
         self.trainer = trainer
         self.workers = workers if workers is not None else cluster_cpus()
         self.chunks: list[Chunk] = split(trainer.config, chunk, workers=self.workers)
@@ -222,7 +231,7 @@ class RayRunner:
         fresh = trainer.trial == 0 and not trainer.history and not trainer._pending_eval
         self._whole = None if fresh else ray.put(self._template)  # where a continued run's chunks start
         self._at = [trainer.trial] * len(self.chunks)  # per chunk: the trial of its latest state
-        self._state: list[Any] = [None] * len(self.chunks)  # and that state (an object ref; None: the start)
+        self._state: list[Any] = [None] * len(self.chunks)  # and that state (None: the start)
         self._running: dict[Any, tuple[int, int, Any]] = {}  # report ref → (chunk, trial it runs to, state ref)
         self._busy: set[int] = set()  # the chunks that have a task running
         self._done: dict[int, dict[int, tuple[Any, dict]]] = {}  # trial → chunk → (state ref, report)
@@ -239,7 +248,7 @@ class RayRunner:
         while t < until:
             t = min(until, tr._next_evaluation(t))
             out.add(t)
-        if not out and tr._pending_eval:  # the evaluation due at the trainer's trial alone
+        if not out and (tr._pending_eval or (tr.trial == 0 and not tr.history)):  # the evaluation due alone
             out.add(tr.trial)
         return sorted(out)
 
@@ -275,6 +284,9 @@ class RayRunner:
         ray = _ray()
         tr = self.trainer
         until = tr.config.trials if until is None else min(int(until), tr.config.trials)
+        if until < max(self._at):
+            raise ValueError(f"until={until} is before trial {max(self._at)}, which chunks have reached (an earlier "
+                             "run(until=...)); until never goes back")  # fmt: skip
         bounds = self._boundaries(until)
         frontier = -1  # index of the last boundary merged
         while frontier < len(bounds) - 1:
@@ -296,7 +308,7 @@ class RayRunner:
                 c, stop, state_ref = self._running.pop(ref)
                 self._busy.discard(c)
                 try:
-                    report = ray.get(ref)
+                    report, state = ray.get([ref, state_ref])  # the state kept here: a lost node loses nothing
                 except Exception as exc:  # failed for good: an error in the task, or retries used up
                     self.close()
                     ch = self.chunks[c]
@@ -304,8 +316,8 @@ class RayRunner:
                                        f"the cluster: {_first_line(exc)}") from None  # fmt: skip
                 if progress is not None:
                     progress.update(self.chunks[c].size * (stop - self._at[c]))
-                self._at[c], self._state[c] = stop, state_ref
-                self._done.setdefault(stop, {})[c] = (state_ref, report)
+                self._at[c], self._state[c] = stop, state
+                self._done.setdefault(stop, {})[c] = (state, report)
                 self.pids.add(report["pid"])
                 if ON_RESULT is not None:
                     ON_RESULT({"chunk": c, "trial": stop, "pid": report["pid"], "seconds": report["seconds"]})
@@ -316,18 +328,20 @@ class RayRunner:
 
     def _merge(self, trial: int, callback: Callable | None) -> None:
         """Load the trainer with the chunks' states at ``trial`` and call back with the evaluations."""
-        ray = _ray()
         done = self._done.pop(trial)
         t0 = time.perf_counter()
-        states = [out["state"] for out in ray.get([done[c][0] for c in range(len(self.chunks))])]
+        states = [done[c][0]["state"] for c in range(len(self.chunks))]
         reports = [done[c][1] for c in range(len(self.chunks))]
         if len({len(r["evaluations"]) for r in reports}) != 1:
             raise ClusterError(f"the chunks evaluated a different number of times up to trial {trial}")
         tr = self.trainer
-        merged = merge_states(self._template, states, self.sizes)
+        try:
+            merged = merge_states(self._template, states, self.sizes)
+            evaluations = [merge_evaluations(evs) for evs in zip(*(r["evaluations"] for r in reports), strict=True)]
+        except (ValueError, TypeError, KeyError) as exc:
+            raise ClusterError(f"the chunks' states at trial {trial} do not fit together: {_first_line(exc)}") from None
         self.merging += time.perf_counter() - t0
-        for evs in zip(*(r["evaluations"] for r in reports), strict=True):
-            ev = merge_evaluations(evs)
+        for ev in evaluations:
             if ev.trial == trial:  # the stretch's last: the trainer takes the state there
                 t1 = time.perf_counter()
                 tr.load_state_dict(merged)
@@ -354,6 +368,29 @@ class RayRunner:
                 ray.cancel(ref, force=True)
         self._running.clear()
         self._busy.clear()
+
+
+def _check_trainer(trainer: Any) -> None:
+    """Refuse a trainer that the workers would not build the same from its configuration."""
+    from .robots import arm_and_table
+    from .state_checks import _arm_spec, _table_spec
+
+    cfg = trainer.config
+    if cfg.device != "cpu":
+        raise ClusterError(f"--cluster runs the members on the cluster's CPUs; this run is on {cfg.device!r}")
+    if getattr(trainer, "learner_given", False):
+        raise ClusterError("the workers build each chunk's learner from the configuration; this trainer was given a "
+                           "learner of its own (Trainer(config, learner=...)): run it locally")  # fmt: skip
+    try:
+        arm, table = arm_and_table(cfg)
+    except (ValueError, ImportError) as exc:
+        reason = _first_line(exc)
+        raise ClusterError(f"the workers build the arm from the configuration, and that fails: {reason}") from None
+    if _arm_spec(trainer.arm) != _arm_spec(arm) or _table_spec(trainer.table) != _table_spec(table):
+        raise ClusterError(
+            "the workers build the arm and table from the configuration, and the trainer's are other "
+            "ones (an arm or table given to the Trainer, or a URDF file changed since the checkpoint)"
+        )
 
 
 def _first_line(exc: BaseException) -> str:

@@ -437,15 +437,17 @@ class MLPLearner:
             x, mine = state[name], getattr(self, name)
             if tuple(x.shape) != tuple(mine.shape):
                 raise ValueError(f"the state's {name} has shape {tuple(x.shape)}; this learner's {tuple(mine.shape)}")
-        if tuple(state["memory"].shape) != (self.ensemble, used, self.memory.shape[-1]):
-            raise ValueError(f"the state's memory has shape {tuple(state['memory'].shape)} for {used} stored trials")
+        memory = state["memory"]  # the stored trials; wider where other members stored more (zeros beyond)
+        E, width, row = memory.shape if memory.dim() == 3 else (None, None, None)
+        if (E, row) != (self.ensemble, self.memory.shape[-1]) or not used <= width <= self.capacity:
+            raise ValueError(f"the state's memory has shape {tuple(memory.shape)} for {used} stored trials")
         generators = [torch.Generator() for _ in seen]
         for g, s in zip(generators, state["generators"], strict=True):
             g.set_state(s)
         for name in self._TENSORS:
             getattr(self, name).copy_(state[name])
         self.memory.zero_()
-        self.memory[:, :used] = state["memory"]
+        self.memory[:, :used] = memory[:, :used]
         self.step = int(state["step"])
         self.seen = seen
         self.generators = generators

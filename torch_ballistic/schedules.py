@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import math
 import numbers
+from typing import Any
 
 import torch
 from torch import Tensor
 
-__all__ = ["ExponentialSchedule"]
+__all__ = ["ExponentialSchedule", "trial_values"]
 
 
 def _is_real(x) -> bool:
@@ -203,3 +204,17 @@ class ExponentialSchedule:
             return repr(x) if not isinstance(x, Tensor) else str(x.tolist())
 
         return f"ExponentialSchedule(initial={show(self.initial)}, final={show(self.final)}, t_max={self.t_max})"
+
+
+def trial_values(schedules: dict[str, Any], start: int, stop: int, dtype: torch.dtype) -> list[dict[str, Any]]:
+    """The schedules for trials [start, stop), one dict per trial: python numbers where
+    every member shares the value, else (E,) tensors."""
+    columns = {}
+    for name, sched in schedules.items():
+        # rounded to the lattice's dtype either way, as tensor parameters are: members equal single runs
+        x = sched.values(start, stop).reshape(stop - start, -1).to(dtype)  # (trials, 1 or E)
+        if x.shape[1] == 1 or bool((x == x[:, :1]).all()):
+            columns[name] = x[:, 0].double().tolist()
+        else:
+            columns[name] = list(x)
+    return [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)]

@@ -434,12 +434,16 @@ def restore_trainer_state(self, state: dict[str, Any]) -> None:
     self.diverged = state["diverged"].to(device=self.device, dtype=torch.bool).clone()
     self._any_diverged = bool(self.diverged.any())
     start = int(state["block_start"])
+    self.stream.set_state(state["stream_at_block_start"])
+    at_start = self.stream.state()  # (the stream's own copy)
+    self.stream.set_state(state["stream_now"])
     if start <= trial < start + self.config.block:
-        # in a block: draw it again from the stream state at its start
-        self.stream.set_state(state["stream_at_block_start"])
-        self._physics_block(start)
+        # in a block: drawn again from the stream state at its start when the run goes on
+        # (Trainer._redraw_block): loading computes no physics
+        self._block = Block(start=start, stream_state=at_start)
+        self._redraw = True
     else:
         # at the end of a block: the next one comes from the stream as it is now
-        self.stream.set_state(state["stream_now"])
         self._block = Block(start=trial, stream_state=self.stream.state())
+        self._redraw = False
     self._stats.counted_until = trial

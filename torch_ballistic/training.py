@@ -48,6 +48,7 @@ from .learners import make_learner
 from .metrics import ARM_BATCH
 from .plants import Linearized, make_plant
 from .records import DIVERGED, Block, Evaluation, Statistics, Timing
+from .schedules import trial_values
 from .tasks import Compliant, Learner, make_task
 from .trials import TrialStream, schedules
 
@@ -244,6 +245,7 @@ class Trainer:
             raise TypeError(f"learner must have the Learner protocol (act, observe, hold_torque, observe_hold, "
                             f"state_dict, load_state_dict); got {type(learner).__name__}")  # fmt: skip
         self.learner, self.lattice = _learner_forms(learner, config, built)
+        self.learner_given = not built  # a learner object of the caller's (not the configuration's)
         self.contact = isinstance(self.task, Compliant)  # the compliant-motion task: forces, B_r ≈ Jᵀ
         if self.lattice is None and self.contact:
             raise ValueError("the compliant task measures a lattice (its B_r); another learner needs a ballistic plant")
@@ -271,6 +273,7 @@ class Trainer:
         if self.saturating:
             self._stats.since_saturated = torch.zeros(E, dtype=self.dtype, device=self.device)
         self._pending_eval = False  # an evaluation is due at this trial
+        self._redraw = False  # the block was loaded in its middle (load_state_dict): drawn again when the run goes on
         self.interruptible = False  # True while the trainer's work may be abandoned by an exception, unchanged
         self.diverged = torch.zeros(E, dtype=torch.bool, device=self.device)  # members whose lattice blew up
         self._any_diverged = False
@@ -405,7 +408,9 @@ class Trainer:
                 self._evaluate_pending(callback, hold)
             while self.trial < until and not (should_stop is not None and should_stop()):
                 with hold():
-                    if not self._in_block(self.trial):
+                    if self._redraw:
+                        _redraw_block(self)
+                    elif not self._in_block(self.trial):
                         self._tally()
                         self._physics_block(self.trial)
                     stop = min(until, self._block.start + cfg.block, self._next_evaluation(self.trial),
@@ -479,7 +484,7 @@ class Trainer:
                 done = stop - start
             else:  # one trial after another, through the task
                 noise, P, c = b.get("noise"), b.get("P"), b.get("c")  # P: the plant's linear form, per trial
-                for i, p in enumerate(_stretch_parameters(self.schedules, start, stop, self.dtype)):
+                for i, p in enumerate(trial_values(self.schedules, start, stop, self.dtype)):
                     k = start + i - self._block.start
                     plant = self.plant if P is None else Linearized(self.plant, P[k], None if c is None else c[k])
                     trial = self.task.trial(self.learner, plant, b["theta"][k], b["u"][k], self._frozen(p),
@@ -559,6 +564,19 @@ class Trainer:
         restore_trainer_state(self, state)
 
 
+def _redraw_block(tr: Trainer) -> None:
+    """The block of a state loaded in its middle, drawn again from the stream state at its start
+    (when the run goes on: loading computes no physics); nothing changes if this fails."""
+    now = tr.stream.state()
+    tr.stream.set_state(tr._block.stream_state)
+    try:
+        tr._physics_block(tr._block.start)
+    except BaseException:
+        tr.stream.set_state(now)
+        raise
+    tr._redraw = False
+
+
 def _block_data(tr: Trainer) -> dict[str, torch.Tensor]:
     """The trials of the next block of the trainer's stream and their physics, trial-first."""
     pts, u, noise = tr.stream.next_block()  # (E, N, 3) each; (E, N, 2, 3) or None
@@ -617,20 +635,6 @@ def _open_log(tr: Trainer, logdir: str | os.PathLike | None):
 
     tr._log = TensorBoardLogger(path, tr, purge_step=tr.trial + 1 if tr.history else None)
     return tr._log
-
-
-def _stretch_parameters(schedules: dict[str, Any], start: int, stop: int, dtype: torch.dtype) -> list[dict[str, Any]]:
-    """The schedules for trials [start, stop), one dict per trial: python numbers where
-    every member shares the value, else (E,) tensors."""
-    columns = {}
-    for name, sched in schedules.items():
-        # rounded to the lattice's dtype either way, as tensor parameters are: members equal single runs
-        x = sched.values(start, stop).reshape(stop - start, -1).to(dtype)  # (trials, 1 or E)
-        if x.shape[1] == 1 or bool((x == x[:, :1]).all()):
-            columns[name] = x[:, 0].double().tolist()
-        else:
-            columns[name] = list(x)
-    return [dict(zip(columns, row, strict=True)) for row in zip(*columns.values(), strict=True)]
 
 
 def _callbacks(trainer: Trainer, log: Any, callback: Callable | None) -> Callable | None:
