@@ -90,3 +90,12 @@ def test_bench_learners_rows_tables_and_figure(tmp_path):
     assert text.count("\n") == len(results) + 1 and "| map, linear readout |" in text
     bl.figure(results, str(tmp_path / "learners.png"))
     assert (tmp_path / "learners.png").stat().st_size > 10_000 and not list(tmp_path.glob("*.tmp.png"))
+
+
+@pytest.mark.slow
+def test_bench_cluster_compares_a_ray_run_with_the_local_one():
+    out = subprocess.run([sys.executable, str(ROOT / "bench" / "bench_cluster.py"), "--quick", "--json"],
+                         capture_output=True, text=True, check=True, cwd=ROOT).stdout  # fmt: skip
+    (row,) = json.loads(out)["rows"]
+    assert row["row"] == "quick" and row["members"] == 2 and row["same"] is True
+    assert row["local_s"] > 0 and row["ray_s"] > 0 and row["ratio"] == pytest.approx(row["local_s"] / row["ray_s"])
