@@ -34,6 +34,8 @@ from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
+import torch
+
 from .chunks import Chunk, member_slice, merge_evaluations, merge_states, split
 from .config import TrainConfig
 
@@ -185,15 +187,21 @@ def run_chunk(config: dict[str, Any], start: int, stop: int, state: dict | None,
             trainer.cluster_token = None
             trainer.load_state_dict(member_slice(whole, trainer.state_dict(), start, stop))
         evaluations: list[Any] = []
+        diverged: list[Any] = []  # the members' divergence flags just after each evaluation (it may set them)
+
+        def keep(tr: Any, ev: Any) -> None:
+            evaluations.append(ev)
+            diverged.append(tr.diverged.clone())
+
         trainer.cluster_token = None
-        trainer.run(until=until, callback=lambda tr, ev: evaluations.append(ev))
+        trainer.run(until=until, callback=keep)
         token = uuid.uuid4().hex
         out = {"token": token, "state": trainer.state_dict()}
         trainer.cluster_token = token
     except BaseException:
         _trainers.pop(json.dumps(config, sort_keys=True, default=str), None)  # not kept half-way
         raise
-    report = {"trial": trainer.trial, "evaluations": evaluations, "pid": os.getpid(),
+    report = {"trial": trainer.trial, "evaluations": evaluations, "diverged": diverged, "pid": os.getpid(),
               "seconds": time.perf_counter() - t0}  # fmt: skip
     return out, report
 
@@ -341,7 +349,7 @@ class RayRunner:
         except (ValueError, TypeError, KeyError) as exc:
             raise ClusterError(f"the chunks' states at trial {trial} do not fit together: {_first_line(exc)}") from None
         self.merging += time.perf_counter() - t0
-        for ev in evaluations:
+        for i, ev in enumerate(evaluations):
             if ev.trial == trial:  # the stretch's last: the trainer takes the state there
                 t1 = time.perf_counter()
                 tr.load_state_dict(merged)
@@ -349,6 +357,7 @@ class RayRunner:
             elif ev.trial == tr.trial:  # the one due at its start (trial 0, a resumed run's): the trainer is there
                 tr.history.append(ev.record())
                 tr._pending_eval = False
+                tr._mark_diverged(torch.cat([r["diverged"][i].reshape(-1) for r in reports]))  # as it marked them
             else:
                 raise ClusterError(f"an evaluation at trial {ev.trial} inside the stretch {tr.trial}-{trial}")
             if callback is not None:
