@@ -35,6 +35,7 @@ the first run on a machine compiles them (a few seconds).
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import tempfile
@@ -46,12 +47,43 @@ import torch
 
 from . import rule
 
-__all__ = ["available", "cache_dir", "kernels", "threads", "unavailable_reason", "use", "warm_up"]
+__all__ = ["available", "cache_dir", "kernels", "threads", "unavailable_reason", "use", "warm_up", "Lazy"]
 
-_lock = threading.Lock()
-_kernels = None
-_error: BaseException | None = None
 _env: dict[str, bool] = {}
+
+
+class Lazy:
+    """A module of numba kernels, built on first use, once (under a lock): :meth:`get` gives it, or
+    None where numba is missing or cannot compile here (a RuntimeWarning then says so, once, and
+    what runs instead). ``build()`` imports and probes the module; ``what`` names it in the warning."""
+
+    def __init__(self, build, what: str, instead: str) -> None:
+        self._build, self._what, self._instead = build, what, instead
+        self._lock = threading.Lock()
+        self.module = None  # once built
+        self.error: BaseException | None = None  # why it could not be built
+
+    def get(self):
+        if self.module is not None or self.error is not None:
+            return self.module
+        with self._lock:
+            if self.module is None and self.error is None:
+                try:
+                    self.module = self._build()
+                except ImportError as exc:  # numba absent
+                    self.error = exc
+                except Exception as exc:  # numba present but unable to compile here
+                    self.error = exc
+                    warnings.warn(f"torch_ballistic: {self._what} is unavailable ({type(exc).__name__}: {exc}); "
+                                  f"{self._instead}", RuntimeWarning, stacklevel=3)  # fmt: skip
+        return self.module
+
+    def reason(self) -> str | None:
+        """Why the module cannot run (switched off, numba missing, or failing here), or None."""
+        if _env_off():
+            return "TORCH_BALLISTIC_NO_COMPILE is set"
+        self.get()
+        return None if self.error is None else f"{type(self.error).__name__}: {self.error}"
 
 
 def _env_off() -> bool:
@@ -67,7 +99,7 @@ def available() -> bool:
     ``TORCH_BALLISTIC_NO_COMPILE`` is not set to a true value."""
     if _env_off():
         return False
-    return _kernels is not None or kernels() is not None
+    return kernels() is not None
 
 
 def use(compiled: bool | None) -> bool:
@@ -86,32 +118,12 @@ def use(compiled: bool | None) -> bool:
 
 def kernels():
     """The namespace of compiled kernels, or None if numba is unavailable."""
-    global _kernels, _error
-    if _kernels is not None or _error is not None:
-        return _kernels
-    with _lock:
-        if _kernels is None and _error is None:
-            try:
-                _kernels = _build()
-            except ImportError as exc:  # numba absent: the torch path runs
-                _error = exc
-            except Exception as exc:  # numba present but unable to compile here: the torch path runs
-                _error = exc
-                warnings.warn(
-                    f"torch_ballistic: the compiled learning rule is unavailable ({type(exc).__name__}: {exc}); "
-                    f"the torch operations run instead (slower, the same results to rounding)",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-    return _kernels
+    return _lazy.get()
 
 
 def unavailable_reason() -> str | None:
     """Why the compiled kernels cannot run (switched off, numba missing, or failing here), or None."""
-    if _env_off():
-        return "TORCH_BALLISTIC_NO_COMPILE is set"
-    kernels()
-    return None if _error is None else f"{type(_error).__name__}: {_error}"
+    return _lazy.reason()
 
 
 def cache_dir() -> str:
@@ -139,25 +151,28 @@ def _cache_folder() -> str:
     return folder if _writable(folder) else tempfile.mkdtemp(prefix="torch_ballistic-numba-")
 
 
-def _load():
-    """The kernels' module, imported with numba's cache directory at :func:`cache_dir` (a fresh
-    temporary folder where that is not writable: numba would fall back to the package folder)."""
+def _load(module: str = "_kernels"):
+    """A kernels' module of this package, imported with numba's cache directory at :func:`cache_dir`
+    (a fresh temporary folder where that is not writable: numba would fall back to the package folder)."""
     import numba.core.config as config  # imports numba (about 0.1 s)
 
     folder = _cache_folder()
     previous = config.CACHE_DIR
     config.CACHE_DIR = folder  # read when the kernels are decorated: never the package folder
     try:
-        from . import _kernels  # machine code is loaded or compiled on first use
+        return importlib.import_module(f".{module}", __package__)  # machine code loaded or compiled on first use
     finally:
         config.CACHE_DIR = previous  # other numba code in the process keeps its own cache
-    return _kernels
 
 
 def _build():
     K = _load()
     K.learn_serial(*_probe_args("float64"))  # compiles (or loads) now, so that a failure falls back
     return K
+
+
+_lazy = Lazy(_build, "the compiled learning rule",
+             "the torch operations run instead (slower, the same results to rounding)")  # fmt: skip
 
 
 def _probe_args(dtype: str) -> tuple:

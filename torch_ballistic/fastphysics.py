@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import os
 import threading
-import warnings
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -209,26 +208,6 @@ def _arrays(chain) -> ChainArrays:
 
 # ------------------------------------------------------------------ loading the kernels
 
-_lock = threading.Lock()
-_kernels = None
-_error: BaseException | None = None
-
-
-def _load():
-    """The kernels' module, imported with numba's cache directory at
-    :func:`torch_ballistic.compiled.cache_dir` (a fresh temporary folder where that is not
-    writable), as :mod:`torch_ballistic.compiled` loads its own: never the package folder."""
-    import numba.core.config as config  # imports numba
-
-    folder = compiled._cache_folder()
-    previous = config.CACHE_DIR
-    config.CACHE_DIR = folder  # read when the kernels are decorated
-    try:
-        from . import _physics_kernels
-    finally:
-        config.CACHE_DIR = previous
-    return _physics_kernels
-
 
 def _probe(K) -> None:
     """Compile (or load) the serial kernels now, on the smallest chain, so that a failure falls back."""
@@ -242,28 +221,18 @@ def _probe(K) -> None:
         raise RuntimeError(f"the compiled physics failed its probe (status {status[0]}, P {out[2].ravel()})")
 
 
+def _build():
+    K = compiled._load("_physics_kernels")  # with the cache folder of torch_ballistic.compiled: never the package's
+    _probe(K)
+    return K
+
+
+_lazy = compiled.Lazy(_build, "the compiled physics", "use the arm's torch methods instead")
+
+
 def kernels():
     """The module of compiled kernels, or None where numba is unavailable (or fails to compile here)."""
-    global _kernels, _error
-    if _kernels is not None or _error is not None:
-        return _kernels
-    with _lock:
-        if _kernels is None and _error is None:
-            try:
-                K = _load()
-                _probe(K)
-                _kernels = K
-            except ImportError as exc:  # numba absent
-                _error = exc
-            except Exception as exc:  # numba present but unable to compile here
-                _error = exc
-                warnings.warn(
-                    f"torch_ballistic: the compiled physics is unavailable ({type(exc).__name__}: {exc}); "
-                    f"use the arm's torch methods instead",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
-    return _kernels
+    return _lazy.get()
 
 
 def available() -> bool:
@@ -276,19 +245,16 @@ def available() -> bool:
 
 def unavailable_reason() -> str | None:
     """Why the compiled physics cannot run (switched off, numba missing, or failing here), or None."""
-    if compiled._env_off():
-        return "TORCH_BALLISTIC_NO_COMPILE is set"
-    kernels()
-    return None if _error is None else f"{type(_error).__name__}: {_error}"
+    return _lazy.reason()
 
 
 def _need():
     """The kernels' module; RuntimeError where they cannot run."""
-    if _kernels is not None and not compiled._env_off():
-        return _kernels
+    if _lazy.module is not None and not compiled._env_off():
+        return _lazy.module
     if not available():
         raise RuntimeError(f"the compiled physics cannot run here: {unavailable_reason()}")
-    return _kernels
+    return _lazy.module
 
 
 def _threads() -> int:
