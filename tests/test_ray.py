@@ -272,3 +272,23 @@ def test_the_runner_evaluates_trial_0_and_refuses_to_go_back(local_ray):
         runner.run(until=60)
     local = Trainer(cfg).run()
     assert runner.run().history == local.history
+
+
+def test_sigterm_while_ray_starts_exits_143_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    def ray_init_exits(address):  # what ray.init's own SIGTERM handler does: sys.exit(15)
+        raise SystemExit(signal.SIGTERM)
+
+    monkeypatch.setattr(cluster, "connect", ray_init_exits)
+    assert train.main([*SWEEP, "--logdir", str(tmp_path), "--cluster", "ray"]) == 143
+    assert "interrupted (SIGTERM) during set-up" in capsys.readouterr().out
+    assert not any(tmp_path.iterdir())
+
+
+def test_a_trainer_the_runner_refuses_is_one_line_from_the_command(local_ray, tmp_path, capfd, monkeypatch):
+    def refuse(trainer):
+        raise cluster.ClusterError("--cluster runs the members on the cluster's CPUs; this run is on 'cuda'")
+
+    monkeypatch.setattr(cluster, "_check_trainer", refuse)
+    assert train.main([*SWEEP, "--logdir", str(tmp_path), "--name", "run", "--cluster", "ray"]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "this run is on 'cuda'" in err and "Traceback" not in err, err

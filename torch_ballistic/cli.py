@@ -446,6 +446,11 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
                 except cluster.ClusterError as exc:
                     print(f"{parser.prog}: error: {exc}", file=sys.stderr)
                     return 2
+                except SystemExit as exc:  # SIGTERM while ray.init ran its own handler, which exits
+                    if exc.code != signal.SIGTERM:
+                        raise
+                    _say("interrupted (SIGTERM) during set-up, before the first trial; nothing was written", flush=True)
+                    return _SIGNAL_STATUS[signal.SIGTERM]
                 for sig in _SIGNAL_STATUS:  # ray.init installs a SIGTERM handler of its own
                     signal.signal(sig, on_signal)
                 args.ray_seconds = time.perf_counter() - t_ray
@@ -458,9 +463,13 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
             phase["setup"] = False
         phase["trainer"] = trainer
         if args.cluster is not None:
-            from .cluster import RayRunner
+            from .cluster import ClusterError, RayRunner
 
-            phase["runner"] = RayRunner(trainer, chunk=args.chunk)
+            try:
+                phase["runner"] = RayRunner(trainer, chunk=args.chunk)
+            except ClusterError as exc:  # a trainer the workers would not rebuild (e.g. a CUDA checkpoint)
+                print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+                return 2
         return _train(args, trainer, run_dir, received, t_main, phase["t_imported"], startup, started, tqdm,
                       TensorBoardLogger, phase.get("runner"))  # fmt: skip
     finally:

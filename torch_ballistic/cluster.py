@@ -154,11 +154,11 @@ it again (building one fits the MLP's prior, for one)."""
 _trainers: OrderedDict[str, Any] = OrderedDict()  # a worker's trainers, by their chunk's configuration
 
 
-def _trainer(config: dict[str, Any], fresh: bool) -> Any:
-    """The worker's trainer of a chunk's configuration: a new one where ``fresh`` or none is held."""
+def _trainer(key: str, config: dict[str, Any], fresh: bool) -> Any:
+    """The worker's trainer of a chunk's configuration (``key``: its JSON): a new one where ``fresh``
+    or none is held."""
     from .training import Trainer
 
-    key = json.dumps(config, sort_keys=True, default=str)
     trainer = _trainers.pop(key, None)
     if trainer is None or fresh:
         trainer = Trainer(TrainConfig.from_dict(config))
@@ -178,13 +178,12 @@ def run_chunk(config: dict[str, Any], start: int, stop: int, state: dict | None,
     Returns (the chunk's state at ``until``, with a token that names it; a report: its evaluations
     meanwhile, the worker's pid, the seconds taken)."""
     t0 = time.perf_counter()
-    trainer = _trainer(config, fresh=state is None and whole is None)
+    key = json.dumps(config, sort_keys=True, default=str)
+    trainer = _trainer(key, config, fresh=state is None and whole is None)
     try:
         if state is not None and trainer.cluster_token != state["token"]:
-            trainer.cluster_token = None
             trainer.load_state_dict(state["state"])
         elif state is None and whole is not None:
-            trainer.cluster_token = None
             trainer.load_state_dict(member_slice(whole, trainer.state_dict(), start, stop))
         evaluations: list[Any] = []
         diverged: list[Any] = []  # the members' divergence flags just after each evaluation (it may set them)
@@ -199,7 +198,7 @@ def run_chunk(config: dict[str, Any], start: int, stop: int, state: dict | None,
         out = {"token": token, "state": trainer.state_dict()}
         trainer.cluster_token = token
     except BaseException:
-        _trainers.pop(json.dumps(config, sort_keys=True, default=str), None)  # not kept half-way
+        _trainers.pop(key, None)  # not kept half-way
         raise
     report = {"trial": trainer.trial, "evaluations": evaluations, "diverged": diverged, "pid": os.getpid(),
               "seconds": time.perf_counter() - t0}  # fmt: skip
