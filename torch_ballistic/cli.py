@@ -557,12 +557,6 @@ def _set_threads(args, config: TrainConfig, phase: dict) -> None:
 def _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger,
            runner=None) -> int:  # fmt: skip
     t_ready = time.perf_counter()
-    return _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
-                      TensorBoardLogger, runner)  # fmt: skip
-
-
-def _train_run(args, trainer, run_dir, received, t_main, t_imported, t_ready, startup, started, tqdm,
-               TensorBoardLogger, runner=None) -> int:  # fmt: skip
     config = trainer.config
     if trainer.trial >= config.trials and not trainer._pending_eval:
         save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), trainer)  # the same state, under this run's id
