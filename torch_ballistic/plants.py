@@ -434,6 +434,10 @@ class MujocoPlant(_Base):
             held.opt.timestep = self.hold_time / STEPS_PER_PHASE
             self._models[self.hold_time] = held
         self._data = mujoco.MjData(self.model)
+        self._bad_qacc = self._data.warning[mujoco.mjtWarning.mjWARN_BADQACC]  # the MjData's own counter
+        n = arm.n_joints  # the chain's joints are all the model's, in order: plain slices then
+        self._in_order = bool(self.model.nq == self.model.nv == n and np.array_equal(self._qadr, np.arange(n))
+                              and np.array_equal(self._dadr, np.arange(n)))  # fmt: skip
         if threads is not None and (not isinstance(threads, int) or isinstance(threads, bool) or threads < 1):
             raise ValueError(f"threads must be an int >= 1 or None, got {threads!r}")
         self.threads = threads or max(1, min(8, os.cpu_count() or 1))
@@ -454,14 +458,24 @@ class MujocoPlant(_Base):
         with self._lock, _quiet_mujoco(self._mj):
             if q.shape[0] >= self.batch_threshold:
                 return self._rollout(model, q, f)
-            d, out = self._data, np.empty((q.shape[0], 3))
+            out = np.empty((q.shape[0], 3))
             for b in range(q.shape[0]):
-                d.time = 0.0
-                d.qpos[self._qadr] = q[b]
-                d.qvel[:] = 0.0
-                d.qfrc_applied[self._dadr] = f[b]
-                out[b] = self._step_and_read(model, d)
+                out[b] = self._read_one(model, q[b], f[b])
             return out
+
+    def _read_one(self, model, q: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """One reading (3,) of the constant torques f (n,) from rest at q (n,), in this thread's
+        reused MjData (the caller holds the lock and MuJoCo's warnings quiet)."""
+        d = self._data
+        d.time = 0.0
+        if self._in_order:
+            d.qpos[:] = q
+            d.qfrc_applied[:] = f
+        else:
+            d.qpos[self._qadr] = q
+            d.qfrc_applied[self._dadr] = f
+        d.qvel[:] = 0.0
+        return self._step_and_read(model, d)
 
     def _rollout(self, m, q: np.ndarray, f: np.ndarray) -> np.ndarray:
         from mujoco import rollout
@@ -489,29 +503,42 @@ class MujocoPlant(_Base):
     def _hold(self, th, hold):
         return self._run(th, hold, self.hold_time)
 
-    def _direct(self, theta, torques, duration: float, noise) -> Tensor | None:
-        """One command per row of (B, 3) float64 CPU tensors, straight to MuJoCo (the
-        trainer's per-trial readings); None where the general path must run."""
+    def _direct(self, theta, tau, hold, duration: float, noise) -> Tensor | None:
+        """Commands as (B, n) float64 CPU tensors of one shape, B < ``batch_threshold``, straight to
+        MuJoCo in this thread (the trainer's per-trial readings): the pulses τ on the holding
+        torques ``hold`` (None: none) when ``tau`` is given, else ``hold`` alone; None where the
+        general path must run (any other input: it broadcasts, or says what is wrong). The same
+        arithmetic as before this path was trimmed, so the same bits."""
         arrays = []
-        for x in (theta, *torques):
+        for x in (theta, tau, hold):
+            if x is None:
+                continue
             if x.__class__ is not Tensor or x.dtype is not torch.float64 or x.device.type != "cpu" or x.requires_grad:
                 return None
             arrays.append(x.numpy())
         shape = arrays[0].shape
-        n = self.arm.n_joints
-        if len(shape) != 2 or shape[1] != n or shape[0] >= self.batch_threshold or self.arm.dtype is not torch.float64:
+        if (len(shape) != 2 or shape[1] != self.arm.n_joints or shape[0] >= self.batch_threshold
+                or self.arm.dtype is not torch.float64 or any(a.shape != shape for a in arrays)):  # fmt: skip
             return None
-        if any(a.shape != shape for a in arrays) or not all(np.isfinite(a).all() for a in arrays):
-            return None  # the general path broadcasts, or says what is wrong
+        if not math.isfinite(sum(float(a.sum()) for a in arrays)):
+            return None  # (a sum that overflows sends finite numbers the general way: the same readings)
+        q, *torques = arrays
         e = self._effort_np
-        if len(arrays) == 3:  # a pulse on a holding torque: as _Base._limited, τ_hold clipped, then the sum
-            hold = arrays[2] if e is None else np.clip(arrays[2], -e, e)
-            f = arrays[1] / self.pulse_duration + hold
-        else:
-            f = arrays[1]
+        if tau is None:
+            f = torques[0]
+        else:  # a pulse on a holding torque: as _Base._limited, τ_hold clipped, then the sum
+            f = torques[0] / self.pulse_duration
+            if hold is None:
+                f = f + 0.0  # the zero hold the general path adds (−0.0 becomes 0.0 there too)
+            else:
+                f = f + (torques[1] if e is None else np.clip(torques[1], -e, e))
         if e is not None:
             f = np.clip(f, -e, e)
-        return self.read(torch.from_numpy(self._simulate(arrays[0], f, duration)), noise)
+        if shape[0] != 1:
+            return self.read(torch.from_numpy(self._simulate(q, f, duration)), noise)
+        with self._lock, _quiet_mujoco(self._mj):
+            v = self._read_one(self._models[duration], q[0], f[0])
+        return self.read(torch.from_numpy(v[None]), noise)
 
     def _step_and_read(self, model, d) -> np.ndarray:
         """16 steps, then the tip velocity sensor at the state reached; NaN where MuJoCo found
@@ -520,7 +547,7 @@ class MujocoPlant(_Base):
         The warning's count is cleared first: MuJoCo's reset leaves it at 1, so a count compared
         with the one before would miss every instability after the first."""
         mj = self._mj
-        bad = d.warning[mj.mjtWarning.mjWARN_BADQACC]
+        bad = self._bad_qacc if d is self._data else d.warning[mj.mjtWarning.mjWARN_BADQACC]
         bad.number = 0
         mj.mj_step(model, d, STEPS_PER_PHASE)
         mj.mj_forward(model, d)
@@ -532,8 +559,7 @@ class MujocoPlant(_Base):
         self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *, noise: Tensor | None = None
     ) -> Tensor:
         if self.arm.device.type == "cpu" and isinstance(tau, Tensor):
-            hold = tau_hold if tau_hold is not None else torch.zeros_like(tau)
-            v = self._direct(theta, (tau, hold), self.pulse_duration, noise)
+            v = self._direct(theta, tau, tau_hold, self.pulse_duration, noise)
             if v is not None:
                 return v
         return super().pulse(theta, tau, tau_hold, noise=noise)
@@ -542,7 +568,7 @@ class MujocoPlant(_Base):
 
     def hold(self, theta: Tensor, tau_hold: Tensor | None, *, noise: Tensor | None = None) -> Tensor:
         if tau_hold is not None and self.arm.device.type == "cpu":
-            v = self._direct(theta, (tau_hold,), self.hold_time, noise)
+            v = self._direct(theta, None, tau_hold, self.hold_time, noise)
             if v is not None:
                 return v
         return super().hold(theta, tau_hold, noise=noise)

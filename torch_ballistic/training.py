@@ -525,8 +525,7 @@ class Trainer:
         now on (its learner is frozen: :meth:`_frozen`)."""
         if not self._any_diverged:  # the common case, checked cheaply
             if x.device.type == "cpu":
-                a = x.detach().numpy()
-                ok = bool(np.isfinite(a).all()) and bool(np.abs(a).max(initial=0.0) < DIVERGED)
+                ok = bool(np.abs(x.detach().numpy()).max(initial=0.0) < DIVERGED)  # NaN propagates: not ok
             else:
                 ok = bool((x.abs() < DIVERGED).all())
             if ok:
