@@ -14,7 +14,11 @@ bound); the table measure's series joined the fingerprints then. That series was
 alone once more, the same day, when the table measure came to sum each member's errors along
 a row of its own (so that a member of an ensemble measures as its single run, which a run in
 chunks on a cluster needs): it moved by at most 3.4e-16 relative in float64 and 1.7e-7 in
-float32; nothing else moved.
+float32; nothing else moved. The measures' series were re-recorded once more when the measures'
+A(w_r) and P(θ) (:mod:`torch_ballistic.metrics`, the table's P) came to be computed by the
+compiled physics too (``fastphysics.arm_impulse_matrix`` / ``arm_pulse_matrix``): measured
+before re-recording, every final buffer kept its bits, and the history series moved by at most
+5.6e-16 relative in float64 and 8.3e-7 in float32.
 
 Regenerate (only when a change of results is intended and explained)::
 

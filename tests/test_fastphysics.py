@@ -243,6 +243,41 @@ def test_switched_off(monkeypatch):
         fastphysics.pulse_matrix(arm_of("ritter").chain, torch.zeros(1, 3, dtype=F64))
 
 
+def test_the_measures_take_the_kernels_only_for_the_arms_own_physics(monkeypatch):
+    """metrics' A(w_r) and P(θ) come from the kernels for an Arm (the same to 1e-12), from the arm's
+    own method for a subclass that overrides it, with a gradient to track and with the kernels off."""
+    from torch_ballistic import metrics
+
+    arm = arm_of("ritter")
+    lat = tb.ExtendedKohonenMap((3, 4)).initialize_(arm, tb.Table(), generator=torch.Generator().manual_seed(0))
+    w = lat.w.reshape(-1, 3)
+    calls = []
+
+    class Shifted(tb.Arm):  # other physics: the kernels must not stand in for it
+        def impulse_matrix(self, theta):
+            calls.append("A")
+            return super().impulse_matrix(theta) + 1.0
+
+        def pulse_matrix(self, theta):
+            calls.append("P")
+            return super().pulse_matrix(theta) * 2.0
+
+    shifted = Shifted(arm.urdf, "tip")
+    assert deviation(fastphysics.arm_impulse_matrix(arm, w), arm.impulse_matrix(w)) < TOL
+    assert deviation(fastphysics.arm_pulse_matrix(arm, w), arm.pulse_matrix(w)) < TOL
+    torch.testing.assert_close(metrics.impulse_matrices(lat, shifted), arm.impulse_matrix(w) + 1.0)  # (R, 3, 3)
+    assert metrics.velocity_error(lat, shifted) > metrics.velocity_error(lat, arm) + 0.5  # P doubled
+    assert calls.count("A") >= 1 and calls.count("P") >= 1
+    kernel_calls = []
+    monkeypatch.setattr(fastphysics, "impulse_matrix", lambda *a: kernel_calls.append(a) or arm.impulse_matrix(w))
+    metrics.impulse_matrices(lat, arm)
+    assert len(kernel_calls) == 1  # an Arm: the kernels
+    fastphysics.arm_impulse_matrix(arm, w.clone().requires_grad_())
+    monkeypatch.setitem(compiled._env, "off", True)
+    metrics.impulse_matrices(lat, arm)
+    assert len(kernel_calls) == 1  # a gradient to track, the kernels switched off: the arm's torch operations
+
+
 def test_bench_physics_reports_rows(capsys):
     sys.path.insert(0, str(ROOT / "bench"))
     try:

@@ -40,8 +40,9 @@ def test_run_is_bit_identical_to_the_stored_reference(name, path):
 
 @pytest.mark.parametrize("name", ["ballistic", pytest.param("ur5", marks=pytest.mark.slow)])
 def test_the_compiled_physics_moves_the_runs_by_rounding_only(name, monkeypatch):
-    """The impulse plant's P from the compiled physics or from the arm's torch operations: the
-    same run to 1e-12 (relative; our measurement when the reference was re-recorded: ≤ 1e-15)."""
+    """The impulse plant's P and the measures' A(w_r) and P(θ) from the compiled physics or from
+    the arm's torch operations: the same run to 1e-12 (relative; our measurements when the
+    reference was re-recorded: ≤ 1e-15 and ≤ 5.6e-16)."""
     import torch
 
     from torch_ballistic import fastphysics

@@ -17,7 +17,7 @@ import time
 import torch
 from torch import Tensor
 
-from . import metrics
+from . import fastphysics, metrics
 from .records import DIVERGED, Evaluation
 
 __all__ = ["measure", "table_velocity_error", "TABLE_POINTS", "TABLE_DIRECTIONS", "TABLE_SEED"]
@@ -60,7 +60,7 @@ def _table(trainer) -> tuple[Tensor, Tensor]:
     if "table" not in trainer._points:
         theta = metrics.map_points(trainer.arm, trainer.table, n=TABLE_POINTS, seed=TABLE_SEED)
         trainer._points["table"] = theta
-        trainer._points["table_P"] = trainer.arm.pulse_matrix(theta)
+        trainer._points["table_P"] = fastphysics.arm_pulse_matrix(trainer.arm, theta)
     return trainer._points["table"], trainer._points["table_P"]
 
 

@@ -54,6 +54,7 @@ __all__ = [
     "ChainArrays",
     "PARALLEL_MIN_BATCH",
     "applies",
+    "arm_impulse_matrix",
     "arm_pulse_matrix",
     "available",
     "chain_arrays",
@@ -481,14 +482,36 @@ def applies(theta) -> bool:
     return not _tracing() and available()
 
 
+def _compiled_for(arm, name: str, theta) -> bool:
+    """Whether the kernels may stand in for ``arm.<name>`` at θ: an :class:`~torch_ballistic.arm.Arm`
+    whose method is the library's own (not a subclass's or a stand-in's, whose physics may differ),
+    where they apply (:func:`applies`)."""
+    from .arm import Arm
+
+    own = isinstance(arm, Arm) and getattr(type(arm), name, None) is getattr(Arm, name)
+    return own and applies(theta)
+
+
 def arm_pulse_matrix(arm, theta: torch.Tensor) -> torch.Tensor:
     """P(θ) = J M⁻¹ of ``arm`` (..., 3, n): by the kernels where they apply (:func:`applies`; the
     same to ~1e-15 relative), else, or where they refuse θ (not finite, a singular M), by the arm's
     torch operations (``arm.pulse_matrix``), which compute or refuse it as they always did. What the
-    impulse plant's linear form, and so a run's block physics, uses."""
-    if applies(theta):
+    impulse plant's linear form, and so a run's block physics, and the measures of
+    :mod:`torch_ballistic.metrics` use (any object with ``pulse_matrix`` there: its own)."""
+    if _compiled_for(arm, "pulse_matrix", theta):
         try:
             return pulse_matrix(arm.chain, theta)
         except (ValueError, torch.linalg.LinAlgError):
             pass
     return arm.pulse_matrix(theta)
+
+
+def arm_impulse_matrix(arm, theta: torch.Tensor) -> torch.Tensor:
+    """A(θ) of ``arm`` (..., n, 3), as :func:`arm_pulse_matrix` does P: by the kernels where they
+    apply, else (or where they refuse θ) by ``arm.impulse_matrix``. What the measures use."""
+    if _compiled_for(arm, "impulse_matrix", theta):
+        try:
+            return impulse_matrix(arm.chain, theta)
+        except (ValueError, torch.linalg.LinAlgError):
+            pass
+    return arm.impulse_matrix(theta)

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from . import compiled as _compiled
-from . import rule
+from . import fastphysics, rule
 from .lattice import ExtendedKohonenMap
 from .plants import noiseless
 
@@ -110,12 +110,13 @@ def _impulse(impulse, w: Tensor, name: str) -> Tensor:
 @torch.no_grad()
 def impulse_matrices(lattice: ExtendedKohonenMap, arm) -> Tensor:
     """A(w_r) = ``arm.impulse_matrix(w_r)`` for every member and site, in batches of
-    members: (E, R, n, 3) in the arm's dtype and on its device. Pass it as ``impulse=``
+    members: (E, R, n, 3) in the arm's dtype and on its device (by the compiled physics where it
+    applies, the same to rounding: :func:`~torch_ballistic.fastphysics.arm_impulse_matrix`). Pass it as ``impulse=``
     to :func:`velocity_error` and :func:`site_errors` to evaluate the arm once for both."""
     dtype, device = _check(lattice, arm, "impulse_matrices")
     w = lattice.members_view()[0].to(device=device, dtype=dtype)  # (E, R, n)
     chunk = max(1, ARM_BATCH // w.shape[1])
-    out = torch.cat([arm.impulse_matrix(w[e0 : e0 + chunk]) for e0 in range(0, w.shape[0], chunk)])
+    out = torch.cat([fastphysics.arm_impulse_matrix(arm, w[e0 : e0 + chunk]) for e0 in range(0, w.shape[0], chunk)])
     return _members_out(lattice, out)
 
 
@@ -171,7 +172,7 @@ def velocity_error(
         if impulse is not None and lattice.out_features == 3:
             PA = torch.linalg.solve(impulse[e0 : e0 + chunk], A_c)  # (c, R, 3, 3) A(w_r)⁻¹ A_r
         elif hasattr(arm, "pulse_matrix"):
-            PA = arm.pulse_matrix(w_c) @ A_c  # (c, R, 3, 3) J M⁻¹ A_r (A_r: n × 3)
+            PA = fastphysics.arm_pulse_matrix(arm, w_c) @ A_c  # (c, R, 3, 3) J M⁻¹ A_r (A_r: n × 3)
         else:
             PA = arm.pulse_response(w_c[:, :, None, :], pulses).mT @ A_c  # column j of P = P e_j
         D = PA - torch.eye(3, dtype=dtype, device=device)  # (c, R, 3, 3) P A_r − I
@@ -205,7 +206,9 @@ def site_errors(lattice: ExtendedKohonenMap, arm, *, impulse: Tensor | None = No
     chunk = max(1, ARM_BATCH // w.shape[1])
     error = torch.cat(
         [
-            torch.linalg.matrix_norm(A[e0 : e0 + chunk] - arm.impulse_matrix(w[e0 : e0 + chunk]))  # (c, R)
+            torch.linalg.matrix_norm(
+                A[e0 : e0 + chunk] - fastphysics.arm_impulse_matrix(arm, w[e0 : e0 + chunk])
+            )  # (c, R)
             for e0 in range(0, w.shape[0], chunk)
         ]
     )  # (E, R) Frobenius norms of A_r − A(w_r)
