@@ -18,7 +18,11 @@ float32; nothing else moved. The measures' series were re-recorded once more whe
 A(w_r) and P(θ) (:mod:`torch_ballistic.metrics`, the table's P) came to be computed by the
 compiled physics too (``fastphysics.arm_impulse_matrix`` / ``arm_pulse_matrix``): measured
 before re-recording, every final buffer kept its bits, and the history series moved by at most
-5.6e-16 relative in float64 and 8.3e-7 in float32.
+5.6e-16 relative in float64 and 8.3e-7 in float32. The UR5 runs alone were re-recorded once more
+when the numeric inverse kinematics came to iterate on the compiled forward kinematics: their final
+buffers moved by at most 7.3e-16 relative and their history series by 7.3e-16, except the drift
+of the run on the gravity-compensated plant, a measure of zero at 2e-17 m/s, which moved by 2e-18
+m/s (8 % of itself).
 
 Regenerate (only when a change of results is intended and explained)::
 

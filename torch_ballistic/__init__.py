@@ -4,6 +4,7 @@ A PyTorch reference implementation of Chapter 13 of Ritter, Martinetz &
 Schulten, *Neural Computation and Self-Organizing Maps* (1992).
 """
 
+from . import _pk as _pk  # isort: skip - first: pytorch-kinematics' submodules without its __init__ (_pk.py)
 from .arm import DEFAULT_GRAVITY as DEFAULT_GRAVITY
 from .arm import Arm as Arm
 from .arm import Table as Table

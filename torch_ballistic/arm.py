@@ -23,15 +23,18 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
+from typing import TYPE_CHECKING
 
-import pytorch_kinematics as pk
 import torch
 
-from . import dynamics
+from . import _pk, dynamics, fastphysics
 from ._checks import available_device
 from .chain import Chain, joint_axes, tip_jacobian
 from .ik import YawPitchPitchIK, check_options, solve
 from .urdf import locked_urdf, parse_urdf, quiet_parser, read_urdf, serial_path, serial_urdf
+
+if TYPE_CHECKING:
+    from pytorch_kinematics.chain import SerialChain
 
 __all__ = ["Arm", "Table", "DEFAULT_GRAVITY"]
 
@@ -102,7 +105,7 @@ def _broadcast(
     return tuple(batch), flat
 
 
-def _refine_chain(pk_chain: pk.SerialChain, frames: list, chain: Chain) -> None:
+def _refine_chain(pk_chain: SerialChain, frames: list, chain: Chain) -> None:
     """Give pytorch-kinematics' chain the joint origins and axes of ``chain`` (in its dtype).
 
     pytorch-kinematics parses URDF numbers in float32 (and normalizes axes
@@ -131,7 +134,7 @@ def _refine_chain(pk_chain: pk.SerialChain, frames: list, chain: Chain) -> None:
 
 def _serial_chain(
     urdf: str, links: list[str], chain: Chain, end_link: str, root_link: str, dtype: torch.dtype, device: torch.device
-) -> pk.SerialChain:
+) -> SerialChain:
     """pytorch-kinematics' SerialChain of the chain ``links`` of a model URDF, in ``dtype`` on ``device``,
     with the joint origins and axes of ``chain`` (:func:`_refine_chain`).
 
@@ -140,7 +143,8 @@ def _serial_chain(
     It is given the chain alone: it copies every link below each chain frame.
     """
     with quiet_parser():
-        pk_chain = pk.build_serial_chain_from_urdf(serial_urdf(urdf, links), end_link, root_link)
+        build = _pk.install().urdf.build_serial_chain_from_urdf  # the submodule (_pk.py)
+        pk_chain = build(serial_urdf(urdf, links), end_link, root_link)
     frames = pk_chain._serial_frames
     if [f.name.strip("\n") for f in frames] != list(chain.frame_names):
         raise RuntimeError(
@@ -545,9 +549,25 @@ class Arm:
                     f"{initial.shape[0]} configurations for {pts.shape[0]} points"
                 )
         home = None if self.home is None else (self.home, self.tool_orientation)
-        theta = solve(self.chain, self.frames, pts, closed_form=self._ik, home=home, initial=initial, tol=tol,
-                      max_iter=max_iter)  # fmt: skip
+        theta = solve(self.chain, _ik_frames(self, pts), pts, closed_form=self._ik, home=home, initial=initial,
+                      tol=tol, max_iter=max_iter)  # fmt: skip
         return theta.reshape(*batch, self.n_joints)
+
+
+def _ik_frames(arm: Arm, pts: torch.Tensor) -> Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    """The forward kinematics the numeric solvers iterate on: the compiled kernels' where they
+    apply to these points (a CPU float tensor without a gradient to track; the same frames to
+    ~1e-15), else :meth:`Arm.frames`. (The closed form takes neither.)"""
+    if arm._ik is None and type(arm).frames is Arm.frames and fastphysics.applies(pts):
+
+        def frames(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            try:
+                return fastphysics.frames(arm.chain, theta)
+            except ValueError:  # θ the kernels refuse (not finite): the torch path, as before
+                return arm.frames(theta)
+
+        return frames
+    return arm.frames
 
 
 @dataclass(frozen=True)

@@ -486,10 +486,9 @@ def _compiled_for(arm, name: str, theta) -> bool:
     """Whether the kernels may stand in for ``arm.<name>`` at θ: an :class:`~torch_ballistic.arm.Arm`
     whose method is the library's own (not a subclass's or a stand-in's, whose physics may differ),
     where they apply (:func:`applies`)."""
-    from .arm import Arm
-
-    own = isinstance(arm, Arm) and getattr(type(arm), name, None) is getattr(Arm, name)
-    return own and applies(theta)
+    method = getattr(type(arm), name, None)  # (by name: this module comes below the arm's)
+    own = getattr(method, "__module__", None) == "torch_ballistic.arm" and method.__qualname__ == f"Arm.{name}"
+    return own and isinstance(getattr(arm, "chain", None), Chain) and applies(theta)
 
 
 def arm_pulse_matrix(arm, theta: torch.Tensor) -> torch.Tensor:

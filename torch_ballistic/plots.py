@@ -20,9 +20,9 @@ function                       reproduces
 =============================  ==================================================
 
 The checks of the inputs, the headless figure and its output (:func:`figure_to_array`,
-:func:`save_figure`) are in :mod:`torch_ballistic.canvas`.  Importing
-``pytorch_kinematics`` (as the rest of the package does) imports
-``matplotlib.pyplot`` as a side effect; nothing here uses it.
+:func:`save_figure`) are in :mod:`torch_ballistic.canvas`.  Nothing here uses
+``matplotlib.pyplot`` (nor does the package import it: ``import torch_ballistic``
+imports no matplotlib at all; this module does, as the figures are drawn).
 """
 
 from __future__ import annotations

@@ -1,0 +1,138 @@
+"""The MuJoCo model of an arm, built by MuJoCo from the arm's URDF, and its quiet warnings.
+
+What :class:`~torch_ballistic.plants.MujocoPlant` simulates (docs/science.md §6):
+:func:`mujoco_model` (also importable from :mod:`torch_ballistic.plants`) and the warning handler
+the plant sets while it simulates.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .arm import Arm
+
+__all__ = ["NEGLIGIBLE", "mujoco_model"]
+
+NEGLIGIBLE = 1e-9
+"""Mass [kg] and principal moments of inertia [kg·m²] given to MuJoCo bodies that have
+none (point masses, massless links): MuJoCo needs them positive. Their effect on the
+readings is of this relative order."""
+
+_quiet = {"depth": 0, "saved": None}
+_quiet_lock = threading.Lock()
+
+
+def _ignore_warning(message: str) -> None:
+    """MuJoCo's warning handler while a plant simulates: nothing printed, nothing logged."""
+
+
+@contextlib.contextmanager
+def _quiet_mujoco(mujoco):
+    """Within it, MuJoCo's warnings (``mju_warning``: "Nan, Inf or huge value in QACC …") are
+    neither printed nor appended to ``MUJOCO_LOG.TXT`` in the current directory.
+
+    The MuJoCo plant reads an unstable motion from the simulation itself (a NaN reading, which
+    the trainer takes as a diverged member), so the warning says nothing new, and an unstable
+    command would print it once per reading. The warning handler is process-wide: it is set when
+    the first block (of any thread) begins and the one before is restored when the last ends.
+    """
+    with _quiet_lock:
+        if _quiet["depth"] == 0:
+            _quiet["saved"] = mujoco.get_mju_user_warning()
+            mujoco.set_mju_user_warning(_ignore_warning)
+        _quiet["depth"] += 1
+    try:
+        yield
+    finally:
+        with _quiet_lock:
+            _quiet["depth"] -= 1
+            if _quiet["depth"] == 0:
+                mujoco.set_mju_user_warning(_quiet["saved"])
+                _quiet["saved"] = None
+
+
+def _urdf_root(urdf: str) -> str:
+    """The URDF's root link: the link that is no joint's child."""
+    import xml.etree.ElementTree as ET
+
+    robot = ET.fromstring(urdf)
+    children = {j.find("child").get("link") for j in robot.iter("joint") if j.find("child") is not None}
+    roots = [link.get("name") for link in robot.iter("link") if link.get("name") not in children]
+    return roots[0] if roots else ""
+
+
+def mujoco_model(arm: Arm, timestep: float, compensate_gravity: bool = False):
+    """A MuJoCo model of the arm, built by MuJoCo from the arm's URDF.
+
+    Bodies without mass or inertia get ``NEGLIGIBLE`` ones (1e-9); geoms are dropped,
+    joint damping, friction, armature and stiffness set to 0 (the torch model has
+    none), and contacts and joint limits disabled (the arm moves freely through the air);
+    gravity is the arm's; RK4 with the given step; a site at the end link's origin
+    carries a velocity sensor (``framelinvel``, world frame). With ``compensate_gravity``
+    every body's weight is cancelled by MuJoCo's gravity compensation (``gravcomp``), as a
+    robot's own controller adds g(θ) to every command. Returns
+    (model, qpos addresses, dof addresses) with the addresses in the arm's joint order.
+    """
+    import mujoco
+
+    root = _urdf_root(arm.model_urdf)
+    if arm.root_link not in ("", root):
+        raise ValueError(
+            f"the MuJoCo plant simulates the whole URDF from its root link {root!r}, in that link's frame; this "
+            f"arm's chain starts at {arm.root_link!r}: give the arm the URDF's root (root_link={root!r}) or a URDF "
+            "of the chain alone"
+        )
+    spec = mujoco.MjSpec.from_string(arm.model_urdf)
+    for joint in spec.joints:  # the torch model has none of these: neither may MuJoCo
+        joint.damping = np.zeros_like(np.asarray(joint.damping, dtype=float))
+        joint.stiffness = np.zeros_like(np.asarray(joint.stiffness, dtype=float))
+        joint.frictionloss = 0.0
+        joint.armature = 0.0
+    for geom in list(spec.geoms):
+        spec.delete(geom)
+    for mesh in list(spec.meshes):
+        spec.delete(mesh)
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    end = None
+    for body in spec.bodies[1:]:  # [0] is the world
+        body.explicitinertial = True
+        body.mass = max(float(body.mass), NEGLIGIBLE)
+        if np.isnan(body.fullinertia[0]):
+            body.inertia = np.maximum(np.asarray(body.inertia, dtype=float), NEGLIGIBLE)
+        else:
+            full = np.array(body.fullinertia, dtype=float)
+            full[:3] = np.maximum(full[:3], NEGLIGIBLE)
+            body.fullinertia = full
+        if compensate_gravity:
+            body.gravcomp = 1.0  # the robot's model compensation: each body's weight cancelled at every step
+        if body.name == arm.end_link:
+            end = body
+    if end is None:
+        raise ValueError(f"MuJoCo found no body {arm.end_link!r} (the arm's end link) in the URDF")
+    end.add_site(name="torch_ballistic_tip")
+    spec.add_sensor(
+        name="torch_ballistic_tip_velocity",
+        type=mujoco.mjtSensor.mjSENS_FRAMELINVEL,
+        objtype=mujoco.mjtObj.mjOBJ_SITE,
+        objname="torch_ballistic_tip",
+    )
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    spec.option.timestep = timestep
+    spec.option.gravity = [float(x) for x in arm.gravity.tolist()]
+    for flag in ("mjDSBL_CONTACT", "mjDSBL_LIMIT", "mjDSBL_CONSTRAINT", "mjDSBL_ACTUATION", "mjDSBL_WARMSTART"):
+        spec.option.disableflags |= int(getattr(mujoco.mjtDisableBit, flag))
+    model = spec.compile()
+    names = [model.joint(j).name for j in range(model.njnt)]
+    extra = sorted(set(names) - set(arm.joint_names))
+    if extra:
+        raise ValueError(
+            f"the URDF has movable joints {extra} outside the arm's chain {arm.joint_names}; "
+            "the MuJoCo plant simulates the whole URDF, so it needs a URDF of the chain alone"
+        )
+    ids = [names.index(j) for j in arm.joint_names]
+    return model, np.array([model.jnt_qposadr[i] for i in ids]), np.array([model.jnt_dofadr[i] for i in ids])
