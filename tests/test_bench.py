@@ -99,3 +99,20 @@ def test_bench_cluster_compares_a_ray_run_with_the_local_one():
     (row,) = json.loads(out)["rows"]
     assert row["row"] == "quick" and row["members"] == 2 and row["same"] is True
     assert row["local_s"] > 0 and row["ray_s"] > 0 and row["ratio"] == pytest.approx(row["local_s"] / row["ray_s"])
+
+
+def test_bench_around_rows(capsys):
+    """bench_around's rows in this process (few trials), its table from given rows, and a bad --rows."""
+    sys.path.insert(0, str(ROOT / "bench"))
+    try:
+        import bench_around
+    finally:
+        sys.path.remove(str(ROOT / "bench"))
+    row = bench_around.physics_row("chapter", 2, 3)
+    assert row["n"] == 3 and row["E"] == 2 and row["us_per_lattice_trial"] > 0
+    trial = bench_around.mujoco_row(5, 1)
+    assert trial["us_per_trial"] > 0 and trial["bare_readings_us"] > 0
+    assert trial["python_us"] == pytest.approx(trial["us_per_trial"] - trial["bare_readings_us"])
+    with pytest.raises(SystemExit):
+        bench_around.main(["--rows", "physics,nope"])
+    assert "--rows must name some of physics, mujoco, process; got nope" in capsys.readouterr().err
