@@ -404,22 +404,34 @@ class MujocoPlant(_Base):
         if not math.isfinite(sum(float(a.sum()) for a in arrays)):
             return None  # (a sum that overflows sends finite numbers the general way: the same readings)
         q, *torques = arrays
+        if tau is None:
+            return self.read(torch.from_numpy(self._readings(q, None, torques[0], duration)), noise)
+        hold_np = None if hold is None else torques[1]
+        return self.read(torch.from_numpy(self._readings(q, torques[0], hold_np, duration)), noise)
+
+    def _readings(self, q: np.ndarray, tau: np.ndarray | None, hold: np.ndarray | None, duration: float) -> np.ndarray:
+        """Readings (B, 3), without the sensor's noise, of commands given as float64 arrays (B, n),
+        B < ``batch_threshold``, finite: the pulses τ on the holding torques ``hold`` (None: none),
+        or with ``tau`` None the holding torques alone (the direct path's arithmetic)."""
+        f = self._forces(tau, hold)
+        if q.shape[0] != 1:
+            return self._simulate(q, f, duration)
+        with self._lock, _quiet_mujoco(self._mj):
+            return self._read_one(self._models[duration], q[0], f[0])[None]
+
+    def _forces(self, tau: np.ndarray | None, hold: np.ndarray | None) -> np.ndarray:
+        """The constant joint torques of :meth:`_readings`' commands: τ/Δt + τ_hold clipped as
+        _Base._limited clips them (τ_hold first, then the sum), or τ_hold alone, clipped."""
         e = self._effort_np
         if tau is None:
-            f = torques[0]
-        else:  # a pulse on a holding torque: as _Base._limited, τ_hold clipped, then the sum
-            f = torques[0] / self.pulse_duration
+            f = hold
+        else:
+            f = tau / self.pulse_duration
             if hold is None:
                 f = f + 0.0  # the zero hold the general path adds (−0.0 becomes 0.0 there too)
             else:
-                f = f + (torques[1] if e is None else np.clip(torques[1], -e, e))
-        if e is not None:
-            f = np.clip(f, -e, e)
-        if shape[0] != 1:
-            return self.read(torch.from_numpy(self._simulate(q, f, duration)), noise)
-        with self._lock, _quiet_mujoco(self._mj):
-            v = self._read_one(self._models[duration], q[0], f[0])
-        return self.read(torch.from_numpy(v[None]), noise)
+                f = f + (hold if e is None else np.clip(hold, -e, e))
+        return f if e is None else np.clip(f, -e, e)
 
     def _step_and_read(self, model, d) -> np.ndarray:
         """16 steps, then the tip velocity sensor at the state reached; NaN where MuJoCo found

@@ -41,14 +41,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from . import trialloop
 from .arm import Arm, Table
 from .config import PRESETS, TrainConfig, check_memory, config_for
 from .lattice import ExtendedKohonenMap
 from .learners import make_learner
 from .metrics import ARM_BATCH
-from .plants import Linearized, make_plant
+from .plants import make_plant
 from .records import DIVERGED, Block, Evaluation, Statistics, Timing
-from .schedules import trial_values
 from .tasks import Compliant, Learner, make_task
 from .trials import TrialStream, schedules
 
@@ -482,17 +482,12 @@ class Trainer:
                     done = int(ran.to(torch.int64).cumprod(0).sum())
                     raise
                 done = stop - start
-            else:  # one trial after another, through the task
-                noise, P, c = b.get("noise"), b.get("P"), b.get("c")  # P: the plant's linear form, per trial
-                for i, p in enumerate(trial_values(self.schedules, start, stop, self.dtype)):
-                    k = start + i - self._block.start
-                    plant = self.plant if P is None else Linearized(self.plant, P[k], None if c is None else c[k])
-                    trial = self.task.trial(self.learner, plant, b["theta"][k], b["u"][k], self._frozen(p),
-                                            None if noise is None else noise[k], self._guard)  # fmt: skip
-                    if self.saturating:
-                        self._stats.since_saturated += self.plant.saturated(trial.tau, trial.tau_hold)
-                    b["v"][k], b["skipped"][k] = trial.reading, trial.skipped
-                    done += 1
+            else:  # one trial after another: through the task, or fused (trialloop)
+                ran = [0]
+                try:
+                    trialloop.run_trials(self, start, stop, ran)
+                finally:
+                    done = ran[0]
         finally:
             self.trial = start + done
             self.timing.loop += time.perf_counter() - t0

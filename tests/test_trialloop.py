@@ -1,0 +1,100 @@
+"""The fused trials of a lattice on the MuJoCo arm (trialloop) give the task's results bit for bit."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import torch_ballistic as tb
+from torch_ballistic import compiled, robots, trialloop
+
+pytestmark = pytest.mark.skipif(not compiled.available(), reason="the compiled kernels cannot run here")
+
+SMALL = {"shape": (4, 6), "block": 64, "eval_every": 50, "plant_every": 100, "plant_directions": 2,
+         "n_directions": 8, "figures_at": ()}  # fmt: skip
+
+
+def _equal(a, b, where="state") -> None:
+    """Two trainer states equal bit for bit (tensors by torch.equal, NaN where NaN)."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, where
+        assert torch.equal(a.nan_to_num(123.0), b.nan_to_num(123.0)) and torch.equal(a.isnan(), b.isnan()), where
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            _equal(a[k], b[k], f"{where}/{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _equal(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and a != a:
+        assert b != b, where
+    else:
+        assert a == b, where
+
+
+def _state(trainer: tb.Trainer) -> dict:
+    """The trainer's state less its run's own id (a new one per trainer)."""
+    return {k: v for k, v in trainer.state_dict().items() if k != "run_id"}
+
+
+def _both(cfg, monkeypatch) -> tuple[tb.Trainer, tb.Trainer]:
+    fused = tb.Trainer(cfg)
+    assert trialloop.fused_applies(fused)
+    calls = []
+    original = trialloop._Fused.run
+    monkeypatch.setattr(trialloop._Fused, "run", lambda self, *a: calls.append(1) or original(self, *a))
+    fused.run()
+    assert calls  # the fused trials ran
+    monkeypatch.setattr(trialloop, "fused_applies", lambda trainer: False)
+    plain = tb.Trainer(cfg).run()
+    return fused, plain
+
+
+CASES = {
+    "gravity": ("gravity", {"trials": 200}),
+    "ballistic": ("gravity", {"trials": 150, "learn_gravity": False}),
+    "noise": ("gravity", {"trials": 150, "sensor_noise": 0.02}),
+    "held longer": ("gravity", {"trials": 150, "hold_time": 0.05}),
+    "diverging": ("gravity", {"trials": 20, "pulse_duration": 1e-300, "eval_every": 10}),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_fused_trials_equal_the_tasks_calls(case, monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # (MuJoCo's warnings stay quiet: nothing is written here either)
+    preset, overrides = CASES[case]
+    fused, plain = _both(tb.config_for(preset, **{**SMALL, **overrides}), monkeypatch)
+    _equal(_state(fused), _state(plain))
+    assert bool(fused.diverged.all()) is (case == "diverging")
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+def test_fused_trials_of_a_robot_with_effort_limits(monkeypatch):
+    """UR5 (6 joints, effort limits: commands clipped and the saturation counted, gravity compensated)."""
+    try:
+        robots.robot_file("ur5")
+    except robots.MissingRobotData:
+        pytest.skip("example-robot-data is not installed (the extra: pip install -e '.[robots]')")
+    cfg = tb.config_for("pulse", **{**SMALL, "trials": 64, "robot": "ur5", "block": 32, "eval_every": 32,
+                                      "plant_every": 64})  # fmt: skip
+    fused, plain = _both(cfg, monkeypatch)
+    assert fused.saturating
+    _equal(_state(fused), _state(plain))
+
+
+def test_fused_applies_only_where_it_may():
+    base = {**SMALL, "trials": 10}
+    assert trialloop.fused_applies(tb.Trainer(tb.config_for("gravity", **base)))
+    assert not trialloop.fused_applies(tb.Trainer(tb.config_for("gravity", **base, seeds=2)))  # an ensemble
+    assert not trialloop.fused_applies(tb.Trainer(tb.config_for("gravity", **base), compiled=False))
+    assert not trialloop.fused_applies(tb.Trainer(tb.config_for("gravity", **base, readout="linear")))
+    assert not trialloop.fused_applies(tb.Trainer(tb.config_for("gravity", **base, dtype="float32")))
+    assert not trialloop.fused_applies(tb.Trainer(tb.config_for("gravity", **base, plant="pulse")))
+    assert not trialloop.fused_applies(tb.Trainer(tb.config_for("compliant", **base)))
+    hooked = tb.Trainer(tb.config_for("gravity", **base))
+    handle = hooked.lattice.register_forward_hook(lambda module, args, out: None)
+    assert not trialloop.fused_applies(hooked)  # act() runs the hooks: the task's calls
+    handle.remove()
+    assert trialloop.fused_applies(hooked)
