@@ -49,6 +49,7 @@ from typing import Any
 
 import torch
 from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+from tensorboard.compat.proto.summary_pb2 import Summary
 from tensorboard.summary.writer.record_writer import RecordWriter
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
@@ -58,7 +59,7 @@ try:
 except ImportError:  # pragma: no cover - a tensorboard without the hparams plugin's protos
     plugin_data_pb2 = None
 
-from . import figures, plots
+from . import drawer, figures, plots
 from .records import Evaluation
 
 __all__ = ["TensorBoardLogger", "member_folder", "across_seeds", "hparams_dict", "ACROSS_SEEDS", "STATISTICS"]
@@ -169,6 +170,9 @@ class TensorBoardLogger:
         png_dir: if given, figures are also saved there as PNG.
         purge_step: when continuing a run, the first step to (re)write: TensorBoard
             drops events from this step on that an interrupted process left behind.
+        figure_process: draw the member figures in a second process while the run goes on
+            (:mod:`torch_ballistic.drawer`; Linux; what ``train.py`` does), each image written
+            as it comes back and the last ones waited for at :meth:`close`.
 
     A sweep's logger writes its own images into the sub-folder :attr:`settings_folder` and one run
     per setting under it, with the tags ``across_seeds/<measure>/<statistic>`` (:data:`ACROSS_SEEDS`,
@@ -200,8 +204,11 @@ class TensorBoardLogger:
         figure_members: list[int] | None = None,
         png_dir: str | None = None,
         purge_step: int | None = None,
+        figure_process: bool = False,
     ) -> None:
         cfg = trainer.config
+        self._drawer: drawer.Drawer | None = None  # the drawing process, started at the first figure
+        self._use_drawer = bool(figure_process) and drawer.available()
         self.logdir = logdir
         self.labels = cfg.member_labels()
         E = cfg.ensemble
@@ -239,6 +246,8 @@ class TensorBoardLogger:
             yield
         except OSError as exc:
             self.failed = exc
+            with contextlib.suppress(Exception):
+                self._stop_drawer()
             for wr in self._all_writers():
                 events = getattr(wr.file_writer, "event_writer", None) if wr.file_writer is not None else None
                 own = getattr(events, "_async_writer", None)
@@ -256,6 +265,7 @@ class TensorBoardLogger:
         if self.failed is not None:
             return
         with self._writing():
+            self._collect(wait=False)
             self._log(trainer, ev)
             self._flush()
 
@@ -322,7 +332,8 @@ class TensorBoardLogger:
         if trainer.contact and site_errors is None:
             site_errors = trainer.evaluate().site_errors
         for k in self._drawable(trainer):
-            with self._skipped_on_failure(k, trainer.trial):
+            deferred = figures.deferred() if self._use_drawer else contextlib.nullcontext()
+            with self._skipped_on_failure(k, trainer.trial), deferred:
                 one = trainer.lattice.member(k)
                 errors = None if site_errors is None else site_errors[k]
                 what = f"after {t} trials" + (f" ({self.labels[k]})" if cfg.ensemble > 1 else "")
@@ -354,10 +365,38 @@ class TensorBoardLogger:
 
     def _write_figures(self, figs: dict[str, Any], k: int, t: int) -> None:
         for name, fig in figs.items():
-            self.writers[k].add_image(f"figures/{name}", plots.figure_to_array(fig), t, dataformats="HWC")
+            png = None
             if self.png_dir:
                 suffix = "" if len(self.labels) == 1 else f"_{member_folder(self.labels[k])}"
-                plots.save_figure(fig, os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png"))
+                png = os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png")
+            if isinstance(fig, figures.Recipe):  # drawn by the drawing process
+                if self._drawer is None:
+                    self._drawer = drawer.Drawer()
+                self._drawer.submit((k, t), f"figures/{name}", fig, png)
+                continue
+            self.writers[k].add_image(f"figures/{name}", plots.figure_to_array(fig), t, dataformats="HWC")
+            if png:
+                plots.save_figure(fig, png)
+
+    def _collect(self, wait: bool) -> None:
+        """Write the images the drawing process has drawn (with ``wait``: all it was given); the
+        figures it could not draw are skipped with a warning, those it left undrawn drawn here."""
+        if self._drawer is None:
+            return
+        for done in self._drawer.results(wait):
+            k, t = done.what
+            if done.summary is not None and done.error is None:
+                self.writers[k].file_writer.add_summary(Summary.FromString(done.summary), global_step=t)
+            elif done.error is not None:
+                raise OSError(*done.error)
+            else:  # drawn here: what fails, fails (or warns) as it always did
+                with self._skipped_on_failure(k, t):
+                    self._write_figures({done.tag.removeprefix("figures/"): figures.draw(done.recipe)}, k, t)
+
+    def _stop_drawer(self) -> None:
+        if self._drawer is not None:
+            self._drawer.close()
+            self._drawer = None
 
     def curves_figure(self, trainer: Any):
         """Fig. 13.10: ⟨‖v − u‖⟩ against trials, one line per member (the whole run's history)."""
@@ -367,8 +406,13 @@ class TensorBoardLogger:
         """hparams with the final metrics, the Fig. 13.10 curves, then flush and close (after a
         failed write: nothing more is written)."""
         if self.failed is not None:
+            self._stop_drawer()
             return
         with self._writing():
+            try:
+                self._collect(wait=True)
+            finally:
+                self._stop_drawer()
             self._close(trainer)
 
     def _close(self, trainer: Any) -> None:

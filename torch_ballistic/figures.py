@@ -20,14 +20,18 @@ function                           figures
 =================================  ===============================================
 
 :class:`~torch_ballistic.dashboard.TensorBoardLogger` and ``docs/make_figures.py``
-both draw with these.
+both draw with these. Within :func:`deferred` the member figures' functions return
+:class:`Recipe` values instead (the data computed, nothing drawn), which :func:`draw` draws:
+how the command hands its figures to a drawing process (:mod:`torch_ballistic.drawer`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import math
-from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 from matplotlib.figure import Figure
@@ -42,6 +46,9 @@ if TYPE_CHECKING:
 
 __all__ = [
     "FLIGHT_TIME",
+    "Recipe",
+    "deferred",
+    "draw",
     "chapter_data",
     "chapter_figures",
     "contact_figures",
@@ -51,6 +58,55 @@ __all__ = [
     "path_forces",
     "sweep_figure",
 ]
+
+
+class Recipe(NamedTuple):
+    """A figure not drawn yet: the :mod:`~torch_ballistic.plots` function's name and its arguments
+    (CPU tensors, numbers, the table's edges): what a drawing process draws (:mod:`torch_ballistic.drawer`)."""
+
+    function: str
+    args: tuple
+    kwargs: dict
+
+
+_DEFERRED = contextvars.ContextVar("torch_ballistic_figures_deferred", default=False)
+
+
+@contextlib.contextmanager
+def deferred() -> Iterator[None]:
+    """Within it, the member figures' functions return :class:`Recipe` values instead of figures
+    (their data computed, nothing drawn); :func:`draw` draws one."""
+    token = _DEFERRED.set(True)
+    try:
+        yield
+    finally:
+        _DEFERRED.reset(token)
+
+
+def _portable(x: Any) -> Any:
+    """x with tensors on the CPU and a table as its edges (an Area), recursively: picklable, small."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu()
+    if isinstance(x, dict):
+        return {k: _portable(v) for k, v in x.items()}
+    if isinstance(x, (tuple, list)):
+        return type(x)(_portable(v) for v in x)
+    if hasattr(x, "x") and hasattr(x, "y") and hasattr(x, "z"):  # a Table: its edges alone
+        return plots.check_table(x)
+    return x
+
+
+def _draw(function, *args: Any, **kwargs: Any):
+    """``function(*args, **kwargs)``, a figure; within :func:`deferred` its :class:`Recipe`."""
+    if _DEFERRED.get():
+        return Recipe(function.__name__, _portable(args), _portable(kwargs))
+    return function(*args, **kwargs)
+
+
+def draw(recipe: Recipe) -> Figure:
+    """The figure of a :class:`Recipe`."""
+    return getattr(plots, recipe.function)(*recipe.args, **recipe.kwargs)
+
 
 FLIGHT_TIME = 0.3  # [s] of free flight in figures/free_flight
 FLIGHT_SPEED = 0.5  # [m/s] desired tip speed of its pulses
@@ -98,15 +154,12 @@ def chapter_figures(
         errors: (R,) the site errors, as an evaluation measured them (else measured here).
     """
     d = chapter_data(lattice, arm, errors)
-    figs = {
-        "test_movements": plots.test_movements(
-            d["tips"], d["v_x"], d["v_y"], table, title=f"Test movements {what}"
-        )
-    }  # fmt: skip
+    figs = {"test_movements": _draw(plots.test_movements, d["tips"], d["v_x"], d["v_y"], table,
+                                    title=f"Test movements {what}")}  # fmt: skip
     if len(lattice.shape) <= 2:
-        figs["lattice_map"] = plots.lattice_map(d["tips"], lattice.shape, table, title=f"Lattice map {what}")
-        figs["error_surface"] = plots.error_surface(
-            d["tips"], d["errors"], lattice.shape, table, title=f"Error surface {what}"
+        figs["lattice_map"] = _draw(plots.lattice_map, d["tips"], lattice.shape, table, title=f"Lattice map {what}")
+        figs["error_surface"] = _draw(
+            plots.error_surface, d["tips"], d["errors"], lattice.shape, table, title=f"Error surface {what}"
         )
     return figs
 
@@ -152,12 +205,21 @@ def gravity_figures(
         w = lattice.w
         tips = arm.forward_kinematics(w).cpu()
         errors = (lattice.g - arm.gravity_torque(w)).norm(dim=-1).cpu()
-        figs["gravity_error_surface"] = plots.error_surface(
-            tips, errors, lattice.shape, table, title=f"Gravity error {what}", label=r"$\|g_r - g(w_r)\|$ [N·m]"
+        figs["gravity_error_surface"] = _draw(
+            plots.error_surface,
+            tips,
+            errors,
+            lattice.shape,
+            table,
+            title=f"Gravity error {what}",
+            label=r"$\|g_r - g(w_r)\|$ [N·m]",
         )
     if flight:
-        figs["free_flight"] = plots.free_flight(
-            free_flight_paths(lattice, arm, pulse_duration), table, title=f"Free flight ({FLIGHT_TIME:g} s) {what}"
+        figs["free_flight"] = _draw(
+            plots.free_flight,
+            free_flight_paths(lattice, arm, pulse_duration),
+            table,
+            title=f"Free flight ({FLIGHT_TIME:g} s) {what}",
         )
     return figs
 
@@ -194,20 +256,15 @@ def contact_figures(
     fd[0, 0], fd[1, 2] = force, -force
     f = noiseless(plant.pulse, w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd))
     figs = {
-        "test_forces": plots.test_forces(
-            tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, table, title=f"Test forces {what}"
-        ),
-        "compliant_path": plots.compliant_path(
-            positions, COMPLIANT_FORCE, dict(path_forces),
-            title=f"Pressing f_d = {COMPLIANT_FORCE} N along a line across the table",
-        ),
+        "test_forces": _draw(plots.test_forces, tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, table,
+                             title=f"Test forces {what}"),
+        "compliant_path": _draw(plots.compliant_path, positions, COMPLIANT_FORCE, dict(path_forces),
+                                title=f"Pressing f_d = {COMPLIANT_FORCE} N along a line across the table"),
     }  # fmt: skip
     if len(lattice.shape) <= 2:
-        figs["lattice_map"] = plots.lattice_map(tips.cpu(), lattice.shape, table, title=f"Lattice map {what}")
-        figs["error_surface"] = plots.error_surface(
-            tips.cpu(), errors.cpu(), lattice.shape, table, title=f"Error surface {what}",
-            label=r"$\|B_r - J^T(w_r)\|_F$",
-        )  # fmt: skip
+        figs["lattice_map"] = _draw(plots.lattice_map, tips.cpu(), lattice.shape, table, title=f"Lattice map {what}")
+        figs["error_surface"] = _draw(plots.error_surface, tips.cpu(), errors.cpu(), lattice.shape, table,
+                                      title=f"Error surface {what}", label=r"$\|B_r - J^T(w_r)\|_F$")  # fmt: skip
     return figs
 
 

@@ -5,7 +5,7 @@ readings are not linear in the command (the linear plants run a stretch in one k
 ``learn_linear_``). Where :func:`fused_applies` (one lattice, ``ensemble=None``, on the numba
 kernels with the winner's readout and learning, the chapter's ballistic task with or without
 gravity, the MuJoCo plant in float64 on the CPU, no forward hooks) the trials run in
-:func:`_fused`: the same kernel calls with the same numpy inputs as the task's protocol calls
+: the same kernel calls with the same numpy inputs as the task's protocol calls
 make (:meth:`~torch_ballistic.tasks.Ballistic.trial`), and the same MuJoCo calls as the plant's
 direct path, in the same order, without the torch tensors in between (a trial there costs four
 kernel calls, two MuJoCo readings and a few numpy operations). Its results are the task's bit

@@ -1,0 +1,81 @@
+"""The member figures drawn by a second process (drawer) are the figures drawn in the run's own."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pytest
+from helpers import events
+
+import torch_ballistic as tb
+from torch_ballistic import drawer
+from torch_ballistic.dashboard import TensorBoardLogger
+
+pytestmark = pytest.mark.skipif(not drawer.available(), reason="no drawing process here (Linux only)")
+
+CFG = {"trials": 200, "eval_every": 100, "plant_every": 200, "shape": (4, 6), "plant_directions": 2,
+       "n_directions": 8, "figures_at": (0, 100)}  # fmt: skip
+
+
+def _logged(folder: Path, preset: str, figure_process: bool, kill_after: int | None = None):
+    """(images by (tag, step), PNG bytes by name) of a small run logged with or without the process."""
+    tr = tb.Trainer(tb.config_for(preset, **CFG))
+    log = TensorBoardLogger(str(folder), tr, figure_process=figure_process, png_dir=str(folder / "png"))
+
+    def callback(trainer, ev):
+        log(trainer, ev)
+        if kill_after is not None and ev.trial == kill_after and log._drawer is not None:
+            os.kill(log._drawer._process.pid, signal.SIGKILL)  # the drawing process dies mid-run
+
+    tr.run(callback=callback)
+    log.close(tr)
+    acc = events(folder)
+    images = {(tag, e.step): e.encoded_image_string for tag in acc.Tags()["images"] for e in acc.Images(tag)}
+    pngs = {p.name: p.read_bytes() for p in (folder / "png").iterdir()}
+    return images, pngs
+
+
+@pytest.mark.parametrize("preset", ["ballistic", "gravity"])
+def test_the_drawing_process_draws_the_same_images(preset, tmp_path, monkeypatch):
+    drawn = []
+    original = drawer.Drawer.submit
+    monkeypatch.setattr(drawer.Drawer, "submit", lambda self, *a: drawn.append(a[1]) or original(self, *a))
+    there = _logged(tmp_path / "process", preset, True)
+    assert drawn  # the process drew them
+    here = _logged(tmp_path / "here", preset, False)
+    assert there[0].keys() == here[0].keys() and there[1].keys() == here[1].keys()
+    assert {step for _, step in there[0]} == {0, 100, 200}
+    assert all(there[0][k] == here[0][k] for k in here[0])  # the same PNG bytes in the event files
+    assert all(there[1][k] == here[1][k] for k in here[1])  # and in the PNG files
+
+
+def test_a_drawing_process_that_dies_leaves_its_figures_to_the_run(tmp_path):
+    there = _logged(tmp_path / "process", "ballistic", True, kill_after=100)
+    here = _logged(tmp_path / "here", "ballistic", False)
+    assert there[0].keys() == here[0].keys() and all(there[0][k] == here[0][k] for k in here[0])
+
+
+def test_a_png_that_cannot_be_written_fails_the_logger_as_in_the_run(tmp_path):
+    blocker = tmp_path / "png"
+    blocker.write_text("a file where the PNG folder goes")
+    for figure_process in (True, False):
+        tr = tb.Trainer(tb.config_for("ballistic", **CFG))
+        log = TensorBoardLogger(str(tmp_path / f"run{figure_process}"), tr, figure_process=figure_process,
+                                png_dir=str(blocker))  # fmt: skip
+        with pytest.raises(OSError):
+            tr.run(callback=log)
+            log.close(tr)
+        assert log.failed is not None and log._drawer is None  # failed once, the process ended
+        log.close(tr)  # releases what is left: nothing more written, nothing raised
+
+
+def test_no_drawing_process_beside_a_ray_driver(monkeypatch):
+    """A forked copy of a Ray driver's connections would break its link to the cluster."""
+    import types
+
+    monkeypatch.setitem(__import__("sys").modules, "ray", types.SimpleNamespace(is_initialized=lambda: True))
+    assert not drawer.available()
+    monkeypatch.setitem(__import__("sys").modules, "ray", types.SimpleNamespace(is_initialized=lambda: False))
+    assert drawer.available()
