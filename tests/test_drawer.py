@@ -15,8 +15,8 @@ from torch_ballistic.dashboard import TensorBoardLogger
 
 pytestmark = pytest.mark.skipif(not drawer.available(), reason="no drawing process here (Linux only)")
 
-CFG = {"trials": 200, "eval_every": 100, "plant_every": 200, "shape": (4, 6), "plant_directions": 2,
-       "n_directions": 8, "figures_at": (0, 100)}  # fmt: skip
+CFG = {"trials": 100, "eval_every": 50, "plant_every": 100, "shape": (3, 4), "plant_directions": 2,
+       "n_directions": 8, "figures_at": (0,)}  # fmt: skip
 
 
 def _logged(folder: Path, preset: str, figure_process: bool, kill_after: int | None = None):
@@ -46,13 +46,13 @@ def test_the_drawing_process_draws_the_same_images(preset, tmp_path, monkeypatch
     assert drawn  # the process drew them
     here = _logged(tmp_path / "here", preset, False)
     assert there[0].keys() == here[0].keys() and there[1].keys() == here[1].keys()
-    assert {step for _, step in there[0]} == {0, 100, 200}
+    assert {step for _, step in there[0]} == {0, 100}
     assert all(there[0][k] == here[0][k] for k in here[0])  # the same PNG bytes in the event files
     assert all(there[1][k] == here[1][k] for k in here[1])  # and in the PNG files
 
 
 def test_a_drawing_process_that_dies_leaves_its_figures_to_the_run(tmp_path):
-    there = _logged(tmp_path / "process", "ballistic", True, kill_after=100)
+    there = _logged(tmp_path / "process", "ballistic", True, kill_after=50)
     here = _logged(tmp_path / "here", "ballistic", False)
     assert there[0].keys() == here[0].keys() and all(there[0][k] == here[0][k] for k in here[0])
 

@@ -15,9 +15,11 @@ def _run(code: str) -> str:
     return out.stdout.strip()
 
 
-def test_the_package_and_an_arm_import_nothing_heavy():
+def test_the_package_and_an_arm_import_nothing_heavy_and_pytorch_kinematics_is_whole_when_asked():
     """The arm's kinematics take pytorch-kinematics' URDF parser and chain, not its __init__ (its IK
-    imports matplotlib.pyplot, its MJCF reader mujoco); nothing imports matplotlib before a figure."""
+    imports matplotlib.pyplot, its MJCF reader mujoco); nothing imports matplotlib before a figure.
+    Then ``import pytorch_kinematics`` gives the whole package at its first name, with the same
+    classes the arm's chain has; imported first, it is left as it is."""
     got = _run(f"""
         import sys, torch
         import torch_ballistic as tb
@@ -25,17 +27,6 @@ def test_the_package_and_an_arm_import_nothing_heavy():
         J = arm.jacobian(torch.tensor([0.1, 0.6, -1.2], dtype=torch.float64))
         assert J.shape == (3, 3) and arm._pk_chain.__class__.__name__ == "SerialChain"
         print(sorted(m for m in {HEAVY!r} if m in sys.modules))
-    """)
-    assert got == "[]"
-
-
-def test_pytorch_kinematics_is_the_whole_package_when_asked():
-    """After the package, ``import pytorch_kinematics`` gives the whole package at its first name, with
-    the same classes the arm's chain has; imported first, it is left as it is."""
-    got = _run("""
-        import sys
-        import torch_ballistic as tb
-        arm = tb.Arm.default()
         import pytorch_kinematics as pk
         assert "pytorch_kinematics.ik" not in sys.modules  # nothing asked yet
         assert isinstance(arm._pk_chain, pk.SerialChain)  # its __init__ runs here
@@ -46,7 +37,7 @@ def test_pytorch_kinematics_is_the_whole_package_when_asked():
         except AttributeError as exc:
             print("refused:", exc)
     """)
-    assert got == "refused: module 'pytorch_kinematics' has no attribute 'no_such_name'"
+    assert got == "[]\nrefused: module 'pytorch_kinematics' has no attribute 'no_such_name'"
     first = _run("""
         import sys
         import pytorch_kinematics as pk
