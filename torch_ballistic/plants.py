@@ -345,9 +345,14 @@ class MujocoPlant(_Base):
             return out
 
     def _read_one(self, model, q: np.ndarray, f: np.ndarray) -> np.ndarray:
-        """One reading (3,) of the constant torques f (n,) from rest at q (n,), in this thread's
-        reused MjData (the caller holds the lock and MuJoCo's warnings quiet)."""
-        d = self._data
+        """One reading (3,) of the constant torques f (n,) from rest at q (n,), in the reused MjData
+        (the caller holds the lock and MuJoCo's warnings quiet): 16 steps, then the tip velocity
+        sensor at the state reached; NaN where MuJoCo found the motion unstable (it resets its
+        state then, and would read a velocity of that).
+
+        The warning's count is cleared first: MuJoCo's reset leaves it at 1, so a count compared
+        with the one before would miss every instability after the first."""
+        mj, d = self._mj, self._data
         d.time = 0.0
         if self._in_order:
             d.qpos[:] = q
@@ -356,7 +361,12 @@ class MujocoPlant(_Base):
             d.qpos[self._qadr] = q
             d.qfrc_applied[self._dadr] = f
         d.qvel[:] = 0.0
-        return self._step_and_read(model, d)
+        self._bad_qacc.number = 0
+        mj.mj_step(model, d, STEPS_PER_PHASE)
+        mj.mj_forward(model, d)
+        if self._bad_qacc.number != 0 or not math.isclose(d.time, STEPS_PER_PHASE * model.opt.timestep, rel_tol=1e-9):
+            return np.full(3, np.nan)
+        return d.sensordata[:3].copy()
 
     def _rollout(self, m, q: np.ndarray, f: np.ndarray) -> np.ndarray:
         from mujoco import rollout
@@ -403,24 +413,23 @@ class MujocoPlant(_Base):
             return None
         if not math.isfinite(sum(float(a.sum()) for a in arrays)):
             return None  # (a sum that overflows sends finite numbers the general way: the same readings)
-        q, *torques = arrays
-        if tau is None:
-            return self.read(torch.from_numpy(self._readings(q, None, torques[0], duration)), noise)
-        hold_np = None if hold is None else torques[1]
-        return self.read(torch.from_numpy(self._readings(q, torques[0], hold_np, duration)), noise)
+        q, tau_np, hold_np = (None if x is None else x.numpy() for x in (theta, tau, hold))
+        if shape[0] != 1:
+            v = self._simulate(q, self._forces(tau_np, hold_np), duration)
+        else:
+            with self._lock, _quiet_mujoco(self._mj):
+                v = self._reading(q, tau_np, hold_np, duration)
+        return self.read(torch.from_numpy(v), noise)
 
-    def _readings(self, q: np.ndarray, tau: np.ndarray | None, hold: np.ndarray | None, duration: float) -> np.ndarray:
-        """Readings (B, 3), without the sensor's noise, of commands given as float64 arrays (B, n),
-        B < ``batch_threshold``, finite: the pulses τ on the holding torques ``hold`` (None: none),
-        or with ``tau`` None the holding torques alone (the direct path's arithmetic)."""
-        f = self._forces(tau, hold)
-        if q.shape[0] != 1:
-            return self._simulate(q, f, duration)
-        with self._lock, _quiet_mujoco(self._mj):
-            return self._read_one(self._models[duration], q[0], f[0])[None]
+    def _reading(self, q: np.ndarray, tau: np.ndarray | None, hold: np.ndarray | None, duration: float) -> np.ndarray:
+        """The reading (1, 3), without the sensor's noise, of one command given as float64 arrays
+        (1, n), finite: the pulse τ on the holding torque ``hold`` (None: none), or with ``tau``
+        None the holding torque alone; the caller holds the lock and MuJoCo's warnings quiet (the
+        direct path, and the fused trials of :mod:`torch_ballistic.trialloop`)."""
+        return self._read_one(self._models[duration], q[0], self._forces(tau, hold)[0])[None]
 
     def _forces(self, tau: np.ndarray | None, hold: np.ndarray | None) -> np.ndarray:
-        """The constant joint torques of :meth:`_readings`' commands: τ/Δt + τ_hold clipped as
+        """The constant joint torques of the direct path's commands: τ/Δt + τ_hold clipped as
         _Base._limited clips them (τ_hold first, then the sum), or τ_hold alone, clipped."""
         e = self._effort_np
         if tau is None:

@@ -94,9 +94,9 @@ class _Fused:
         return self.trainer._guard(torch.from_numpy(x)).numpy()
 
     def reading(self, th, tau, hold, duration: float, k: int, which: int) -> np.ndarray:
-        """MujocoPlant's direct reading (``_readings``, the plant's lock held), and its noise."""
+        """MujocoPlant's direct reading (the plant's lock held for the stretch), and its noise."""
         plant = self.plant
-        v = plant._read_one(plant._models[duration], th[0], plant._forces(tau, hold)[0])[None]
+        v = plant._reading(th, tau, hold, duration)
         return v if plant.sensor_noise == 0.0 else v + plant.sensor_noise * self.noise[k][:, which]
 
     def run(self, start: int, values: list[dict], done: list[int]) -> None:
