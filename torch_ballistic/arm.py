@@ -18,6 +18,7 @@ leading batch dimensions.  Units: metres, radians, kilograms, seconds.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -558,15 +559,8 @@ def _ik_frames(arm: Arm, pts: torch.Tensor) -> Callable[[torch.Tensor], tuple[to
     """The forward kinematics the numeric solvers iterate on: the compiled kernels' where they
     apply to these points (a CPU float tensor without a gradient to track; the same frames to
     ~1e-15), else :meth:`Arm.frames`. (The closed form takes neither.)"""
-    if arm._ik is None and type(arm).frames is Arm.frames and fastphysics.applies(pts):
-
-        def frames(theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            try:
-                return fastphysics.frames(arm.chain, theta)
-            except ValueError:  # θ the kernels refuse (not finite): the torch path, as before
-                return arm.frames(theta)
-
-        return frames
+    if arm._ik is None and fastphysics.applies(pts):
+        return functools.partial(fastphysics.arm_frames, arm)  # (an Arm's own frames only; refusals: torch)
     return arm.frames
 
 

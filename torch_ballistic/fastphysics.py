@@ -54,6 +54,7 @@ __all__ = [
     "ChainArrays",
     "PARALLEL_MIN_BATCH",
     "applies",
+    "arm_frames",
     "arm_impulse_matrix",
     "arm_pulse_matrix",
     "available",
@@ -491,26 +492,35 @@ def _compiled_for(arm, name: str, theta) -> bool:
     return own and isinstance(getattr(arm, "chain", None), Chain) and applies(theta)
 
 
+def _arm_call(arm, name: str, kernel, theta: torch.Tensor):
+    """``kernel(arm.chain, θ)`` where the kernels may stand in for ``arm.<name>`` (:func:`_compiled_for`)
+    and take θ; else, or where they refuse θ (not finite, a singular M), ``arm.<name>(θ)``, which
+    computes or refuses it as it always did."""
+    if _compiled_for(arm, name, theta):
+        try:
+            return kernel(arm.chain, theta)
+        except (ValueError, torch.linalg.LinAlgError):
+            pass
+    return getattr(arm, name)(theta)
+
+
 def arm_pulse_matrix(arm, theta: torch.Tensor) -> torch.Tensor:
     """P(θ) = J M⁻¹ of ``arm`` (..., 3, n): by the kernels where they apply (:func:`applies`; the
     same to ~1e-15 relative), else, or where they refuse θ (not finite, a singular M), by the arm's
     torch operations (``arm.pulse_matrix``), which compute or refuse it as they always did. What the
     impulse plant's linear form, and so a run's block physics, and the measures of
     :mod:`torch_ballistic.metrics` use (any object with ``pulse_matrix`` there: its own)."""
-    if _compiled_for(arm, "pulse_matrix", theta):
-        try:
-            return pulse_matrix(arm.chain, theta)
-        except (ValueError, torch.linalg.LinAlgError):
-            pass
-    return arm.pulse_matrix(theta)
+    return _arm_call(arm, "pulse_matrix", pulse_matrix, theta)
 
 
 def arm_impulse_matrix(arm, theta: torch.Tensor) -> torch.Tensor:
     """A(θ) of ``arm`` (..., n, 3), as :func:`arm_pulse_matrix` does P: by the kernels where they
     apply, else (or where they refuse θ) by ``arm.impulse_matrix``. What the measures use."""
-    if _compiled_for(arm, "impulse_matrix", theta):
-        try:
-            return impulse_matrix(arm.chain, theta)
-        except (ValueError, torch.linalg.LinAlgError):
-            pass
-    return arm.impulse_matrix(theta)
+    return _arm_call(arm, "impulse_matrix", impulse_matrix, theta)
+
+
+def arm_frames(arm, theta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The frames of ``arm`` at θ (B, n), as :func:`arm_pulse_matrix` does P: by the kernels where
+    they apply, else (or where they refuse θ) by ``arm.frames``. What the numeric inverse
+    kinematics iterates on."""
+    return _arm_call(arm, "frames", frames, theta)
