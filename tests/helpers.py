@@ -1,11 +1,14 @@
-"""Shared checks of the command line and of runs: TensorBoard events, refused options, resume."""
+"""Shared checks of the command line and of runs: TensorBoard events, refused options, resume, states
+equal bit for bit."""
 
 from __future__ import annotations
 
+import math
 import re
 from pathlib import Path
 
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import train
@@ -36,3 +39,25 @@ def run_and_resume(cfg, until: int, path: Path) -> tuple[Trainer, Trainer]:
     full = Trainer(cfg).run()
     save_checkpoint(path, Trainer(cfg).run(until=until))
     return full, load_checkpoint(path).run()
+
+
+def assert_same(a, b, where="state"):
+    """Equal bit for bit, NaN equal to NaN: tensors (NaN in the same places), lists, dicts (keys in
+    the same order) and numbers."""
+    if isinstance(a, dict):
+        assert list(a) == list(b), where
+        for k in a:
+            assert_same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, where
+        assert torch.equal(a, b) or (
+            torch.equal(a.isnan(), b.isnan()) and torch.equal(a.nan_to_num(), b.nan_to_num())
+        ), where
+    elif isinstance(a, float) and math.isnan(a):
+        assert isinstance(b, float) and math.isnan(b), where
+    else:
+        assert a == b, (where, a, b)

@@ -3,34 +3,15 @@ out again equal the whole ensemble's run bit for bit (what a run on a cluster re
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
+from helpers import assert_same
 
 from torch_ballistic import chunks
 from torch_ballistic.config import config_for
 from torch_ballistic.training import Trainer
 
 SMALL = dict(trials=90, shape=(6, 8), block=64, eval_every=30, figures_at=())
-
-
-def assert_same(a, b, where="state"):
-    """Equal bit for bit, NaN equal to NaN: tensors, lists, dicts and numbers."""
-    if isinstance(a, dict):
-        assert list(a) == list(b), where
-        for k in a:
-            assert_same(a[k], b[k], f"{where}.{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
-    elif isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and torch.equal(a, b), where
-    elif isinstance(a, float) and math.isnan(a):
-        assert isinstance(b, float) and math.isnan(b), where
-    else:
-        assert a == b, (where, a, b)
 
 
 def test_the_chunks_cover_the_members_in_order_and_run_as_their_own_configurations():

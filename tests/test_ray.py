@@ -14,8 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import events
-from test_chunks import assert_same
+from helpers import assert_same, events
 
 import train
 from torch_ballistic import cluster

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-import torch
+from helpers import assert_same
 
 import torch_ballistic as tb
 from torch_ballistic import compiled, robots, trialloop
@@ -12,25 +12,6 @@ pytestmark = pytest.mark.skipif(not compiled.available(), reason="the compiled k
 
 SMALL = {"shape": (4, 6), "block": 64, "eval_every": 50, "plant_every": 100, "plant_directions": 2,
          "n_directions": 8, "figures_at": ()}  # fmt: skip
-
-
-def _equal(a, b, where="state") -> None:
-    """Two trainer states equal bit for bit (tensors by torch.equal, NaN where NaN)."""
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and a.dtype == b.dtype and a.shape == b.shape, where
-        assert torch.equal(a.nan_to_num(123.0), b.nan_to_num(123.0)) and torch.equal(a.isnan(), b.isnan()), where
-    elif isinstance(a, dict):
-        assert a.keys() == b.keys(), where
-        for k in a:
-            _equal(a[k], b[k], f"{where}/{k}")
-    elif isinstance(a, (list, tuple)):
-        assert len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            _equal(x, y, f"{where}[{i}]")
-    elif isinstance(a, float) and a != a:
-        assert b != b, where
-    else:
-        assert a == b, where
 
 
 def _state(trainer: tb.Trainer) -> dict:
@@ -65,7 +46,7 @@ def test_fused_trials_equal_the_tasks_calls(case, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # (MuJoCo's warnings stay quiet: nothing is written here either)
     preset, overrides = CASES[case]
     fused, plain = _both(tb.config_for(preset, **{**SMALL, **overrides}), monkeypatch)
-    _equal(_state(fused), _state(plain))
+    assert_same(_state(fused), _state(plain))
     assert bool(fused.diverged.all()) is (case == "diverging")
     assert not list(tmp_path.iterdir())
 
@@ -81,7 +62,7 @@ def test_fused_trials_of_a_robot_with_effort_limits(monkeypatch):
                                       "plant_every": 64})  # fmt: skip
     fused, plain = _both(cfg, monkeypatch)
     assert fused.saturating
-    _equal(_state(fused), _state(plain))
+    assert_same(_state(fused), _state(plain))
 
 
 def test_fused_applies_only_where_it_may():
