@@ -28,7 +28,7 @@ STATS = {"median": statistics.median, "min": min, "max": max}
 
 def undrawn(mp: pytest.MonkeyPatch) -> None:
     """Figures made but not drawn (a blank image each): what these tests read is the scalars and the text."""
-    mp.setattr(dashboard.plots, "figure_to_array", lambda fig: np.full((4, 4, 3), 255, dtype=np.uint8))
+    mp.setattr(dashboard.canvas, "figure_to_array", lambda fig: np.full((4, 4, 3), 255, dtype=np.uint8))
 
 
 @pytest.fixture(scope="module")

@@ -1,16 +1,22 @@
-"""The member figures drawn by a second process (drawer) are the figures drawn in the run's own."""
+"""The member figures drawn by a second process (drawer) are the figures drawn in the run's own;
+the run's process imports no matplotlib then; the event records are TensorBoard's."""
 
 from __future__ import annotations
 
+import io
 import os
 import signal
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 from helpers import events
 
 import torch_ballistic as tb
-from torch_ballistic import drawer
+from torch_ballistic import compiled, dashboard, drawer
 from torch_ballistic.dashboard import TensorBoardLogger
 
 pytestmark = pytest.mark.skipif(not drawer.available(), reason="no drawing process here (Linux only)")
@@ -79,3 +85,45 @@ def test_no_drawing_process_beside_a_ray_driver(monkeypatch):
     assert not drawer.available()
     monkeypatch.setitem(__import__("sys").modules, "ray", types.SimpleNamespace(is_initialized=lambda: False))
     assert drawer.available()
+
+
+def test_the_runs_process_imports_no_matplotlib_beside_a_drawing_process(tmp_path):
+    code = f"""
+        import sys
+        import torch_ballistic as tb
+        from torch_ballistic.dashboard import TensorBoardLogger
+        tr = tb.Trainer(tb.config_for("ballistic", trials=100, eval_every=50, shape=(3, 4), figures_at=(0,)))
+        log = TensorBoardLogger({str(tmp_path)!r}, tr, figure_process=True)
+        tr.run(callback=log)
+        log.close(tr)
+        print(sorted(m for m in sys.modules if m.split(".")[0] in ("matplotlib", "mpl_toolkits")))
+    """
+    out = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
+    acc = events(tmp_path)
+    assert {(tag, e.step) for tag in acc.Tags()["images"] for e in acc.Images(tag)} == {
+        (f"figures/{name}", step) for name in ("test_movements", "lattice_map", "error_surface") for step in (0, 100)
+    }  # all drawn, by the other process
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_event_records_are_tensorboards(kernels, monkeypatch):
+    """The records the logger writes (its checksums compiled where the kernels are loaded) are the
+    bytes of TensorBoard's own record writer, whatever the length."""
+    from tensorboard.summary.writer.record_writer import RecordWriter
+
+    if kernels and not compiled.available():
+        pytest.skip("no compiled kernels here")
+    if kernels:
+        compiled.kernels()
+        K = compiled.loaded()
+        assert K is not None and K.crc32c(np.frombuffer(b"123456789", np.uint8), K.CRC32C_TABLE) == 0xE3069283
+    else:
+        monkeypatch.setattr(compiled, "loaded", lambda: None)
+    rng = np.random.default_rng(7)
+    for n in (0, 1, 8, 255, 256, 257, 4099, 200_003):
+        event = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        theirs = io.BytesIO()
+        RecordWriter(theirs).write(event)
+        assert dashboard._record(event) == theirs.getvalue(), n

@@ -2,8 +2,10 @@
 
 The functions of :mod:`torch_ballistic.rule` written as loops, under the same names where
 one kernel is one of them (:func:`winner`, :func:`torque`, :func:`a_star`, :func:`rule`,
-:func:`gravity`), with the rule's constants. Imported by :mod:`torch_ballistic.compiled`
-only, with numba's cache folder set (never the package folder).
+:func:`gravity`), with the rule's constants; and :func:`crc32c`, the checksum of the records
+of a TensorBoard event file (:mod:`torch_ballistic.dashboard` writes them with it once these
+kernels are loaded). Imported by :mod:`torch_ballistic.compiled` only, with numba's cache
+folder set (never the package folder).
 
 Top-level functions, so that numba caches their machine code on disk. Arrays
 come from the lattice's buffers and the trial tensors (``Tensor.numpy()``
@@ -597,3 +599,24 @@ def readout_forward(w, A, theta, u, Ks, linear, bandwidth, ridge, tau_out, mat_o
                            mat_out[e, b])  # fmt: skip
             torque(mat_out[e, b], u_e[b if u_e.shape[0] > 1 else 0], tau_out[e, b])
     return True
+
+
+def _crc32c_table() -> np.ndarray:
+    """CRC-32C (Castagnoli, reflected polynomial 0x82F63B78): the remainder of each byte."""
+    table = np.arange(256, dtype=np.int64)
+    for _ in range(8):
+        table = np.where(table & 1, (table >> 1) ^ 0x82F63B78, table >> 1)
+    return table
+
+
+CRC32C_TABLE = _crc32c_table()
+
+
+@jit
+def crc32c(data, table):
+    """CRC-32C of the bytes ``data`` (uint8, 1-D) with :data:`CRC32C_TABLE`, one byte a step:
+    what TensorBoard's record format checks (its own Python loop, about 0.25 µs a byte)."""
+    crc = 0xFFFFFFFF
+    for i in range(data.shape[0]):
+        crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF

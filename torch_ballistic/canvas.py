@@ -11,6 +11,10 @@
   the table seen from above, and the lattice's neighbour pairs;
 - :func:`figure_to_array`, :func:`save_figure`: an RGB image for TensorBoard, a PNG file.
 
+matplotlib is imported by the functions that draw, not by this module: the checks and the
+table's :class:`Area` serve a run that hands its figures to a drawing process
+(:mod:`torch_ballistic.drawer`), which alone then pays for importing matplotlib.
+
 Positions are in metres in the arm's base frame: origin at the base, the
 xy-plane is the table (docs/science.md §1).
 """
@@ -19,15 +23,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.patches import Rectangle
 
 from .files import write_atomic
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = [
     "Area",
@@ -150,6 +154,9 @@ def new_figure(figsize: tuple[float, float], **margins: float) -> Figure:
 
     Fixed margins instead of a layout engine: constrained layout measures every
     text on every draw and doubled the cost of drawing these figures."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=figsize, dpi=DPI)
     fig.subplots_adjust(**margins)
     FigureCanvasAgg(fig)
@@ -175,6 +182,8 @@ def lattice_links(shape: Sequence[int]) -> np.ndarray:
 
 
 def draw_table_and_base(ax: Any, table: Area) -> None:
+    from matplotlib.patches import Rectangle
+
     (x0, x1), (y0, y1) = table
     ax.add_patch(
         Rectangle(
@@ -231,6 +240,8 @@ def figure_to_array(fig: Figure) -> np.ndarray:
     Returns:
         (H, W, 3) uint8 RGB, H × W = figure size in inches × dpi.
     """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
     canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
     canvas.draw()
     buffer = np.asarray(canvas.buffer_rgba())  # (H, W, 4) uint8, straight alpha

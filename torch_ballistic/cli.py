@@ -562,6 +562,15 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
         save_checkpoint(os.path.join(run_dir, "checkpoint.pt"), trainer)  # the same state, under this run's id
         _say(f"the run in {run_dir} is complete ({trainer.trial} of {config.trials} trials); nothing to do")
         return 0
+    write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
+    ckpt = os.path.join(run_dir, "checkpoint.pt")
+    logger = TensorBoardLogger(  # before the kernels: its drawing process imports matplotlib meanwhile
+        run_dir,
+        trainer,
+        png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
+        purge_step=trainer.trial + 1 if args.resume else None,
+        figure_process=runner is None,  # (not beside Ray's threads in a driver)
+    )
     kernels_s = 0.0
     lattice = trainer.lattice
     if runner is None and config.device == "cpu" and lattice is not None and lattice.compiled is not False:
@@ -572,15 +581,6 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
             pass  # the signal is recorded: the run checkpoints at trial 0 below
         finally:
             trainer.interruptible = False
-    write_json_atomic(os.path.join(run_dir, "config.json"), config.to_dict())
-    ckpt = os.path.join(run_dir, "checkpoint.pt")
-    logger = TensorBoardLogger(
-        run_dir,
-        trainer,
-        png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
-        purge_step=trainer.trial + 1 if args.resume else None,
-        figure_process=runner is None,  # (not beside Ray's threads in a driver)
-    )
     what = f"lattice(s) of {config.shape}" if trainer.lattice is not None else f"learner(s) {config.learner!r}"
     readout = f", readout {config.readout!r}" if config.readout != "winner" else ""
     _say(

@@ -47,7 +47,7 @@ import torch
 
 from . import rule
 
-__all__ = ["available", "cache_dir", "kernels", "threads", "unavailable_reason", "use", "warm_up", "Lazy"]
+__all__ = ["available", "cache_dir", "kernels", "loaded", "threads", "unavailable_reason", "use", "warm_up", "Lazy"]
 
 _env: dict[str, bool] = {}
 
@@ -119,6 +119,11 @@ def use(compiled: bool | None) -> bool:
 def kernels():
     """The namespace of compiled kernels, or None if numba is unavailable."""
     return _lazy.get()
+
+
+def loaded():
+    """The namespace of compiled kernels where it has been loaded already, else None (loads nothing)."""
+    return None if _env_off() else _lazy.module
 
 
 def unavailable_reason() -> str | None:

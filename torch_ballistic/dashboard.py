@@ -43,6 +43,7 @@ import math
 import os
 import re
 import statistics
+import struct
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -50,7 +51,7 @@ from typing import Any
 import torch
 from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 from tensorboard.compat.proto.summary_pb2 import Summary
-from tensorboard.summary.writer.record_writer import RecordWriter
+from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
@@ -59,7 +60,9 @@ try:
 except ImportError:  # pragma: no cover - a tensorboard without the hparams plugin's protos
     plugin_data_pb2 = None
 
-from . import drawer, figures, plots
+import numpy as np
+
+from . import canvas, compiled, drawer, figures
 from .records import Evaluation
 
 __all__ = ["TensorBoardLogger", "member_folder", "across_seeds", "hparams_dict", "ACROSS_SEEDS", "STATISTICS"]
@@ -91,6 +94,27 @@ def across_seeds(values: Sequence[float], seeds: int) -> list[dict[str, float] |
     return out
 
 
+_CRC_MASK = 0xA282EAD8
+_COMPILED_CRC = 256  # bytes from which a record's checksum is the compiled kernel's (when loaded)
+
+
+def _masked_crc(data: bytes) -> int:
+    """TensorBoard's masked CRC-32C of ``data``: the compiled kernel where the kernels are
+    loaded already (the learning rule's), else TensorBoard's own (pure Python)."""
+    K = compiled.loaded() if len(data) >= _COMPILED_CRC else None
+    if K is None:
+        return masked_crc32c(data)
+    crc = int(K.crc32c(np.frombuffer(data, dtype=np.uint8), K.CRC32C_TABLE))
+    return (((crc >> 15) | (crc << 17)) + _CRC_MASK) & 0xFFFFFFFF
+
+
+def _record(event: bytes) -> bytes:
+    """One record of a TensorBoard event file (TFRecord framing): the length (8 bytes,
+    little-endian), its masked CRC-32C, the event, the event's masked CRC-32C."""
+    header = struct.pack("<Q", len(event))
+    return b"".join((header, struct.pack("<I", _masked_crc(header)), event, struct.pack("<I", _masked_crc(event))))
+
+
 class _EventFile:
     """The event file of one SummaryWriter, written in the caller's thread.
 
@@ -104,13 +128,12 @@ class _EventFile:
         self.path = path
         self._file = file  # tensorboard's GFile: write(bytes) appends, close()
         self._buffer = io.BytesIO()
-        self._records = RecordWriter(self._buffer)
         self.closed = False
 
     def write(self, event: bytes) -> None:
         if self.closed:
             raise OSError(f"the event file {self.path!r} is closed")
-        self._records.write(event)
+        self._buffer.write(_record(event))
 
     def flush(self) -> None:
         if self.closed:
@@ -122,7 +145,6 @@ class _EventFile:
             except OSError as exc:
                 raise OSError(exc.errno, exc.strerror or str(exc), exc.filename or self.path) from exc
             self._buffer = io.BytesIO()
-            self._records = RecordWriter(self._buffer)
 
     def close(self) -> None:
         if not self.closed:
@@ -207,7 +229,7 @@ class TensorBoardLogger:
         figure_process: bool = False,
     ) -> None:
         cfg = trainer.config
-        self._drawer: drawer.Drawer | None = None  # the drawing process, started at the first figure
+        self._drawer: drawer.Drawer | None = None  # the drawing process
         self._use_drawer = bool(figure_process) and drawer.available()
         self.logdir = logdir
         self.labels = cfg.member_labels()
@@ -229,6 +251,8 @@ class TensorBoardLogger:
         self.figure_members = figure_members
         self.png_dir = png_dir
         self.figure_at = set(cfg.figures_at) | {cfg.trials}
+        if self._use_drawer and self.figure_members:  # forked now: it imports matplotlib while the run sets up
+            self._drawer = drawer.Drawer()
         config_json = json.dumps(cfg.to_dict(), indent=2)
         with self._writing():
             if purge_step is None:
@@ -374,9 +398,9 @@ class TensorBoardLogger:
                     self._drawer = drawer.Drawer()
                 self._drawer.submit((k, t), f"figures/{name}", fig, png)
                 continue
-            self.writers[k].add_image(f"figures/{name}", plots.figure_to_array(fig), t, dataformats="HWC")
+            self.writers[k].add_image(f"figures/{name}", canvas.figure_to_array(fig), t, dataformats="HWC")
             if png:
-                plots.save_figure(fig, png)
+                canvas.save_figure(fig, png)
 
     def _collect(self, wait: bool) -> None:
         """Write the images the drawing process has drawn (with ``wait``: all it was given); the
@@ -439,16 +463,16 @@ class TensorBoardLogger:
         anything = last is not None and any(math.isfinite(x) for x in last[trainer.error_key])
         if cfg.sweeps() and anything and trainer.trial == cfg.trials:
             fig = figures.sweep_figure(cfg, last[trainer.error_key], contact=trainer.contact)
-            self.root.add_image("figures/sweep", plots.figure_to_array(fig), trainer.trial, dataformats="HWC")
+            self.root.add_image("figures/sweep", canvas.figure_to_array(fig), trainer.trial, dataformats="HWC")
             if self.png_dir:
-                plots.save_figure(fig, os.path.join(self.png_dir, "sweep.png"))
+                canvas.save_figure(fig, os.path.join(self.png_dir, "sweep.png"))
         if cfg.ensemble > 1 and anything:
             fig = self.curves_figure(trainer)
             self.root.add_image(
-                f"figures/{trainer.error_key}_curves", plots.figure_to_array(fig), trainer.trial, dataformats="HWC"
+                f"figures/{trainer.error_key}_curves", canvas.figure_to_array(fig), trainer.trial, dataformats="HWC"
             )
             if self.png_dir:
-                plots.save_figure(fig, os.path.join(self.png_dir, f"{trainer.error_key}_curves.png"))
+                canvas.save_figure(fig, os.path.join(self.png_dir, f"{trainer.error_key}_curves.png"))
         self._flush()
         for wr in self._all_writers():
             wr.close()

@@ -23,7 +23,7 @@ import signal
 import sys
 from typing import Any, NamedTuple
 
-from . import figures, plots
+from . import canvas, figures
 
 __all__ = ["Drawer", "Drawn", "available"]
 
@@ -54,6 +54,8 @@ def _serve(conn) -> None:  # the drawing process
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     from torch.utils.tensorboard.summary import image
 
+    from . import plots  # noqa: F401  matplotlib, imported before the first figure comes (the run's process has none)
+
     while True:
         try:
             job = conn.recv()
@@ -64,13 +66,13 @@ def _serve(conn) -> None:  # the drawing process
         key, tag, recipe, png = job
         try:
             fig = figures.draw(recipe)
-            summary = image(tag, plots.figure_to_array(fig), dataformats="HWC").SerializeToString()
+            summary = image(tag, canvas.figure_to_array(fig), dataformats="HWC").SerializeToString()
         except Exception:  # the run draws it itself, and fails or warns as it would have
             conn.send((key, None, None))
             continue
         try:
             if png:
-                plots.save_figure(fig, png)
+                canvas.save_figure(fig, png)
         except OSError as exc:  # the run's failed write (as if it had written the PNG itself)
             conn.send((key, None, (exc.errno, exc.strerror or str(exc), exc.filename or png)))
             continue

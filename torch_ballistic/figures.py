@@ -34,13 +34,14 @@ from collections.abc import Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
-from matplotlib.figure import Figure
 
-from . import plots
+from .canvas import check_table
 from .metrics import COMPLIANT_FORCE, COMPLIANT_PATH, COMPLIANT_POINTS, site_errors
 from .plants import free_flight, noiseless
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from .arm import Arm, Table
     from .lattice import ExtendedKohonenMap
 
@@ -92,19 +93,22 @@ def _portable(x: Any) -> Any:
     if isinstance(x, (tuple, list)):
         return type(x)(_portable(v) for v in x)
     if hasattr(x, "x") and hasattr(x, "y") and hasattr(x, "z"):  # a Table: its edges alone
-        return plots.check_table(x)
+        return check_table(x)
     return x
 
 
-def _draw(function, *args: Any, **kwargs: Any):
-    """``function(*args, **kwargs)``, a figure; within :func:`deferred` its :class:`Recipe`."""
+def _draw(function: str, *args: Any, **kwargs: Any):
+    """The figure of :mod:`~torch_ballistic.plots`' ``function(*args, **kwargs)``; within
+    :func:`deferred` its :class:`Recipe`, and matplotlib is not imported."""
     if _DEFERRED.get():
-        return Recipe(function.__name__, _portable(args), _portable(kwargs))
-    return function(*args, **kwargs)
+        return Recipe(function, _portable(args), _portable(kwargs))
+    return draw(Recipe(function, args, kwargs))
 
 
 def draw(recipe: Recipe) -> Figure:
-    """The figure of a :class:`Recipe`."""
+    """The figure of a :class:`Recipe` (imports matplotlib, with :mod:`~torch_ballistic.plots`)."""
+    from . import plots
+
     return getattr(plots, recipe.function)(*recipe.args, **recipe.kwargs)
 
 
@@ -154,12 +158,12 @@ def chapter_figures(
         errors: (R,) the site errors, as an evaluation measured them (else measured here).
     """
     d = chapter_data(lattice, arm, errors)
-    figs = {"test_movements": _draw(plots.test_movements, d["tips"], d["v_x"], d["v_y"], table,
+    figs = {"test_movements": _draw("test_movements", d["tips"], d["v_x"], d["v_y"], table,
                                     title=f"Test movements {what}")}  # fmt: skip
     if len(lattice.shape) <= 2:
-        figs["lattice_map"] = _draw(plots.lattice_map, d["tips"], lattice.shape, table, title=f"Lattice map {what}")
+        figs["lattice_map"] = _draw("lattice_map", d["tips"], lattice.shape, table, title=f"Lattice map {what}")
         figs["error_surface"] = _draw(
-            plots.error_surface, d["tips"], d["errors"], lattice.shape, table, title=f"Error surface {what}"
+            "error_surface", d["tips"], d["errors"], lattice.shape, table, title=f"Error surface {what}"
         )
     return figs
 
@@ -206,7 +210,7 @@ def gravity_figures(
         tips = arm.forward_kinematics(w).cpu()
         errors = (lattice.g - arm.gravity_torque(w)).norm(dim=-1).cpu()
         figs["gravity_error_surface"] = _draw(
-            plots.error_surface,
+            "error_surface",
             tips,
             errors,
             lattice.shape,
@@ -216,7 +220,7 @@ def gravity_figures(
         )
     if flight:
         figs["free_flight"] = _draw(
-            plots.free_flight,
+            "free_flight",
             free_flight_paths(lattice, arm, pulse_duration),
             table,
             title=f"Free flight ({FLIGHT_TIME:g} s) {what}",
@@ -256,14 +260,14 @@ def contact_figures(
     fd[0, 0], fd[1, 2] = force, -force
     f = noiseless(plant.pulse, w[:, None, :], g[:, None, :] + torch.einsum("rij,dj->rdi", B, fd))
     figs = {
-        "test_forces": _draw(plots.test_forces, tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, table,
+        "test_forces": _draw("test_forces", tips.cpu(), f[:, 0].cpu(), f[:, 1].cpu(), force, table,
                              title=f"Test forces {what}"),
-        "compliant_path": _draw(plots.compliant_path, positions, COMPLIANT_FORCE, dict(path_forces),
+        "compliant_path": _draw("compliant_path", positions, COMPLIANT_FORCE, dict(path_forces),
                                 title=f"Pressing f_d = {COMPLIANT_FORCE} N along a line across the table"),
     }  # fmt: skip
     if len(lattice.shape) <= 2:
-        figs["lattice_map"] = _draw(plots.lattice_map, tips.cpu(), lattice.shape, table, title=f"Lattice map {what}")
-        figs["error_surface"] = _draw(plots.error_surface, tips.cpu(), errors.cpu(), lattice.shape, table,
+        figs["lattice_map"] = _draw("lattice_map", tips.cpu(), lattice.shape, table, title=f"Lattice map {what}")
+        figs["error_surface"] = _draw("error_surface", tips.cpu(), errors.cpu(), lattice.shape, table,
                                       title=f"Error surface {what}", label=r"$\|B_r - J^T(w_r)\|_F$")  # fmt: skip
     return figs
 
@@ -284,6 +288,8 @@ def sweep_figure(config: Any, final_errors: Sequence[float], contact: bool = Fal
     errors = torch.tensor(final_errors, dtype=torch.float64).reshape(len(config.settings()), config.seeds)
     kw = {"quantity": r"final $\langle\|f - f_d\|\rangle / F_{max}$"} if contact else {}
     title = f"{config.preset}: {config.trials} trials, {config.seeds} seed(s) per setting"
+    from . import plots
+
     return plots.sweep_figure(config.sweeps(), errors, title=title, **kw)
 
 
@@ -299,4 +305,6 @@ def error_curves(
         if points:
             curves[lab] = ([p[0] for p in points], [p[1] for p in points])
     title = "Force error ⟨‖f − f_d‖⟩ / F_max" if contact else "Velocity error ⟨‖v − u‖⟩ (Fig. 13.10)"
+    from . import plots
+
     return plots.velocity_error_curves(curves, title=title)
