@@ -5,7 +5,10 @@ peak memory and start-up are its own). CPU rows; CUDA rows too when present.
 
 (a) ``book``: one 15 × 24 lattice, the 10 000-trial ``ballistic`` experiment
     (``Trainer`` without evaluations): the learning loop alone (compiled
-    ``learn_``) and with the block physics (IK and J M⁻¹ in batches), trials/s;
+    ``learn_``) and with the block physics (IK and J M⁻¹ in batches), trials/s
+    of wall time, the next block drawn ahead in a helper thread where it applies
+    (``torch_ballistic/blocks.py``); ``book_in_place`` the same with
+    ``Trainer.draw_ahead = False`` (each block's physics in the run's thread);
 (b) ``ensemble E``: E = 1, 16, 256 lattices learning at once (the first
     ``--ensemble-trials`` trials of the same schedule): lattice-trials/s, loop
     and physics apart, peak memory; ``sweep``: the README's example sweep
@@ -56,7 +59,8 @@ EXAMPLE_SWEEP = (("sigma_out_i", (0.25, 0.5, 1.0, 2.0, 4.0)), ("alpha", (0.25, 1
 
 
 def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled_on: bool = True,
-                   sweep: tuple = ()) -> dict:  # fmt: skip
+                   sweep: tuple = (), ahead: bool = True) -> dict:  # fmt: skip
+    from torch_ballistic.blocks import ahead_applies
     from torch_ballistic.training import Trainer, config_for
 
     cfg = config_for(
@@ -65,23 +69,29 @@ def _trainer_rates(dtype: str, device: str, ensemble: int, trials: int, compiled
     )  # fmt: skip
     ensemble = cfg.ensemble
     tr = Trainer(cfg, compiled=None if compiled_on else False)
+    tr.draw_ahead = ahead  # (blocks.py: the next block's physics in a helper thread, for one lattice)
     tr.run(until=1)  # the first trial: loads the kernels, draws the first block
-    loop0 = tr.timing.loop
+    loop0, phys0, eval0 = tr.timing.loop, tr.timing.physics, tr.timing.evaluation
+    t0 = time.perf_counter()
     tr.run(until=trials)
     if device == "cuda":
         torch.cuda.synchronize()
-    # the loop without its first trial (kernel loading); the physics of every block drawn
+    wall = time.perf_counter() - t0 - (tr.timing.evaluation - eval0)  # the trials, their physics, the bookkeeping
+    # the loop without its first trial (kernel loading); the physics of every block drawn after the first
+    # (what the run spent on it, or waited for where it is drawn ahead)
     n = (trials - 1) * ensemble
-    loop, phys = tr.timing.loop - loop0, tr.timing.physics
-    physics_trials = -(-trials // cfg.block) * cfg.block * ensemble
+    loop, phys = tr.timing.loop - loop0, tr.timing.physics - phys0
+    physics_trials = max(1, -(-trials // cfg.block) - 1) * cfg.block * ensemble
     loop_us, phys_us = loop / n * 1e6, phys / physics_trials * 1e6
     return {
         "loop_seconds": loop,
         "physics_seconds": phys,
+        "wall_seconds": wall,
         "loop_rate": 1e6 / loop_us,
-        "rate": 1e6 / (loop_us + phys_us),
+        "rate": n / wall,
         "loop_us_per_lattice_trial": loop_us,
         "physics_us_per_lattice_trial": phys_us,
+        "drawn_ahead": ahead_applies(tr),
     }
 
 
@@ -181,8 +191,9 @@ def run_row(kind: str, dtype: str, device: str, ensemble: int, trials: int) -> d
     elif kind == "sweep":  # the example sweep: `ensemble` seeds per setting, the whole run without evaluations
         row.update(_trainer_rates(dtype, device, ensemble, trials, sweep=EXAMPLE_SWEEP))
         row["ensemble"] = ensemble * 15
-    else:  # book, ensemble, torch
-        row.update(_trainer_rates(dtype, device, ensemble, trials, compiled_on=kind != "torch"))
+    else:  # book, book_in_place, ensemble, torch
+        row.update(_trainer_rates(dtype, device, ensemble, trials, compiled_on=kind != "torch",
+                                  ahead=kind != "book_in_place"))  # fmt: skip
     row["peak_rss_mib"] = _peak_rss_mib()
     row["rss_increase_mib"] = _peak_rss_mib() - base_rss
     if device == "cuda":
@@ -239,7 +250,7 @@ def main(argv=None) -> int:
     plan = []
     for device in devices:
         for dtype in args.dtypes.split(","):
-            plan += [("book", dtype, device, 1, 10_000)] * args.repeat
+            plan += [("book", dtype, device, 1, 10_000), ("book_in_place", dtype, device, 1, 10_000)] * args.repeat
             plan += [("ensemble", dtype, device, e, args.ensemble_trials) for e in (1, 16, 256)]
             plan += [("sweep", dtype, device, 4, 10_000)]
             plan += [("torch", dtype, device, 1, args.torch_trials), ("plain", dtype, device, 1, args.plain_trials)]
@@ -269,6 +280,8 @@ def main(argv=None) -> int:
             book = [r for r in rows if r["row"] == "book"]
             loop_med = statistics.median(r["loop_rate"] for r in book)
             rate_med = statistics.median(r["rate"] for r in book)
+            in_place = [r for r in rows if r["row"] == "book_in_place"]
+            in_place_us = statistics.median(r["physics_us_per_lattice_trial"] for r in in_place) if in_place else None
             torch_row = next(r for r in rows if r["row"] == "torch")
             plain = next(r for r in rows if r["row"] == "plain")
             step = next((r for r in rows if r["row"] == "step"), None)
@@ -281,6 +294,9 @@ def main(argv=None) -> int:
                     "book_trials_per_s": rate_med,
                     "book_runs": [[r["loop_rate"], r["rate"]] for r in book],
                     "book_physics_us_per_trial": statistics.median(r["physics_us_per_lattice_trial"] for r in book),
+                    "book_drawn_ahead": all(r["drawn_ahead"] for r in book),
+                    "book_in_place_trials_per_s": statistics.median(r["rate"] for r in in_place) if in_place else None,
+                    "book_in_place_physics_us_per_trial": in_place_us,
                     "torch_step_trials_per_s": torch_row["loop_rate"],
                     "plain_trials_per_s": plain["rate"],
                     "compiled_over_torch": loop_med / torch_row["loop_rate"],
@@ -343,10 +359,19 @@ def main(argv=None) -> int:
             f"{d:6} {t:7} {'(a) book, loop alone':30} {s['book_loop_trials_per_s']:>12,.0f} t/s {'':>10}  "
             f"{s['compiled_over_torch']:.0f}x the torch step"
         )
+        waited = "waited for (drawn ahead)" if s["book_drawn_ahead"] else "(in place)"
         print(
             f"{d:6} {t:7} {'(a) book, physics included':30} {s['book_trials_per_s']:>12,.0f} t/s {'':>10}  "
-            f"physics {s['book_physics_us_per_trial']:.2f} us/trial; {s['compiled_over_plain']:.0f}x the plain loop"
+            f"physics {waited} {s['book_physics_us_per_trial']:.2f} us/trial; {s['compiled_over_plain']:.0f}x the "
+            f"plain loop"
         )
+        if s["book_in_place_trials_per_s"] is not None:
+            ratio = s["book_trials_per_s"] / s["book_in_place_trials_per_s"]
+            print(
+                f"{d:6} {t:7} {'(a) book, physics in place':30} {s['book_in_place_trials_per_s']:>12,.0f} t/s "
+                f"{'':>10}  physics {s['book_in_place_physics_us_per_trial']:.2f} us/trial in the run's thread; "
+                f"drawn ahead {ratio:.2f}x this"
+            )
         for e in s["ensembles"]:
             mem = f"{e['peak_rss_mib']:,.0f} MiB"
             cuda = f", CUDA peak {e['peak_cuda_mib']:,.0f} MiB" if e.get("peak_cuda_mib") is not None else ""

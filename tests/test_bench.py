@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -35,6 +36,15 @@ def test_bench_training_rows():
         row = json.loads(out.strip().splitlines()[-1])
         assert row["row"] == kind and row["ensemble"] == e and row["trials"] == 40
         assert row["rate"] > 0 and row["peak_rss_mib"] > 0
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    for kind in ("book", "book_in_place"):  # three blocks: two drawn after the first
+        out = subprocess.run(
+            [sys.executable, str(ROOT / "bench" / "bench_training.py"), "--_row", kind, "float64", "cpu", "1", "2100"],
+            capture_output=True, text=True, check=True, cwd=ROOT,
+        ).stdout  # fmt: skip
+        row = json.loads(out.strip().splitlines()[-1])
+        assert row["rate"] > 0 and row["wall_seconds"] > 0
+        assert row["drawn_ahead"] == (kind == "book" and cores >= 2)
     out = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "bench_training.py"), "--_row", "sweep", "float64", "cpu", "1", "40"],
         capture_output=True, text=True, check=True, cwd=ROOT,

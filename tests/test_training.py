@@ -8,7 +8,7 @@ import pytest
 import torch
 from arms import after_learn_calls
 
-from torch_ballistic import training
+from torch_ballistic import blocks, training
 from torch_ballistic.arm import Arm, Table
 from torch_ballistic.checkpoints import load_checkpoint, save_checkpoint
 from torch_ballistic.lattice import ExtendedKohonenMap
@@ -397,3 +397,75 @@ def test_a_refused_state_changes_nothing(tmp_path):
             other.load_state_dict(broken)
         assert torch.equal(other.lattice.w, w) and torch.equal(other.lattice.A, A)
         assert other.trial == trial and other.history == history
+
+
+def _ahead_taken(monkeypatch) -> list[int]:
+    """The starts of the blocks a trainer took as drawn ahead (blocks.Ahead.take, recorded)."""
+    taken: list[int] = []
+    real = blocks.Ahead.take
+
+    def take(self, start, state):
+        got = real(self, start, state)
+        if got is not None:
+            taken.append(start)
+        return got
+
+    monkeypatch.setattr(blocks.Ahead, "take", take)
+    return taken
+
+
+def test_blocks_drawn_ahead_give_the_run_bit_for_bit(monkeypatch):
+    cfg = small(trials=1000, eval_every=80, block=160)
+    here = Trainer(cfg)
+    here.draw_ahead = False
+    here.run()
+    taken = _ahead_taken(monkeypatch)
+    ahead = Trainer(cfg)
+    if not blocks.ahead_applies(ahead):
+        pytest.skip("no second core (or no compiled kernels) here: nothing is drawn ahead")
+    ahead.run()
+    assert taken == list(range(160, 1000, 160))  # every block after the first, drawn in the helper thread
+    assert here.trial == ahead.trial == 1000
+    assert torch.equal(here.lattice.w, ahead.lattice.w) and torch.equal(here.lattice.A, ahead.lattice.A)
+    assert here.history == ahead.history  # the measures and the running training error, exactly
+    assert all(torch.equal(a, b) for a, b in zip(here.stream.state(), ahead.stream.state(), strict=True))
+    assert not blocks.ahead_applies(Trainer(cfg, threads=1))  # a run given one thread keeps to it
+
+
+def test_a_block_drawn_ahead_is_dropped_when_the_trainer_moves_elsewhere(monkeypatch):
+    cfg = small(trials=900, eval_every=80, block=160)
+    full = Trainer(cfg).run()
+    taken = _ahead_taken(monkeypatch)
+    tr = Trainer(cfg).run(until=500)  # the block at 640 is being drawn ahead
+    if tr._ahead is None:
+        pytest.skip("no second core (or no compiled kernels) here: nothing is drawn ahead")
+    tr.load_state_dict(Trainer(cfg).run(until=250).state_dict())  # back to trial 250, in the block at 160
+    taken.clear()
+    tr.run()
+    assert taken == list(range(320, 900, 160))  # the block at 160 drawn again in place, the later ones ahead
+    _same_run(tr, full)
+    other = Trainer(cfg)
+    ahead = blocks.Ahead.submit(other, 0)
+    moved = Trainer(small(trials=900, eval_every=80, block=160, seed=3)).stream.state()
+    assert ahead.take(0, moved) is None and ahead.take(160, other.stream.state()) is None  # not this block
+    data, after = ahead.take(0, other.stream.state())
+    assert torch.equal(data["theta"], blocks.block_data(other, other.stream)["theta"])
+    assert all(torch.equal(a, b) for a, b in zip(after, other.stream.state(), strict=True))
+
+
+def test_a_block_of_many_members_is_drawn_in_two_threads_as_in_one(monkeypatch):
+    from torch_ballistic import fastphysics
+    from torch_ballistic.trials import PARALLEL_MEMBERS, TrialStream
+
+    if fastphysics._threads() < 2:
+        pytest.skip("one torch thread here: the block is drawn in one")
+    stream = TrialStream(range(PARALLEL_MEMBERS + 1), Table(), 50, torch.float64, noise=True)
+    alone = stream.copy()
+    with fastphysics.serial():
+        one = alone.next_block()
+    pool, submitted = fastphysics._executor(), []
+    monkeypatch.setattr(fastphysics, "_executor", lambda: submitted.append(1) or pool)
+    two = stream.next_block()
+    assert submitted == [1]  # the second half of the members in the helper thread
+    assert all(torch.equal(a, b) for a, b in zip(one, two, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(alone.state(), stream.state(), strict=True))

@@ -38,9 +38,11 @@ exact ones, e.g. ``Chain.from_urdf(urdf, end_link)``).
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 import weakref
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
@@ -63,6 +65,7 @@ __all__ = [
     "impulse_matrix",
     "jacobian_and_mass",
     "pulse_matrix",
+    "serial",
     "unavailable_reason",
     "warm_up",
 ]
@@ -259,11 +262,26 @@ def _need():
     return _lazy.module
 
 
+_local = threading.local()  # serial: this thread's calls run in it alone (serial())
+
+
+@contextlib.contextmanager
+def serial() -> Iterator[None]:
+    """Within it, this thread's calls run every batch in this thread alone (no helper threads):
+    the same numbers (each configuration's row is computed the same way whatever the split)."""
+    before = getattr(_local, "serial", False)
+    _local.serial = True
+    try:
+        yield
+    finally:
+        _local.serial = before
+
+
 def _threads() -> int:
     """The threads a large batch is split over: torch's intra-op thread count (``torch.get_num_threads()``,
-    the threads the torch path would use). Not numba's: asking numba starts its threading layer, which
-    sets the OpenMP thread count that torch shares."""
-    return torch.get_num_threads()
+    the threads the torch path would use), 1 within :func:`serial`. Not numba's: asking numba starts its
+    threading layer, which sets the OpenMP thread count that torch shares."""
+    return 1 if getattr(_local, "serial", False) else torch.get_num_threads()
 
 
 _pool: tuple[int, ThreadPoolExecutor] | None = None  # (process id, pool)

@@ -41,12 +41,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import trialloop
+from . import blocks, trialloop
 from .arm import Arm, Table
 from .config import PRESETS, TrainConfig, check_memory, config_for
 from .lattice import ExtendedKohonenMap
 from .learners import make_learner
-from .metrics import ARM_BATCH
 from .plants import make_plant
 from .records import DIVERGED, Block, Evaluation, Statistics, Timing
 from .tasks import Compliant, Learner, make_task
@@ -194,6 +193,8 @@ class Trainer:
         history: one dict per evaluation (:meth:`Evaluation.record <.records.Evaluation.record>`).
         timing: seconds spent in start-up, the learning loop, physics, evaluation, logging.
         run_id: a random id of this run, kept by checkpoints (a continued run keeps it).
+        draw_ahead: draw the next block's physics in a helper thread while a single lattice learns
+            on a linear plant (:mod:`~torch_ballistic.blocks`: the same numbers); False: never.
         interruptible: True while the trainer computes something it only keeps once done
             (a block's physics, an evaluation): an exception raised then (e.g. by a signal
             handler) abandons that work and leaves the trainer as it was, ready to
@@ -279,6 +280,8 @@ class Trainer:
         self._any_diverged = False
         self._points: dict[str, torch.Tensor] = {}  # fixed evaluation sets, made when first needed
         self._log = None  # the TensorBoardLogger of run(logdir=...), until closed
+        self.draw_ahead = True  # the next block's physics in a helper thread, where it applies (blocks.py)
+        self._ahead: blocks.Ahead | None = None  # the block being drawn ahead
         self.timing.startup = time.perf_counter() - t0
 
     @property
@@ -294,17 +297,21 @@ class Trainer:
         """
         t0 = time.perf_counter()
         state = self.stream.state()
+        ahead, self._ahead = self._ahead, None
         try:
             self.interruptible = True
             try:
-                data = _block_data(self)
+                data = blocks.next_block(self, start, state, ahead)  # (drawn ahead where it was)
             finally:
                 self.interruptible = False
         except BaseException:
             self.stream.set_state(state)
             raise
+        if "c" in data and self.linear:  # v = P τ + c: no fused stretch, the trials one by one
+            self.linear = False
         self._block = Block(start=start, stream_state=state, data=data)
         self._stats.counted_until = max(start, self.trial)
+        self._ahead = blocks.draw_ahead(self, start + self.config.block)
         self.timing.physics += time.perf_counter() - t0
 
     def _in_block(self, trial: int) -> bool:
@@ -569,45 +576,6 @@ def _redraw_block(tr: Trainer) -> None:
         tr.stream.set_state(now)
         raise
     tr._redraw = False
-
-
-def _block_data(tr: Trainer) -> dict[str, torch.Tensor]:
-    """The trials of the next block of the trainer's stream and their physics, trial-first."""
-    pts, u, noise = tr.stream.next_block()  # (E, N, 3) each; (E, N, 2, 3) or None
-    E, N = pts.shape[:2]
-    pts, u = pts.to(tr.device), u.to(tr.device)
-    n = tr.arm.n_joints
-    theta = torch.empty(N, E, n, dtype=tr.dtype, device=tr.device)
-    # the plant's linear form at each trial's θ, where the stretch is fused or the task reads it so
-    # (a learner that runs no fused stretch reads a linear, noiseless plant through it too: the
-    # physics of the block in one batched call, as the fused stretch has it)
-    linear = (tr.task.linear_readings or tr.task.fused_on(tr.plant)) and callable(getattr(tr.plant, "linear", None))
-    P = c = None
-    group = max(1, ARM_BATCH // N)  # members per batched call, bounding memory
-    for e0 in range(0, E, group):
-        e1 = min(E, e0 + group)
-        th = tr.arm.inverse_kinematics(pts[e0:e1].reshape(-1, 3))  # ((e1-e0) N, n)
-        theta[:, e0:e1] = th.reshape(e1 - e0, N, n).transpose(0, 1)
-        if linear:
-            P_g, c_g = tr.plant.linear(th)  # ((e1-e0) N, 3, n), ((e1-e0) N, 3) or None
-            if c_g is not None and tr.linear:  # v = P τ + c: no fused stretch, the trials one by one
-                tr.linear = False
-            if P is None:
-                P = torch.empty(N, E, *P_g.shape[1:], dtype=tr.dtype, device=tr.device)
-                c = None if c_g is None else torch.empty(N, E, 3, dtype=tr.dtype, device=tr.device)
-            P[:, e0:e1] = P_g.reshape(e1 - e0, N, *P_g.shape[1:]).transpose(0, 1)
-            if c is not None:
-                c[:, e0:e1] = c_g.reshape(e1 - e0, N, 3).transpose(0, 1)
-    data = {"theta": theta, "u": tr.task.targets(u).transpose(0, 1).contiguous()}
-    if P is not None:
-        data["P"] = P  # (N, E, 3, n): the reading is P τ (+ c) at each trial's θ
-    if c is not None:
-        data["c"] = c
-    if noise is not None:
-        data["noise"] = noise.transpose(0, 1).contiguous().to(tr.device)  # (N, E, 2, 3)
-    data["v"] = torch.zeros(N, E, 3, dtype=tr.dtype, device=tr.device)
-    data["skipped"] = torch.zeros(N, E, dtype=torch.bool, device=tr.device)
-    return data
 
 
 def _open_log(tr: Trainer, logdir: str | os.PathLike | None):

@@ -11,9 +11,12 @@ from collections.abc import Sequence
 
 import torch
 
+from . import fastphysics
 from .arm import Table
 from .lattice import ExtendedKohonenMap
 from .schedules import ExponentialSchedule
+
+PARALLEL_MEMBERS = 32  # members from which a block is drawn in two threads
 
 __all__ = ["TrialStream", "initial_generators", "initial_map", "schedules", "member_parameter"]
 
@@ -41,23 +44,42 @@ class TrialStream:
     def state(self) -> list[torch.Tensor]:
         return [g.get_state() for g in self.generators]
 
+    def copy(self) -> TrialStream:
+        """A stream of its own where this one is now: it draws the same blocks, this one unmoved."""
+        other = object.__new__(TrialStream)
+        other.table, other.block, other.dtype, other.noise = self.table, self.block, self.dtype, self.noise
+        other.generators = []
+        for g in self.generators:
+            h = torch.Generator()
+            h.set_state(g.get_state())
+            other.generators.append(h)
+        return other
+
     def set_state(self, states: Sequence[torch.Tensor]) -> None:
         for g, s in zip(self.generators, states, strict=True):
             g.set_state(s)
 
     def next_block(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """Returns points (E, block, 3) on the table, u (E, block, 3) and the noise
-        (E, block, 2, 3) (None without ``noise``)."""
-        pts, us, noise = [], [], []
-        for g in self.generators:
-            p = self.table.sample(self.block, generator=g, dtype=self.dtype)
-            d = torch.randn(self.block, 3, generator=g, dtype=self.dtype)
-            n = torch.rand(self.block, generator=g, dtype=self.dtype)
-            pts.append(p)
-            us.append(d / d.norm(dim=-1, keepdim=True) * n[:, None])
-            if self.noise:
-                noise.append(torch.randn(self.block, 2, 3, generator=g, dtype=self.dtype))
-        return torch.stack(pts), torch.stack(us), torch.stack(noise) if noise else None
+        (E, block, 2, 3) (None without ``noise``). Many members are drawn in two threads (each
+        member's generator in one of them: the same numbers)."""
+        gens = self.generators
+        threads = fastphysics._threads() if len(gens) >= PARALLEL_MEMBERS else 1
+        if threads < 2:
+            drawn = [self._member(g) for g in gens]
+        else:
+            half = len(gens) // 2
+            rest = fastphysics._executor().submit(lambda: [self._member(g) for g in gens[half:]])
+            drawn = [self._member(g) for g in gens[:half]] + rest.result()
+        pts, us, noise = zip(*drawn, strict=True)
+        return torch.stack(pts), torch.stack(us), torch.stack(noise) if self.noise else None
+
+    def _member(self, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        p = self.table.sample(self.block, generator=g, dtype=self.dtype)
+        d = torch.randn(self.block, 3, generator=g, dtype=self.dtype)
+        n = torch.rand(self.block, generator=g, dtype=self.dtype)
+        noise = torch.randn(self.block, 2, 3, generator=g, dtype=self.dtype) if self.noise else None
+        return p, d / d.norm(dim=-1, keepdim=True) * n[:, None], noise
 
 
 def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
