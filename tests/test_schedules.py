@@ -98,3 +98,26 @@ def test_invalid_steps():
     with pytest.raises(ValueError, match=r"steps must be an int >= 0"):
         x.table(-2)
     assert "t_max=10" in repr(x) and "initial=1.0" in repr(x)
+
+
+@pytest.mark.parametrize("kernels", [True, False])
+def test_stretch_values_equal_calls_exactly_with_and_without_the_kernels(kernels, monkeypatch):
+    """A stretch long enough for the compiled kernels (where loaded) gives the python floats' bits."""
+    from torch_ballistic import compiled
+    from torch_ballistic.schedules import COMPILED_STEPS
+
+    if kernels:
+        if not compiled.available():
+            pytest.skip("no compiled kernels here")
+        compiled.kernels()
+    else:
+        monkeypatch.setattr(compiled, "loaded", lambda: None)
+    schedules = [ExponentialSchedule(0.8, 0.02, 10_000), ExponentialSchedule(1.0, 0.5, 7),
+                 ExponentialSchedule(0.0, 0.0, 100), ExponentialSchedule(3.0, 0.2, 1_000_000_007),
+                 ExponentialSchedule(torch.tensor([0.5, 1.0, 2.0]), 0.2, 10_000)]  # fmt: skip
+    for s in schedules:
+        for start, n in ((0, COMPILED_STEPS), (9_000, 2_000), (123_456, 1024), (5, COMPILED_STEPS - 1)):
+            got = s.values(start, start + n, dtype=torch.float32 if n == 1024 else torch.float64)
+            want = torch.stack([torch.as_tensor(s(t), dtype=torch.float64) for t in range(start, start + n)])
+            assert got.dtype == (torch.float32 if n == 1024 else torch.float64)
+            assert torch.equal(got, want.to(got.dtype)), (s, start, n)

@@ -2,7 +2,9 @@
 
 The functions of :mod:`torch_ballistic.rule` written as loops, under the same names where
 one kernel is one of them (:func:`winner`, :func:`torque`, :func:`a_star`, :func:`rule`,
-:func:`gravity`), with the rule's constants; and :func:`crc32c`, the checksum of the records
+:func:`gravity`), with the rule's constants; :func:`schedule_values`, the learning parameters'
+exponential schedules over a stretch of trials (:mod:`torch_ballistic.schedules`); and
+:func:`crc32c`, the checksum of the records
 of a TensorBoard event file (:mod:`torch_ballistic.dashboard` writes them with it once these
 kernels are loaded). Imported by :mod:`torch_ballistic.compiled` only, with numba's cache
 folder set (never the package folder).
@@ -620,3 +622,14 @@ def crc32c(data, table):
     for i in range(data.shape[0]):
         crc = table[(crc ^ data[i]) & 0xFF] ^ (crc >> 8)
     return crc ^ 0xFFFFFFFF
+
+
+@jit
+def schedule_values(initial, ratio, t_max, start, out):
+    """out[i, m] = initial[m] · ratio[m] ** ((start + i) / t_max) for the rows i of out (steps, M):
+    the python expression of :class:`~torch_ballistic.schedules.ExponentialSchedule`, with the same
+    operations (the quotient of two ints, the C library's pow, a product), so the same bits."""
+    for i in range(out.shape[0]):
+        e = (start + i) / t_max
+        for m in range(out.shape[1]):
+            out[i, m] = initial[m] * ratio[m] ** e

@@ -114,6 +114,7 @@ def _executor() -> ThreadPoolExecutor:
 
 
 def _draw(tr: Any, stream: TrialStream) -> tuple[dict[str, torch.Tensor], list[torch.Tensor]]:
+    fastphysics._follow_threads()  # this thread's OpenMP and MKL settings as the run's
     with fastphysics.serial():  # this thread alone: the other core learns
         data = block_data(tr, stream)
     return data, stream.state()

@@ -173,6 +173,7 @@ def _load(module: str = "_kernels"):
 def _build():
     K = _load()
     K.learn_serial(*_probe_args("float64"))  # compiles (or loads) now, so that a failure falls back
+    K.schedule_values(np.ones(1), np.ones(1), 1, 0, np.empty((1, 1)))  # every stretch's schedules (schedules.py)
     return K
 
 

@@ -277,6 +277,21 @@ def serial() -> Iterator[None]:
         _local.serial = before
 
 
+_omp: list[bool] = []
+
+
+def _follow_threads() -> None:
+    """In a helper thread: torch's thread count as it stands, set again from this thread, so that the
+    thread's own OpenMP and MKL settings follow it (the process's count is unchanged). Left at their
+    defaults, torch's vectorized functions in a helper thread ran some ten times slower beside a run
+    of one torch thread (our measurement). Only where torch runs on OpenMP (its CPU builds): another
+    backend warns at a second ``set_num_threads``."""
+    if not _omp:
+        _omp.append("parallel backend: OpenMP" in torch.__config__.parallel_info())
+    if _omp[0]:
+        torch.set_num_threads(torch.get_num_threads())
+
+
 def _threads() -> int:
     """The threads a large batch is split over: torch's intra-op thread count (``torch.get_num_threads()``,
     the threads the torch path would use), 1 within :func:`serial`. Not numba's: asking numba starts its

@@ -15,10 +15,18 @@ import math
 import numbers
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["ExponentialSchedule", "trial_values"]
+from . import compiled
+
+__all__ = ["ExponentialSchedule", "trial_values", "COMPILED_STEPS"]
+
+COMPILED_STEPS = 64
+"""Stretches of at least this many trials take their values from the compiled kernels, where those
+are loaded already (the same expression, the same bits); shorter ones, and any without the kernels,
+the python floats."""
 
 
 def _is_real(x) -> bool:
@@ -189,14 +197,23 @@ class ExponentialSchedule:
         if stop < start:
             raise ValueError(f"stop must be >= start; got start={start}, stop={stop}")
         steps, tm = range(int(start), int(stop)), self.t_max
+        if device is None:
+            device = self.initial.device if isinstance(self.initial, Tensor) else "cpu"
+        K = compiled.loaded() if len(steps) >= COMPILED_STEPS else None
+        if K is not None:  # the same expression in a kernel (the same operations, the same bits: tested)
+            per_member = isinstance(self._ratio, list)
+            initial = np.array(self._initial if per_member else [self.initial], dtype=np.float64)
+            ratio = np.array(self._ratio if per_member else [self._ratio], dtype=np.float64)
+            out = np.empty((len(steps), initial.shape[0]))
+            K.schedule_values(initial, ratio, tm, int(start), out)
+            member_shape = tuple(self.initial.shape) if isinstance(self.initial, Tensor) else ()
+            return torch.from_numpy(out).reshape(len(steps), *member_shape).to(device=device, dtype=dtype)
         if isinstance(self._ratio, list):  # per member: (steps, E), the same python floats as _values
             pairs = list(zip(self._initial, self._ratio, strict=True))
             values = [x * r ** (t / tm) for t in steps for x, r in pairs]
         else:
             x, r = self.initial, self._ratio
             values = [x * r ** (t / tm) for t in steps]
-        if device is None:
-            device = self.initial.device if isinstance(self.initial, Tensor) else "cpu"
         return self._shaped(values, (int(stop) - int(start),), device).to(dtype)
 
     def __repr__(self) -> str:

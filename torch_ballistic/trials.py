@@ -69,10 +69,14 @@ class TrialStream:
             drawn = [self._member(g) for g in gens]
         else:
             half = len(gens) // 2
-            rest = fastphysics._executor().submit(lambda: [self._member(g) for g in gens[half:]])
+            rest = fastphysics._executor().submit(self._members, gens[half:])
             drawn = [self._member(g) for g in gens[:half]] + rest.result()
         pts, us, noise = zip(*drawn, strict=True)
         return torch.stack(pts), torch.stack(us), torch.stack(noise) if self.noise else None
+
+    def _members(self, gens: Sequence[torch.Generator]) -> list:  # in a helper thread
+        fastphysics._follow_threads()  # this thread's OpenMP and MKL settings as the run's
+        return [self._member(g) for g in gens]
 
     def _member(self, g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         p = self.table.sample(self.block, generator=g, dtype=self.dtype)
