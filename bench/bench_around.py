@@ -42,6 +42,7 @@ def physics_row(robot: str, ensemble: int, trials: int) -> dict:
     extra = {} if robot == "chapter" else {"robot": robot, "shape": (6, 8)}
     cfg = config_for("ballistic", trials=max(trials, 2), seeds=ensemble, eval_every=10**9, figures_at=(), **extra)
     tr = Trainer(cfg)
+    tr.draw_ahead = False  # its cost in the run's thread (drawn ahead, E = 1 waits for less: bench_training's book)
     tr.run(until=1)  # kernels loaded, the first block drawn
     first = tr.timing.physics
     tr.run(until=trials)
