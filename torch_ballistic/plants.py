@@ -442,21 +442,6 @@ class MujocoPlant(_Base):
                 f = f + (hold if e is None else np.clip(hold, -e, e))
         return f if e is None else np.clip(f, -e, e)
 
-    def _step_and_read(self, model, d) -> np.ndarray:
-        """16 steps, then the tip velocity sensor at the state reached; NaN where MuJoCo found
-        the motion unstable (it resets its state then, and would read a velocity of that).
-
-        The warning's count is cleared first: MuJoCo's reset leaves it at 1, so a count compared
-        with the one before would miss every instability after the first."""
-        mj = self._mj
-        bad = self._bad_qacc if d is self._data else d.warning[mj.mjtWarning.mjWARN_BADQACC]
-        bad.number = 0
-        mj.mj_step(model, d, STEPS_PER_PHASE)
-        mj.mj_forward(model, d)
-        if bad.number != 0 or not math.isclose(d.time, STEPS_PER_PHASE * model.opt.timestep, rel_tol=1e-9):
-            return np.full(3, np.nan)
-        return d.sensordata[:3].copy()
-
     def pulse(
         self, theta: Tensor, tau: Tensor, tau_hold: Tensor | None = None, *, noise: Tensor | None = None
     ) -> Tensor:
