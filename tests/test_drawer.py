@@ -127,3 +127,19 @@ def test_event_records_are_tensorboards(kernels, monkeypatch):
         theirs = io.BytesIO()
         RecordWriter(theirs).write(event)
         assert dashboard._record(event) == theirs.getvalue(), n
+
+
+def test_a_logger_given_a_drawing_process_uses_it_and_closes_it(tmp_path):
+    """train.py forks the process before it sets the run up and hands it to the logger."""
+    given = drawer.Drawer()
+    tr = tb.Trainer(tb.config_for("ballistic", **CFG))
+    log = TensorBoardLogger(str(tmp_path / "run"), tr, figure_process=given)
+    assert log._drawer is given
+    tr.run(callback=log)
+    log.close(tr)
+    assert not given._process.is_alive() and log._drawer is None
+    assert {e.step for e in events(tmp_path / "run").Images("figures/lattice_map")} == {0, 100}
+    unused = drawer.Drawer()
+    TensorBoardLogger(str(tmp_path / "none"), tr, figure_process=unused, figure_members=[])
+    assert not unused._process.is_alive()  # nothing to draw: closed at once
+    given.close()  # closing again does nothing

@@ -417,6 +417,7 @@ def main(argv: Sequence[str] | None = None, *, started: float | None = None) -> 
 def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: float, startup, started) -> int:
     from tqdm.auto import tqdm
 
+    from . import drawer
     from .dashboard import TensorBoardLogger
 
     # SIGINT, SIGTERM and SIGHUP are recorded from before a run folder is taken until after it
@@ -434,6 +435,8 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
 
     old = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_STATUS}
     try:
+        # the drawing process forked first: it imports matplotlib while the run sets up
+        phase["drawer"] = drawer.Drawer() if args.cluster is None and drawer.available() else None
         try:
             if args.cluster is not None:
                 if args.resume is None and _config(parser, args).device != "cpu":  # bad options: before Ray starts
@@ -471,8 +474,10 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
                 print(f"{parser.prog}: error: {exc}", file=sys.stderr)
                 return 2
         return _train(args, trainer, run_dir, received, t_main, phase["t_imported"], startup, started, tqdm,
-                      TensorBoardLogger, phase.get("runner"))  # fmt: skip
+                      TensorBoardLogger, phase.get("runner"), phase.get("drawer"))  # fmt: skip
     finally:
+        if phase.get("drawer") is not None:  # (once the logger's, closed there already: closing again is nothing)
+            phase["drawer"].close()
         if phase.get("runner") is not None:
             phase["runner"].close()
         if "ray_started" in phase:
@@ -555,7 +560,7 @@ def _set_threads(args, config: TrainConfig, phase: dict) -> None:
 
 
 def _train(args, trainer, run_dir, received, t_main, t_imported, startup, started, tqdm, TensorBoardLogger,
-           runner=None) -> int:  # fmt: skip
+           runner=None, figures=None) -> int:  # fmt: skip
     t_ready = time.perf_counter()
     config = trainer.config
     if trainer.trial >= config.trials and not trainer._pending_eval:
@@ -569,11 +574,10 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
         trainer,
         png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
         purge_step=trainer.trial + 1 if args.resume else None,
-        figure_process=runner is None,  # (not beside Ray's threads in a driver)
+        figure_process=figures if figures is not None else runner is None,  # (not beside Ray's threads in a driver)
     )
     kernels_s = 0.0
-    lattice = trainer.lattice
-    if runner is None and config.device == "cpu" and lattice is not None and lattice.compiled is not False:
+    if runner is None and config.device == "cpu" and getattr(trainer.lattice, "compiled", False) is not False:
         trainer.interruptible = True  # loading (or compiling) the kernels may be abandoned: nothing ran yet
         try:
             kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)

@@ -194,7 +194,9 @@ class TensorBoardLogger:
             drops events from this step on that an interrupted process left behind.
         figure_process: draw the member figures in a second process while the run goes on
             (:mod:`torch_ballistic.drawer`; Linux; what ``train.py`` does), each image written
-            as it comes back and the last ones waited for at :meth:`close`.
+            as it comes back and the last ones waited for at :meth:`close`; a
+            :class:`~torch_ballistic.drawer.Drawer` started already: that one (the logger
+            closes it).
 
     A sweep's logger writes its own images into the sub-folder :attr:`settings_folder` and one run
     per setting under it, with the tags ``across_seeds/<measure>/<statistic>`` (:data:`ACROSS_SEEDS`,
@@ -226,11 +228,12 @@ class TensorBoardLogger:
         figure_members: list[int] | None = None,
         png_dir: str | None = None,
         purge_step: int | None = None,
-        figure_process: bool = False,
+        figure_process: bool | drawer.Drawer = False,
     ) -> None:
         cfg = trainer.config
-        self._drawer: drawer.Drawer | None = None  # the drawing process
-        self._use_drawer = bool(figure_process) and drawer.available()
+        given = figure_process if isinstance(figure_process, drawer.Drawer) else None
+        self._drawer: drawer.Drawer | None = given  # the drawing process
+        self._use_drawer = given is not None or (bool(figure_process) and drawer.available())
         self.logdir = logdir
         self.labels = cfg.member_labels()
         E = cfg.ensemble
@@ -251,7 +254,9 @@ class TensorBoardLogger:
         self.figure_members = figure_members
         self.png_dir = png_dir
         self.figure_at = set(cfg.figures_at) | {cfg.trials}
-        if self._use_drawer and self.figure_members:  # forked now: it imports matplotlib while the run sets up
+        if not self.figure_members:
+            self._stop_drawer()
+        elif self._use_drawer and self._drawer is None:  # forked now: it imports matplotlib while the run sets up
             self._drawer = drawer.Drawer()
         config_json = json.dumps(cfg.to_dict(), indent=2)
         with self._writing():
