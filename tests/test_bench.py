@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from torch_ballistic import compiled
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -44,7 +46,7 @@ def test_bench_training_rows():
         ).stdout  # fmt: skip
         row = json.loads(out.strip().splitlines()[-1])
         assert row["rate"] > 0 and row["wall_seconds"] > 0
-        assert row["drawn_ahead"] == (kind == "book" and cores >= 2)
+        assert row["drawn_ahead"] == (kind == "book" and cores >= 2 and compiled.available())
     out = subprocess.run(
         [sys.executable, str(ROOT / "bench" / "bench_training.py"), "--_row", "sweep", "float64", "cpu", "1", "40"],
         capture_output=True, text=True, check=True, cwd=ROOT,

@@ -143,3 +143,19 @@ def test_a_logger_given_a_drawing_process_uses_it_and_closes_it(tmp_path):
     TensorBoardLogger(str(tmp_path / "none"), tr, figure_process=unused, figure_members=[])
     assert not unused._process.is_alive()  # nothing to draw: closed at once
     given.close()  # closing again does nothing
+
+
+def test_the_drawing_process_leaves_sigterm_and_sighup_to_the_run():
+    """A signal sent to the whole process group (a closed terminal, a batch system) is the run's to handle."""
+    import time
+
+    d = drawer.Drawer()
+    try:
+        time.sleep(0.3)  # its handlers set
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            os.kill(d._process.pid, sig)
+        time.sleep(0.3)
+        assert d._process.is_alive()
+    finally:
+        d.close()
+    assert not d._process.is_alive()

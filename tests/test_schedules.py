@@ -107,14 +107,15 @@ def test_stretch_values_equal_calls_exactly_with_and_without_the_kernels(kernels
     from torch_ballistic.schedules import COMPILED_STEPS
 
     if kernels:
-        if not compiled.available():
-            pytest.skip("no compiled kernels here")
-        compiled.kernels()
+        if not compiled.available() or compiled.kernels().SVML:
+            pytest.skip("no compiled kernels here, or numba's SVML (the python floats serve then)")
+        assert compiled.loaded() is not None
     else:
         monkeypatch.setattr(compiled, "loaded", lambda: None)
     schedules = [ExponentialSchedule(0.8, 0.02, 10_000), ExponentialSchedule(1.0, 0.5, 7),
                  ExponentialSchedule(0.0, 0.0, 100), ExponentialSchedule(3.0, 0.2, 1_000_000_007),
-                 ExponentialSchedule(torch.tensor([0.5, 1.0, 2.0]), 0.2, 10_000)]  # fmt: skip
+                 ExponentialSchedule(torch.tensor([0.5, 1.0, 2.0]), 0.2, 10_000),
+                 ExponentialSchedule(torch.linspace(0.25, 4.0, 9), torch.linspace(0.1, 0.3, 9), 3_000)]  # fmt: skip
     for s in schedules:
         for start, n in ((0, COMPILED_STEPS), (9_000, 2_000), (123_456, 1024), (5, COMPILED_STEPS - 1)):
             got = s.values(start, start + n, dtype=torch.float32 if n == 1024 else torch.float64)

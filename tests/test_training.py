@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 
 import pytest
 import torch
@@ -414,18 +415,19 @@ def _ahead_taken(monkeypatch) -> list[int]:
     return taken
 
 
-def test_blocks_drawn_ahead_give_the_run_bit_for_bit(monkeypatch):
-    cfg = small(trials=1000, eval_every=80, block=160)
-    here = Trainer(cfg)
+@pytest.mark.parametrize("block, threads", [(160, None), (1024, 2)])  # (1024, 2): P split over threads in place
+def test_blocks_drawn_ahead_give_the_run_bit_for_bit(monkeypatch, block, threads):
+    cfg = small(trials=6 * block + 40, eval_every=80, block=block)
+    here = Trainer(cfg, threads=threads)
     here.draw_ahead = False
     here.run()
     taken = _ahead_taken(monkeypatch)
-    ahead = Trainer(cfg)
+    ahead = Trainer(cfg, threads=threads)
     if not blocks.ahead_applies(ahead):
         pytest.skip("no second core (or no compiled kernels) here: nothing is drawn ahead")
     ahead.run()
-    assert taken == list(range(160, 1000, 160))  # every block after the first, drawn in the helper thread
-    assert here.trial == ahead.trial == 1000
+    assert taken == list(range(block, cfg.trials, block))  # every block after the first, in the helper thread
+    assert here.trial == ahead.trial == cfg.trials
     assert torch.equal(here.lattice.w, ahead.lattice.w) and torch.equal(here.lattice.A, ahead.lattice.A)
     assert here.history == ahead.history  # the measures and the running training error, exactly
     assert all(torch.equal(a, b) for a, b in zip(here.stream.state(), ahead.stream.state(), strict=True))
@@ -448,6 +450,7 @@ def test_a_block_drawn_ahead_is_dropped_when_the_trainer_moves_elsewhere(monkeyp
     ahead = blocks.Ahead.submit(other, 0)
     moved = Trainer(small(trials=900, eval_every=80, block=160, seed=3)).stream.state()
     assert ahead.take(0, moved) is None and ahead.take(160, other.stream.state()) is None  # not this block
+    assert ahead._replace(pid=ahead.pid + 1).take(0, other.stream.state()) is None  # asked by another process
     data, after = ahead.take(0, other.stream.state())
     assert torch.equal(data["theta"], blocks.block_data(other, other.stream)["theta"])
     assert all(torch.equal(a, b) for a, b in zip(after, other.stream.state(), strict=True))
@@ -469,3 +472,32 @@ def test_a_block_of_many_members_is_drawn_in_two_threads_as_in_one(monkeypatch):
     assert submitted == [1]  # the second half of the members in the helper thread
     assert all(torch.equal(a, b) for a, b in zip(one, two, strict=True))
     assert all(torch.equal(a, b) for a, b in zip(alone.state(), stream.state(), strict=True))
+
+
+def test_an_interrupted_block_of_many_members_leaves_the_stream_to_be_rewound(monkeypatch):
+    """The helper thread draws its half from copies of the generators: an exception in this thread's
+    half (Ctrl-C) leaves nothing that moves the stream after the caller rewound it."""
+    import time
+
+    from torch_ballistic import fastphysics
+    from torch_ballistic.trials import PARALLEL_MEMBERS, TrialStream
+
+    if fastphysics._threads() < 2:
+        pytest.skip("one torch thread here: the block is drawn in one")
+    stream = TrialStream(range(2 * PARALLEL_MEMBERS), Table(), 2000, torch.float64, noise=True)
+    before = stream.state()
+    real, calls = TrialStream._member, []
+
+    def member(self, g):
+        if threading.current_thread() is threading.main_thread():
+            calls.append(1)
+            if len(calls) == 3:
+                raise KeyboardInterrupt
+        return real(self, g)
+
+    monkeypatch.setattr(TrialStream, "_member", member)
+    with pytest.raises(KeyboardInterrupt):
+        stream.next_block()
+    stream.set_state(before)  # what Trainer._physics_block does
+    time.sleep(0.5)  # the helper's half, had it drawn from the stream's own generators, would move it now
+    assert all(torch.equal(a, b) for a, b in zip(before, stream.state(), strict=True))

@@ -21,12 +21,17 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from numba import njit, prange
 
 from .rule import AXIS_FLOOR, BAD_INPUT, BAD_PARAMETER, OK, SKIP_THRESHOLD, WEIGHT_FLOOR
 
 jit = njit(cache=True, nogil=True, fastmath=False, error_model="numpy", boundscheck=False)
+
+SVML = bool(getattr(numba.config, "USING_SVML", False))
+"""Whether numba compiles vectorized math with Intel's SVML here: its ``pow`` may round the last bit
+otherwise than the C library's, so :func:`schedule_values` is not used then."""
 
 
 @jit

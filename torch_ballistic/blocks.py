@@ -94,7 +94,7 @@ def ahead_applies(tr: Any) -> bool:
     lat = tr.lattice
     if not (tr.draw_ahead and tr.linear and tr.config.ensemble == 1 and tr.device.type == "cpu"):
         return False
-    if tr.threads is not None and tr.threads < 2:  # the caller gave the run one thread
+    if (tr.threads is not None and tr.threads < 2) or _autocast():  # one thread given; autocast: this thread's
         return False
     if lat is None or getattr(tr.learner, "lattice", None) is not lat or lat._views() is None:
         return False  # the stretch is the lattice's kernel call (nogil), not torch work holding the GIL
@@ -113,32 +113,42 @@ def _executor() -> ThreadPoolExecutor:
         return _helper[1]
 
 
-def _draw(tr: Any, stream: TrialStream) -> tuple[dict[str, torch.Tensor], list[torch.Tensor]]:
+def _draw(tr: Any, stream: TrialStream, grad: bool) -> tuple[dict[str, torch.Tensor], list[torch.Tensor]]:
     fastphysics._follow_threads()  # this thread's OpenMP and MKL settings as the run's
-    with fastphysics.serial():  # this thread alone: the other core learns
-        data = block_data(tr, stream)
+    with fastphysics.serial(), torch.set_grad_enabled(grad):  # this thread alone (the other core learns),
+        data = block_data(tr, stream)  # under the grad mode of the thread that asked for it
     return data, stream.state()
 
 
+def _autocast() -> bool:
+    """Whether torch's CPU autocast is on in this thread (a helper thread would not have it)."""
+    try:
+        return bool(torch.is_autocast_enabled("cpu"))
+    except TypeError:  # pragma: no cover - torch before 2.4
+        return bool(torch.is_autocast_cpu_enabled())
+
+
 class Ahead(NamedTuple):
-    """A block being drawn ahead: its first trial, the stream state it is drawn from, and the
-    future of (its data, the stream state after it)."""
+    """A block being drawn ahead: its first trial, the stream state it is drawn from, the future
+    of (its data, the stream state after it), and the process that asked (a forked child has no
+    helper thread to finish it)."""
 
     start: int
     stream_state: list[torch.Tensor]
     future: Future
+    pid: int
 
     @classmethod
     def submit(cls, tr: Any, start: int) -> Ahead:
         """Draw the block that starts at trial ``start`` from a copy of the trainer's stream as it is now."""
         state = tr.stream.state()
         stream = tr.stream.copy()
-        return cls(start, state, _executor().submit(_draw, tr, stream))
+        return cls(start, state, _executor().submit(_draw, tr, stream, torch.is_grad_enabled()), os.getpid())
 
     def take(self, start: int, state: list[torch.Tensor]):
         """(data, stream state after the block) where this is the block at ``start`` drawn from
         ``state``; None where it is not, or drawing it failed (the caller draws it itself)."""
-        if start != self.start or len(state) != len(self.stream_state):
+        if os.getpid() != self.pid or start != self.start or len(state) != len(self.stream_state):
             return None
         if not all(torch.equal(a, b) for a, b in zip(state, self.stream_state, strict=True)):
             return None

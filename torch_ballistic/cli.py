@@ -435,9 +435,9 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, t_main: floa
 
     old = {sig: signal.signal(sig, on_signal) for sig in _SIGNAL_STATUS}
     try:
-        # the drawing process forked first: it imports matplotlib while the run sets up
-        phase["drawer"] = drawer.Drawer() if args.cluster is None and drawer.available() else None
         try:
+            # the drawing process forked first: it imports matplotlib while the run sets up
+            phase["drawer"] = drawer.Drawer() if args.cluster is None and drawer.available() else None
             if args.cluster is not None:
                 if args.resume is None and _config(parser, args).device != "cpu":  # bad options: before Ray starts
                     parser.error("--cluster runs the members on the cluster's CPUs; it takes no --device cuda")
@@ -576,15 +576,6 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
         purge_step=trainer.trial + 1 if args.resume else None,
         figure_process=figures if figures is not None else runner is None,  # (not beside Ray's threads in a driver)
     )
-    kernels_s = 0.0
-    if runner is None and config.device == "cpu" and getattr(trainer.lattice, "compiled", False) is not False:
-        trainer.interruptible = True  # loading (or compiling) the kernels may be abandoned: nothing ran yet
-        try:
-            kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)
-        except _Interrupted:
-            pass  # the signal is recorded: the run checkpoints at trial 0 below
-        finally:
-            trainer.interruptible = False
     what = f"lattice(s) of {config.shape}" if trainer.lattice is not None else f"learner(s) {config.learner!r}"
     readout = f", readout {config.readout!r}" if config.readout != "winner" else ""
     _say(
@@ -604,8 +595,16 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
         disable=args.no_progress or None,
         dynamic_ncols=True,
     )
-    closed = False
+    closed, kernels_s = False, 0.0
     try:
+        if runner is None and config.device == "cpu" and getattr(trainer.lattice, "compiled", False) is not False:
+            trainer.interruptible = True  # loading (or compiling) the kernels may be abandoned: nothing ran yet
+            try:
+                kernels_s = compiled.warm_up(config.dtype, ensemble=config.ensemble > 1, per_trial=not trainer.linear)
+            except _Interrupted:
+                pass  # the signal is recorded: the run checkpoints at trial 0 below
+            finally:
+                trainer.interruptible = False
         every, seconds = args.checkpoint_every, args.checkpoint_seconds
         last = [time.monotonic(), trainer.trial]  # the last checkpoint: when, at which trial
 

@@ -96,16 +96,21 @@ def across_seeds(values: Sequence[float], seeds: int) -> list[dict[str, float] |
 
 _CRC_MASK = 0xA282EAD8
 _COMPILED_CRC = 256  # bytes from which a record's checksum is the compiled kernel's (when loaded)
+_crc_failed: list[bool] = []  # the kernel failed to compile once: not tried again
 
 
 def _masked_crc(data: bytes) -> int:
     """TensorBoard's masked CRC-32C of ``data``: the compiled kernel where the kernels are
     loaded already (the learning rule's), else TensorBoard's own (pure Python)."""
-    K = compiled.loaded() if len(data) >= _COMPILED_CRC else None
-    if K is None:
-        return masked_crc32c(data)
-    crc = int(K.crc32c(np.frombuffer(data, dtype=np.uint8), K.CRC32C_TABLE))
-    return (((crc >> 15) | (crc << 17)) + _CRC_MASK) & 0xFFFFFFFF
+    K = compiled.loaded() if len(data) >= _COMPILED_CRC and not _crc_failed else None
+    if K is not None:
+        try:
+            crc = int(K.crc32c(np.frombuffer(data, dtype=np.uint8), K.CRC32C_TABLE))
+        except Exception:  # the kernel cannot compile here: TensorBoard's own, from now on
+            _crc_failed.append(True)
+        else:
+            return (((crc >> 15) | (crc << 17)) + _CRC_MASK) & 0xFFFFFFFF
+    return masked_crc32c(data)
 
 
 def _record(event: bytes) -> bytes:

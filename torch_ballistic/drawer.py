@@ -10,9 +10,10 @@ last ones at the end.
 
 The process is forked (Linux only: it shares the modules imported already, and starts in
 milliseconds) and never touches torch's threads or the run's files other than the PNGs it is
-given; it ignores SIGINT (Ctrl-C is the run's to handle) and ends when the run closes its pipe or
-exits. Where it cannot start (not Linux; a process connected to a Ray cluster: :func:`available`),
-or dies (:attr:`Drawer.failed`), the figures are drawn in the run's process as before.
+given; it ignores SIGINT, SIGTERM and SIGHUP (the run's to handle, also when they reach the whole
+process group) and ends when the run closes its pipe or exits. Where it cannot start (not Linux;
+a process connected to a Ray cluster: :func:`available`), or dies (:attr:`Drawer.failed`), the
+figures are drawn in the run's process as before.
 """
 
 from __future__ import annotations
@@ -51,7 +52,9 @@ def available() -> bool:
 
 
 def _serve(conn) -> None:  # the drawing process
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):  # the run's to handle (a group's signal reaches both): this
+        if hasattr(signal, name):  # process ends when the run closes its pipe or exits
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
     from torch.utils.tensorboard.summary import image
 
     from . import plots  # noqa: F401  matplotlib, imported before the first figure comes (the run's process has none)

@@ -277,19 +277,13 @@ def serial() -> Iterator[None]:
         _local.serial = before
 
 
-_omp: list[bool] = []
-
-
 def _follow_threads() -> None:
-    """In a helper thread: torch's thread count as it stands, set again from this thread, so that the
-    thread's own OpenMP and MKL settings follow it (the process's count is unchanged). Left at their
-    defaults, torch's vectorized functions in a helper thread ran some ten times slower beside a run
-    of one torch thread (our measurement). Only where torch runs on OpenMP (its CPU builds): another
-    backend warns at a second ``set_num_threads``."""
-    if not _omp:
-        _omp.append("parallel backend: OpenMP" in torch.__config__.parallel_info())
-    if _omp[0]:
-        torch.set_num_threads(torch.get_num_threads())
+    """In a helper thread, before its torch work: torch's own set-up of this thread's threading
+    (``torch.get_num_threads()`` runs it once per thread: the thread's OpenMP and MKL settings from
+    the process's count; nothing of the process changes). Without it, torch's vectorized functions
+    (acos, sin, cos) in a helper thread ran up to ten times slower beside a run of one torch thread
+    that kept the other core busy: our measurement."""
+    torch.get_num_threads()
 
 
 def _threads() -> int:

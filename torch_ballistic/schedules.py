@@ -25,8 +25,8 @@ __all__ = ["ExponentialSchedule", "trial_values", "COMPILED_STEPS"]
 
 COMPILED_STEPS = 64
 """Stretches of at least this many trials take their values from the compiled kernels, where those
-are loaded already (the same expression, the same bits); shorter ones, and any without the kernels,
-the python floats."""
+are loaded already (the same expression, the same bits; not where numba vectorizes with SVML,
+whose ``pow`` may round otherwise); shorter ones, and any without the kernels, the python floats."""
 
 
 def _is_real(x) -> bool:
@@ -200,7 +200,7 @@ class ExponentialSchedule:
         if device is None:
             device = self.initial.device if isinstance(self.initial, Tensor) else "cpu"
         K = compiled.loaded() if len(steps) >= COMPILED_STEPS else None
-        if K is not None:  # the same expression in a kernel (the same operations, the same bits: tested)
+        if K is not None and not K.SVML:  # the same expression in a kernel (the same operations, the same bits: tested)
             per_member = isinstance(self._ratio, list)
             initial = np.array(self._initial if per_member else [self.initial], dtype=np.float64)
             ratio = np.array(self._ratio if per_member else [self._ratio], dtype=np.float64)

@@ -48,11 +48,7 @@ class TrialStream:
         """A stream of its own where this one is now: it draws the same blocks, this one unmoved."""
         other = object.__new__(TrialStream)
         other.table, other.block, other.dtype, other.noise = self.table, self.block, self.dtype, self.noise
-        other.generators = []
-        for g in self.generators:
-            h = torch.Generator()
-            h.set_state(g.get_state())
-            other.generators.append(h)
+        other.generators = [_copy(g) for g in self.generators]
         return other
 
     def set_state(self, states: Sequence[torch.Tensor]) -> None:
@@ -67,10 +63,13 @@ class TrialStream:
         threads = fastphysics._threads() if len(gens) >= PARALLEL_MEMBERS else 1
         if threads < 2:
             drawn = [self._member(g) for g in gens]
-        else:
-            half = len(gens) // 2
-            rest = fastphysics._executor().submit(self._members, gens[half:])
+        else:  # the second half from copies of its generators, their states kept only once all is drawn:
+            half = len(gens) // 2  # an exception here (Ctrl-C) leaves them as they were, whatever the helper does
+            copies = [_copy(g) for g in gens[half:]]
+            rest = fastphysics._executor().submit(self._members, copies)
             drawn = [self._member(g) for g in gens[:half]] + rest.result()
+            for g, c in zip(gens[half:], copies, strict=True):
+                g.set_state(c.get_state())
         pts, us, noise = zip(*drawn, strict=True)
         return torch.stack(pts), torch.stack(us), torch.stack(noise) if self.noise else None
 
@@ -84,6 +83,12 @@ class TrialStream:
         n = torch.rand(self.block, generator=g, dtype=self.dtype)
         noise = torch.randn(self.block, 2, 3, generator=g, dtype=self.dtype) if self.noise else None
         return p, d / d.norm(dim=-1, keepdim=True) * n[:, None], noise
+
+
+def _copy(g: torch.Generator) -> torch.Generator:
+    h = torch.Generator()
+    h.set_state(g.get_state())
+    return h
 
 
 def initial_generators(seeds: Sequence[int]) -> list[torch.Generator]:
