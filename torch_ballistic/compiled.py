@@ -291,8 +291,11 @@ def to_numpy(x):
 
 
 def _sites(s, E: int, B: int):
-    """The kernels' (E, B) winners: the given sites s (a tensor), or an array to search into."""
-    return (to_numpy(s.reshape(E, B)), False) if s is not None else (np.empty((E, B), dtype=np.int64), True)
+    """The kernels' (E, B) winners: the given sites s (a tensor, or the (E, B) int64 array of
+    :func:`winners`), or an array to search into."""
+    if s is None:
+        return np.empty((E, B), dtype=np.int64), True
+    return (s if isinstance(s, np.ndarray) else to_numpy(s.reshape(E, B))), False
 
 
 def _param_table(params) -> object:

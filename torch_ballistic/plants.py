@@ -335,14 +335,19 @@ class MujocoPlant(_Base):
         """Readings (B, 3) after ``duration`` of the constant joint torques f (B, n) from rest at
         q (B, n): in this thread below ``batch_threshold`` commands, else in MuJoCo's threads.
         (The model's joints are the chain's alone, so q and f set every coordinate.)"""
-        model = self._models[duration]
         with self._lock, _quiet_mujoco(self._mj):
-            if q.shape[0] >= self.batch_threshold:
-                return self._rollout(model, q, f)
-            out = np.empty((q.shape[0], 3))
-            for b in range(q.shape[0]):
-                out[b] = self._read_one(model, q[b], f[b])
-            return out
+            return self._readings(q, f, duration)
+
+    def _readings(self, q: np.ndarray, f: np.ndarray, duration: float) -> np.ndarray:
+        """:meth:`_simulate`'s readings, the caller holding the lock and MuJoCo's warnings quiet
+        (``_simulate`` itself, and the fused trials of :mod:`torch_ballistic.trialloop`)."""
+        model = self._models[duration]
+        if q.shape[0] >= self.batch_threshold:
+            return self._rollout(model, q, f)
+        out = np.empty((q.shape[0], 3))
+        for b in range(q.shape[0]):
+            out[b] = self._read_one(model, q[b], f[b])
+        return out
 
     def _read_one(self, model, q: np.ndarray, f: np.ndarray) -> np.ndarray:
         """One reading (3,) of the constant torques f (n,) from rest at q (n,), in the reused MjData
@@ -400,33 +405,21 @@ class MujocoPlant(_Base):
         torques ``hold`` (None: none) when ``tau`` is given, else ``hold`` alone; None where the
         general path must run (any other input: it broadcasts, or says what is wrong). The same
         arithmetic as before this path was trimmed, so the same bits."""
-        arrays = []
+        given = []  # (theta, tau, hold) as numpy arrays, None where not given
         for x in (theta, tau, hold):
-            if x is None:
-                continue
-            if x.__class__ is not Tensor or x.dtype is not torch.float64 or x.device.type != "cpu" or x.requires_grad:
+            if x is not None and (x.__class__ is not Tensor or x.dtype is not torch.float64
+                                  or x.device.type != "cpu" or x.requires_grad):  # fmt: skip
                 return None
-            arrays.append(x.numpy())
+            given.append(None if x is None else x.numpy())
+        arrays = [a for a in given if a is not None]
         shape = arrays[0].shape
         if (len(shape) != 2 or shape[1] != self.arm.n_joints or shape[0] >= self.batch_threshold
                 or self.arm.dtype is not torch.float64 or any(a.shape != shape for a in arrays)):  # fmt: skip
             return None
         if not math.isfinite(sum(float(a.sum()) for a in arrays)):
             return None  # (a sum that overflows sends finite numbers the general way: the same readings)
-        q, tau_np, hold_np = (None if x is None else x.numpy() for x in (theta, tau, hold))
-        if shape[0] != 1:
-            v = self._simulate(q, self._forces(tau_np, hold_np), duration)
-        else:
-            with self._lock, _quiet_mujoco(self._mj):
-                v = self._reading(q, tau_np, hold_np, duration)
-        return self.read(torch.from_numpy(v), noise)
-
-    def _reading(self, q: np.ndarray, tau: np.ndarray | None, hold: np.ndarray | None, duration: float) -> np.ndarray:
-        """The reading (1, 3), without the sensor's noise, of one command given as float64 arrays
-        (1, n), finite: the pulse τ on the holding torque ``hold`` (None: none), or with ``tau``
-        None the holding torque alone; the caller holds the lock and MuJoCo's warnings quiet (the
-        direct path, and the fused trials of :mod:`torch_ballistic.trialloop`)."""
-        return self._read_one(self._models[duration], q[0], self._forces(tau, hold)[0])[None]
+        q, tau_np, hold_np = given
+        return self.read(torch.from_numpy(self._simulate(q, self._forces(tau_np, hold_np), duration)), noise)
 
     def _forces(self, tau: np.ndarray | None, hold: np.ndarray | None) -> np.ndarray:
         """The constant joint torques of the direct path's commands: τ/Δt + τ_hold clipped as

@@ -96,32 +96,37 @@ class _Fused:
     def reading(self, th, tau, hold, duration: float, k: int, which: int) -> np.ndarray:
         """MujocoPlant's direct reading (the plant's lock held for the stretch), and its noise."""
         plant = self.plant
-        v = plant._reading(th, tau, hold, duration)
+        v = plant._readings(th, plant._forces(tau, hold), duration)
         return v if plant.sensor_noise == 0.0 else v + plant.sensor_noise * self.noise[k][:, which]
 
     def run(self, start: int, values: list[dict], done: list[int]) -> None:
         trainer, plant, views, m, guard = self.trainer, self.plant, self.views, self.m, self.guard
         gravity, inv_hold = trainer.task.gravity, 1.0 / plant.hold_time
+        names = ("eps", "eps_out", "sigma", "sigma_out")
+        if values and not all(type(values[0][x]) is float for x in names):
+            return  # (the task's calls take tensor parameters their own way; a schedule's type is the stretch's)
         for i, p in enumerate(values):
             k = start + i - trainer._block.start
             th, uu = self.theta[k], self.u[k]  # (1, n), (1, 3)
-            par = [p["eps"], p["eps_out"], p["sigma"], p["sigma_out"]]
-            if not all(type(x) is float for x in par):
-                return  # (the task's calls take tensor parameters their own way)
-            # τ = A_s u first: the gravity step below changes g alone, so τ is the same as after it
-            tau = compiled.forward(views, th[:, None], uu[:, None], None, m)
-            g = compiled.hold(views, th[:, None], None, m) if gravity else None
-            if tau is None or (gravity and g is None):
-                return  # θ or u not finite: the task's calls say so, from this trial on
+            par = [p[x] for x in names]
+            # the winner s once: the gravity step below changes g alone, so s, and τ = A_s u, are the same
+            # after it as before, and the update searches w as it stands (unchanged until the update)
+            s = compiled.winners(views, th[:, None])
+            if s is None:
+                return  # θ not finite: the task's calls say so, from this trial on
+            tau = compiled.forward(views, th[:, None], uu[:, None], s, m)
+            g = compiled.hold(views, th[:, None], s, m) if gravity else None
+            if tau is None:
+                return  # u not finite: likewise
             hold = None
             if gravity:  # Ballistic.trial's order: g_s, the hold's reading, the gravity step
                 hold = guard(g[:, 0])
                 v_h = guard(self.reading(th, None, hold, plant.hold_time, k, 1))
-                if not compiled.gravity(views, th, v_h, [par[1], par[3]], inv_hold, None, True):
+                if not compiled.gravity(views, th, v_h, [par[1], par[3]], inv_hold, s, True):
                     raise RuntimeError("the gravity kernel refused a guarded trial")  # finite inputs: cannot happen
             tau = guard(tau[:, 0])
             v = guard(self.reading(th, tau, hold, plant.pulse_duration, k, 0))
-            skipped = compiled.update(views, th, uu, tau, v, par, None, True)
+            skipped = compiled.update(views, th, uu, tau, v, par, s, True)
             if skipped is None:
                 raise RuntimeError("the update kernel refused a guarded trial")  # likewise
             if trainer.saturating:
