@@ -5,11 +5,12 @@ readings are not linear in the command (the linear plants run a stretch in one k
 ``learn_linear_``). Where :func:`fused_applies` (one lattice, ``ensemble=None``, on the numba
 kernels with the winner's readout and learning, the chapter's ballistic task with or without
 gravity, the MuJoCo plant in float64 on the CPU, no forward hooks) the trials run in
-: the same kernel calls with the same numpy inputs as the task's protocol calls
-make (:meth:`~torch_ballistic.tasks.Ballistic.trial`), and the same MuJoCo calls as the plant's
-direct path, in the same order, without the torch tensors in between (a trial there costs four
-kernel calls, two MuJoCo readings and a few numpy operations). Its results are the task's bit
-for bit (``tests/test_plants.py`` compares whole runs). Once a member has diverged, and for
+: the kernels the task's protocol calls make (:meth:`~torch_ballistic.tasks.Ballistic.trial`),
+with the same numpy inputs and the winner searched once (each of the task's calls searches it,
+and w does not change between them), and the same MuJoCo calls as the plant's direct path, in
+the same order, without the torch tensors in between (a trial there costs five kernel calls,
+two MuJoCo readings and a few numpy operations). Its results are the task's bit for bit
+(``tests/test_trialloop.py`` compares whole runs). Once a member has diverged, and for
 every other learner, plant or task, the trials go through :meth:`Task.trial
 <torch_ballistic.tasks.Task.trial>`.
 """
