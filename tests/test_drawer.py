@@ -118,7 +118,7 @@ def test_event_records_are_tensorboards(kernels, monkeypatch):
     if kernels:
         compiled.kernels()
         K = compiled.loaded()
-        assert K is not None and K.crc32c(np.frombuffer(b"123456789", np.uint8), K.CRC32C_TABLE) == 0xE3069283
+        assert K is not None and K.crc32c(np.frombuffer(b"123456789", np.uint8), dashboard._CRC_TABLE) == 0xE3069283
     else:
         monkeypatch.setattr(compiled, "loaded", lambda: None)
     rng = np.random.default_rng(7)

@@ -608,20 +608,10 @@ def readout_forward(w, A, theta, u, Ks, linear, bandwidth, ridge, tau_out, mat_o
     return True
 
 
-def _crc32c_table() -> np.ndarray:
-    """CRC-32C (Castagnoli, reflected polynomial 0x82F63B78): the remainder of each byte."""
-    table = np.arange(256, dtype=np.int64)
-    for _ in range(8):
-        table = np.where(table & 1, (table >> 1) ^ 0x82F63B78, table >> 1)
-    return table
-
-
-CRC32C_TABLE = _crc32c_table()
-
-
 @jit
 def crc32c(data, table):
-    """CRC-32C of the bytes ``data`` (uint8, 1-D) with :data:`CRC32C_TABLE`, one byte a step:
+    """CRC-32C of the bytes ``data`` (uint8, 1-D) with ``table``, the remainders of each byte (TensorBoard's
+    ``CRC_TABLE``), one byte a step:
     what TensorBoard's record format checks (its own Python loop, about 0.25 µs a byte)."""
     crc = 0xFFFFFFFF
     for i in range(data.shape[0]):

@@ -62,9 +62,4 @@ def _complete(module: ModuleType) -> ModuleType:
     return module
 
 
-def complete() -> ModuleType:
-    """The whole package, its ``__init__`` run (what ``import pytorch_kinematics`` would give)."""
-    return _complete(install())
-
-
 install()

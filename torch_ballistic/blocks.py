@@ -20,8 +20,7 @@ numbers bit for bit (``tests/test_training.py`` compares whole runs with and wit
 from __future__ import annotations
 
 import os
-import threading
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from typing import Any, NamedTuple
 
 import torch
@@ -101,18 +100,6 @@ def ahead_applies(tr: Any) -> bool:
     return len(os.sched_getaffinity(0)) >= 2 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) >= 2
 
 
-_helper: tuple[int, ThreadPoolExecutor] | None = None  # (process id, the helper thread)
-_helper_lock = threading.Lock()
-
-
-def _executor() -> ThreadPoolExecutor:
-    global _helper
-    with _helper_lock:
-        if _helper is None or _helper[0] != os.getpid():  # (a forked child has no threads)
-            _helper = (os.getpid(), ThreadPoolExecutor(1, thread_name_prefix="torch_ballistic-blocks"))
-        return _helper[1]
-
-
 def _draw(tr: Any, stream: TrialStream, grad: bool) -> tuple[dict[str, torch.Tensor], list[torch.Tensor]]:
     fastphysics._follow_threads()  # this thread's OpenMP and MKL settings as the run's
     with fastphysics.serial(), torch.set_grad_enabled(grad):  # this thread alone (the other core learns),
@@ -141,9 +128,10 @@ class Ahead(NamedTuple):
     @classmethod
     def submit(cls, tr: Any, start: int) -> Ahead:
         """Draw the block that starts at trial ``start`` from a copy of the trainer's stream as it is now."""
-        state = tr.stream.state()
         stream = tr.stream.copy()
-        return cls(start, state, _executor().submit(_draw, tr, stream, torch.is_grad_enabled()), os.getpid())
+        state = stream.state()  # the trainer's stream's, read before the helper moves the copy
+        future = fastphysics._lazy_pool("blocks", 1).submit(_draw, tr, stream, torch.is_grad_enabled())
+        return cls(start, state, future, os.getpid())
 
     def take(self, start: int, state: list[torch.Tensor]):
         """(data, stream state after the block) where this is the block at ``start`` drawn from

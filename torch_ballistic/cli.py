@@ -574,7 +574,7 @@ def _train(args, trainer, run_dir, received, t_main, t_imported, startup, starte
         trainer,
         png_dir=os.path.join(run_dir, "figures") if args.save_png else None,
         purge_step=trainer.trial + 1 if args.resume else None,
-        figure_process=figures if figures is not None else runner is None,  # (not beside Ray's threads in a driver)
+        figure_process=figures or False,  # forked in _run where it can be (not beside Ray's threads in a driver)
     )
     what = f"lattice(s) of {config.shape}" if trainer.lattice is not None else f"learner(s) {config.learner!r}"
     readout = f", readout {config.readout!r}" if config.readout != "winner" else ""

@@ -51,7 +51,7 @@ from typing import Any
 import torch
 from tensorboard.compat.proto.event_pb2 import Event, SessionLog
 from tensorboard.compat.proto.summary_pb2 import Summary
-from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
+from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import CRC_TABLE, masked_crc32c
 from torch.utils.tensorboard import SummaryWriter
 from torch.utils.tensorboard.summary import hparams
 
@@ -97,6 +97,7 @@ def across_seeds(values: Sequence[float], seeds: int) -> list[dict[str, float] |
 _CRC_MASK = 0xA282EAD8
 _COMPILED_CRC = 256  # bytes from which a record's checksum is the compiled kernel's (when loaded)
 _crc_failed: list[bool] = []  # the kernel failed to compile once: not tried again
+_CRC_TABLE = np.asarray(CRC_TABLE, dtype=np.int64)  # TensorBoard's own CRC-32C table, for the kernel
 
 
 def _masked_crc(data: bytes) -> int:
@@ -105,7 +106,7 @@ def _masked_crc(data: bytes) -> int:
     K = compiled.loaded() if len(data) >= _COMPILED_CRC and not _crc_failed else None
     if K is not None:
         try:
-            crc = int(K.crc32c(np.frombuffer(data, dtype=np.uint8), K.CRC32C_TABLE))
+            crc = int(K.crc32c(np.frombuffer(data, dtype=np.uint8), _CRC_TABLE))
         except Exception:  # the kernel cannot compile here: TensorBoard's own, from now on
             _crc_failed.append(True)
         else:
@@ -238,7 +239,7 @@ class TensorBoardLogger:
         cfg = trainer.config
         given = figure_process if isinstance(figure_process, drawer.Drawer) else None
         self._drawer: drawer.Drawer | None = given  # the drawing process
-        self._use_drawer = given is not None or (bool(figure_process) and drawer.available())
+        fork = given is None and bool(figure_process) and drawer.available()
         self.logdir = logdir
         self.labels = cfg.member_labels()
         E = cfg.ensemble
@@ -261,7 +262,7 @@ class TensorBoardLogger:
         self.figure_at = set(cfg.figures_at) | {cfg.trials}
         if not self.figure_members:
             self._stop_drawer()
-        elif self._use_drawer and self._drawer is None:  # forked now: it imports matplotlib while the run sets up
+        elif fork:  # forked now: it imports matplotlib while the run sets up
             self._drawer = drawer.Drawer()
         config_json = json.dumps(cfg.to_dict(), indent=2)
         with self._writing():
@@ -366,7 +367,7 @@ class TensorBoardLogger:
         if trainer.contact and site_errors is None:
             site_errors = trainer.evaluate().site_errors
         for k in self._drawable(trainer):
-            deferred = figures.deferred() if self._use_drawer else contextlib.nullcontext()
+            deferred = figures.deferred() if self._drawer is not None else contextlib.nullcontext()
             with self._skipped_on_failure(k, trainer.trial), deferred:
                 one = trainer.lattice.member(k)
                 errors = None if site_errors is None else site_errors[k]
@@ -404,8 +405,6 @@ class TensorBoardLogger:
                 suffix = "" if len(self.labels) == 1 else f"_{member_folder(self.labels[k])}"
                 png = os.path.join(self.png_dir, f"{name}_{t:05d}{suffix}.png")
             if isinstance(fig, figures.Recipe):  # drawn by the drawing process
-                if self._drawer is None:
-                    self._drawer = drawer.Drawer()
                 self._drawer.submit((k, t), f"figures/{name}", fig, png)
                 continue
             self.writers[k].add_image(f"figures/{name}", canvas.figure_to_array(fig), t, dataformats="HWC")

@@ -293,19 +293,24 @@ def _threads() -> int:
     return 1 if getattr(_local, "serial", False) else torch.get_num_threads()
 
 
-_pool: tuple[int, ThreadPoolExecutor] | None = None  # (process id, pool)
+_pools: dict[str, tuple[int, ThreadPoolExecutor]] = {}  # name -> (process id, pool)
 _pool_lock = threading.Lock()
 
 
-def _executor() -> ThreadPoolExecutor:
-    """The pool of helper threads, made on first use (again in a forked child, whose copy has no threads);
-    it starts threads as tasks come, up to one fewer than the CPUs."""
-    global _pool
+def _lazy_pool(name: str, workers: int) -> ThreadPoolExecutor:
+    """The package's pool of helper threads ``name``, made on first use (again in a forked child, whose
+    copy has no threads); it starts threads as tasks come, up to ``workers``."""
     with _pool_lock:
-        if _pool is None or _pool[0] != os.getpid():
-            workers = max(1, (os.cpu_count() or 2) - 1)
-            _pool = (os.getpid(), ThreadPoolExecutor(workers, thread_name_prefix="torch_ballistic-physics"))
-        return _pool[1]
+        held = _pools.get(name)
+        if held is None or held[0] != os.getpid():
+            pool = ThreadPoolExecutor(workers, thread_name_prefix=f"torch_ballistic-{name}")
+            held = _pools[name] = (os.getpid(), pool)
+        return held[1]
+
+
+def _executor() -> ThreadPoolExecutor:
+    """The physics' helper threads: up to one fewer than the CPUs."""
+    return _lazy_pool("physics", max(1, (os.cpu_count() or 2) - 1))
 
 
 def _split(kernel, th: np.ndarray, *args) -> int:

@@ -132,9 +132,10 @@ class ExponentialSchedule:
             return [x * r ** (t / self.t_max) for x, r in zip(self._initial, self._ratio, strict=True)]
         return [self.initial * self._ratio ** (t / self.t_max)]
 
-    def _shaped(self, values: list[float], shape: tuple[int, ...], device) -> Tensor:
+    def _shaped(self, values, shape: tuple[int, ...], device) -> Tensor:
+        """Values (a list of floats, or a float64 array) as a tensor of shape (*shape, *member shape)."""
         member_shape = tuple(self.initial.shape) if isinstance(self.initial, Tensor) else ()
-        out = torch.tensor(values, dtype=torch.float64)
+        out = torch.as_tensor(values, dtype=torch.float64)
         return out.reshape(*shape, *member_shape).to(device)
 
     def __call__(self, t):
@@ -206,8 +207,7 @@ class ExponentialSchedule:
             ratio = np.array(self._ratio if per_member else [self._ratio], dtype=np.float64)
             out = np.empty((len(steps), initial.shape[0]))
             K.schedule_values(initial, ratio, tm, int(start), out)
-            member_shape = tuple(self.initial.shape) if isinstance(self.initial, Tensor) else ()
-            return torch.from_numpy(out).reshape(len(steps), *member_shape).to(device=device, dtype=dtype)
+            return self._shaped(out, (len(steps),), device).to(dtype)
         if isinstance(self._ratio, list):  # per member: (steps, E), the same python floats as _values
             pairs = list(zip(self._initial, self._ratio, strict=True))
             values = [x * r ** (t / tm) for t in steps for x, r in pairs]

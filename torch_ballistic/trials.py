@@ -7,6 +7,7 @@ definition: another block size draws other (equally distributed) random trials.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 
 import torch
@@ -46,8 +47,7 @@ class TrialStream:
 
     def copy(self) -> TrialStream:
         """A stream of its own where this one is now: it draws the same blocks, this one unmoved."""
-        other = object.__new__(TrialStream)
-        other.table, other.block, other.dtype, other.noise = self.table, self.block, self.dtype, self.noise
+        other = copy.copy(self)
         other.generators = [_copy(g) for g in self.generators]
         return other
 
