@@ -8,9 +8,10 @@ Every row is measured in the same run, on this machine:
     ``example-robot-data`` is installed), each in a fresh subprocess; with the torch
     operations alone (``TORCH_BALLISTIC_NO_COMPILE=1``) beside it for the ratio;
 (b) ``mujoco trial``: one trial of ``--preset gravity`` (the MuJoCo arm, both readings, the
-    learning of A and g) in µs, without evaluations; beside it the two readings' bare MuJoCo
-    calls (16 RK4 steps and the sensor, from rest, in one reused MjData): what is left is
-    Python;
+    learning of A and g) in µs, without evaluations, with its two readings side by side where
+    that applies (``torch_ballistic.mjpair``) and one after the other, alternated; beside it a
+    reading's bare MuJoCo calls (16 RK4 steps and the sensor, from rest, in one reused MjData):
+    what is left beyond the readings a trial waits for is the kernels and Python;
 (c) ``process``: ``python train.py`` and ``python train.py --preset gravity`` as whole
     processes, median of ``--runs``, after a first run that fills the kernel cache.
 
@@ -53,20 +54,26 @@ def physics_row(robot: str, ensemble: int, trials: int) -> dict:
 
 
 def mujoco_row(trials: int, repeat: int) -> dict:
-    """µs per trial of --preset gravity (no evaluations) and the bare MuJoCo calls of its readings."""
+    """µs per trial of --preset gravity (no evaluations), with the two readings side by side where
+    they apply (mjpair) and one after the other (``Trainer.side_by_side = False``), alternated in
+    one trainer; and the bare MuJoCo calls of one reading and of two."""
     import mujoco
     import torch
 
+    from torch_ballistic import mjpair
     from torch_ballistic.training import Trainer, config_for
 
     cfg = config_for("gravity", trials=10**6, eval_every=10**9, plant_every=10**9, figures_at=())
     tr = Trainer(cfg)
     tr.run(until=1)
-    best = float("inf")
-    for k in range(repeat):
-        t0 = time.perf_counter()
-        tr.run(until=1 + (k + 1) * trials)
-        best = min(best, (time.perf_counter() - t0) / trials)
+    paired = mjpair.applies(tr)
+    best = {True: float("inf"), False: float("inf")}
+    for _ in range(repeat):
+        for side_by_side in (True, False):
+            tr.side_by_side = side_by_side
+            t0 = time.perf_counter()
+            tr.run(until=tr.trial + trials)
+            best[side_by_side] = min(best[side_by_side], (time.perf_counter() - t0) / trials)
     plant = tr.plant
     m, d = plant.model, mujoco.MjData(plant.model)
     q = tr.lattice.w[0].detach().to(torch.float64).numpy()
@@ -74,16 +81,17 @@ def mujoco_row(trials: int, repeat: int) -> dict:
     for _ in range(repeat):
         t0 = time.perf_counter()
         for _ in range(trials):
-            for _reading in range(2):
-                d.time = 0.0
-                d.qpos[:] = q
-                d.qvel[:] = 0.0
-                d.qfrc_applied[:] = 0.1
-                mujoco.mj_step(m, d, 16)
-                mujoco.mj_forward(m, d)
+            d.time = 0.0
+            d.qpos[:] = q
+            d.qvel[:] = 0.0
+            d.qfrc_applied[:] = 0.1
+            mujoco.mj_step(m, d, 16)
+            mujoco.mj_forward(m, d)
         bare = min(bare, (time.perf_counter() - t0) / trials)
-    return {"row": "mujoco", "us_per_trial": best * 1e6, "bare_readings_us": bare * 1e6,
-            "python_us": (best - bare) * 1e6}  # fmt: skip
+    waited = bare if paired else 2 * bare  # what a trial waits for MuJoCo
+    return {"row": "mujoco", "us_per_trial": best[True] * 1e6, "side_by_side": paired,
+            "us_per_trial_one_after_the_other": best[False] * 1e6, "bare_reading_us": bare * 1e6,
+            "bare_readings_us": 2 * bare * 1e6, "python_us": (best[True] - waited) * 1e6}  # fmt: skip
 
 
 def process_seconds(args: list[str], runs: int) -> list[float]:
@@ -170,8 +178,10 @@ def main(argv=None) -> int:
                   f"{r['torch_us_per_lattice_trial']:9.2f} {ratio:5.1f}x")  # fmt: skip
     if out["mujoco"]:
         m = out["mujoco"]
-        print(f"MuJoCo trial (--preset gravity, 3 joints): {m['us_per_trial']:.0f} µs; its two readings' bare "
-              f"MuJoCo calls {m['bare_readings_us']:.0f} µs; the rest (Python) {m['python_us']:.0f} µs")  # fmt: skip
+        how = "side by side" if m["side_by_side"] else "one after the other (side by side does not apply here)"
+        print(f"MuJoCo trial (--preset gravity, 3 joints): {m['us_per_trial']:.0f} µs, its readings {how}; "
+              f"one after the other {m['us_per_trial_one_after_the_other']:.0f} µs; a reading's bare MuJoCo calls "
+              f"{m['bare_reading_us']:.0f} µs; the rest (kernels, Python) {m['python_us']:.0f} µs")  # fmt: skip
     for name, r in out["process"].items():
         runs = ", ".join(f"{t:.2f}" for t in r["runs_s"])
         print(f"{name}: {r['median_s']:.2f} s whole process (median of {len(r['runs_s'])}: {runs})")

@@ -123,8 +123,10 @@ def test_bench_around_rows(capsys):
     row = bench_around.physics_row("chapter", 2, 3)
     assert row["n"] == 3 and row["E"] == 2 and row["us_per_lattice_trial"] > 0
     trial = bench_around.mujoco_row(5, 1)
-    assert trial["us_per_trial"] > 0 and trial["bare_readings_us"] > 0
-    assert trial["python_us"] == pytest.approx(trial["us_per_trial"] - trial["bare_readings_us"])
+    assert trial["us_per_trial"] > 0 and trial["us_per_trial_one_after_the_other"] > 0
+    assert trial["bare_readings_us"] == pytest.approx(2 * trial["bare_reading_us"]) and trial["bare_reading_us"] > 0
+    waited = trial["bare_reading_us"] if trial["side_by_side"] else trial["bare_readings_us"]
+    assert trial["python_us"] == pytest.approx(trial["us_per_trial"] - waited)
     with pytest.raises(SystemExit):
         bench_around.main(["--rows", "physics,nope"])
     assert "--rows must name some of physics, mujoco, process; got nope" in capsys.readouterr().err

@@ -6,7 +6,7 @@ import pytest
 from helpers import assert_same
 
 import torch_ballistic as tb
-from torch_ballistic import compiled, robots, trialloop
+from torch_ballistic import compiled, mjpair, robots, trialloop
 
 pytestmark = pytest.mark.skipif(not compiled.available(), reason="the compiled kernels cannot run here")
 
@@ -19,14 +19,18 @@ def _state(trainer: tb.Trainer) -> dict:
     return {k: v for k, v in trainer.state_dict().items() if k != "run_id"}
 
 
-def _both(cfg, monkeypatch) -> tuple[tb.Trainer, tb.Trainer]:
+def _both(cfg, monkeypatch, side_by_side: bool = False) -> tuple[tb.Trainer, tb.Trainer]:
+    """A run fused and the same run through the task's calls; ``side_by_side``: the fused run's
+    pulses must have been read in the helper (else they must not)."""
     fused = tb.Trainer(cfg)
     assert trialloop.fused_applies(fused)
-    calls = []
-    original = trialloop._Fused.run
+    calls, posted = [], []
+    original, start = trialloop._Fused.run, mjpair.SideBySide.start
     monkeypatch.setattr(trialloop._Fused, "run", lambda self, *a: calls.append(1) or original(self, *a))
+    monkeypatch.setattr(mjpair.SideBySide, "start", lambda self, *a: posted.append(1) or start(self, *a))
     fused.run()
     assert calls  # the fused trials ran
+    assert bool(posted) is side_by_side
     monkeypatch.setattr(trialloop, "fused_applies", lambda trainer: False)
     plain = tb.Trainer(cfg).run()
     return fused, plain
@@ -38,16 +42,19 @@ CASES = {
     "noise": ("gravity", {"trials": 150, "sensor_noise": 0.02}),
     "held longer": ("gravity", {"trials": 150, "hold_time": 0.05}),
     "diverging": ("gravity", {"trials": 20, "pulse_duration": 1e-300, "eval_every": 10}),
+    "hold diverging": ("gravity", {"trials": 20, "hold_time": 1e3, "eval_every": 10}),  # the pulse's reading fine
 }
+PAIRED = mjpair.applies(tb.Trainer(tb.config_for("gravity", **{**SMALL, "trials": 1})))  # two CPUs, Linux
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_fused_trials_equal_the_tasks_calls(case, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # (MuJoCo's warnings stay quiet: nothing is written here either)
     preset, overrides = CASES[case]
-    fused, plain = _both(tb.config_for(preset, **{**SMALL, **overrides}), monkeypatch)
+    cfg = tb.config_for(preset, **{**SMALL, **overrides})
+    fused, plain = _both(cfg, monkeypatch, side_by_side=PAIRED and cfg.learn_gravity)  # (no hold: one reading)
     assert_same(_state(fused), _state(plain))
-    assert bool(fused.diverged.all()) is (case == "diverging")
+    assert bool(fused.diverged.all()) is ("diverging" in case)
     assert not list(tmp_path.iterdir())
 
 
@@ -60,7 +67,7 @@ def test_fused_trials_of_a_robot_with_effort_limits(monkeypatch):
         pytest.skip("example-robot-data is not installed (the extra: pip install -e '.[robots]')")
     cfg = tb.config_for("pulse", **{**SMALL, "trials": 64, "robot": "ur5", "block": 32, "eval_every": 32,
                                       "plant_every": 64})  # fmt: skip
-    fused, plain = _both(cfg, monkeypatch)
+    fused, plain = _both(cfg, monkeypatch, side_by_side=PAIRED and cfg.learn_gravity)
     assert fused.saturating
     assert_same(_state(fused), _state(plain))
 
@@ -79,3 +86,13 @@ def test_fused_applies_only_where_it_may():
     assert not trialloop.fused_applies(hooked)  # act() runs the hooks: the task's calls
     handle.remove()
     assert trialloop.fused_applies(hooked)
+
+
+def test_fused_trials_read_one_after_the_other_where_asked(monkeypatch):
+    cfg = tb.config_for("gravity", **{**SMALL, "trials": 30})
+    fused = tb.Trainer(cfg)
+    fused.side_by_side = False
+    with monkeypatch.context() as patch:
+        patch.setattr(mjpair.SideBySide, "start", lambda self, *a: pytest.fail("read in the helper"))
+        fused.run()
+    assert_same(_state(fused), _state(tb.Trainer(cfg).run()))

@@ -97,7 +97,7 @@ def ahead_applies(tr: Any) -> bool:
         return False
     if lat is None or getattr(tr.learner, "lattice", None) is not lat or lat._views() is None:
         return False  # the stretch is the lattice's kernel call (nogil), not torch work holding the GIL
-    return len(os.sched_getaffinity(0)) >= 2 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) >= 2
+    return fastphysics.cores() >= 2
 
 
 def _draw(tr: Any, stream: TrialStream, grad: bool) -> tuple[dict[str, torch.Tensor], list[torch.Tensor]]:

@@ -162,7 +162,7 @@ def _trainer(key: str, config: dict[str, Any], fresh: bool) -> Any:
     trainer = _trainers.pop(key, None)
     if trainer is None or fresh:
         trainer = Trainer(TrainConfig.from_dict(config))
-        trainer.draw_ahead = False  # a task has the CPUs Ray gave it: no helper thread
+        trainer.draw_ahead = trainer.side_by_side = False  # a task has the CPUs Ray gave it: no helper thread
         trainer.cluster_token = None  # the state it is at (None: a new run's)
     _trainers[key] = trainer
     while len(_trainers) > CACHED_TRAINERS:

@@ -297,6 +297,11 @@ _pools: dict[str, tuple[int, ThreadPoolExecutor]] = {}  # name -> (process id, p
 _pool_lock = threading.Lock()
 
 
+def cores() -> int:
+    """The CPUs this process may run on (its affinity where the system tells it, else the count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 def _lazy_pool(name: str, workers: int) -> ThreadPoolExecutor:
     """The package's pool of helper threads ``name``, made on first use (again in a forked child, whose
     copy has no threads); it starts threads as tasks come, up to ``workers``."""

@@ -353,11 +353,18 @@ class MujocoPlant(_Base):
         """One reading (3,) of the constant torques f (n,) from rest at q (n,), in the reused MjData
         (the caller holds the lock and MuJoCo's warnings quiet): 16 steps, then the tip velocity
         sensor at the state reached; NaN where MuJoCo found the motion unstable (it resets its
-        state then, and would read a velocity of that).
+        state then, and would read a velocity of that)."""
+        d = self._data
+        self._rest(d, self._bad_qacc, q, f)
+        self._mj.mj_step(model, d, STEPS_PER_PHASE)
+        self._mj.mj_forward(model, d)
+        return self._sensed(d, self._bad_qacc, model)
 
-        The warning's count is cleared first: MuJoCo's reset leaves it at 1, so a count compared
-        with the one before would miss every instability after the first."""
-        mj, d = self._mj, self._data
+    def _rest(self, d, bad, q: np.ndarray, f: np.ndarray) -> None:
+        """The MjData ``d`` at rest at q under the constant torques f, its clock at 0 and its count
+        ``bad`` of unstable accelerations (``d.warning[mjWARN_BADQACC]``) cleared: MuJoCo's reset
+        leaves it at 1, so a count compared with the one before would miss every instability
+        after the first."""
         d.time = 0.0
         if self._in_order:
             d.qpos[:] = q
@@ -366,10 +373,12 @@ class MujocoPlant(_Base):
             d.qpos[self._qadr] = q
             d.qfrc_applied[self._dadr] = f
         d.qvel[:] = 0.0
-        self._bad_qacc.number = 0
-        mj.mj_step(model, d, STEPS_PER_PHASE)
-        mj.mj_forward(model, d)
-        if self._bad_qacc.number != 0 or not math.isclose(d.time, STEPS_PER_PHASE * model.opt.timestep, rel_tol=1e-9):
+        bad.number = 0
+
+    def _sensed(self, d, bad, model) -> np.ndarray:
+        """The tip velocity sensor (3,) of ``d`` after a reading with ``model`` from :meth:`_rest`;
+        NaN where MuJoCo found the motion unstable (the count ``bad`` raised, or its clock reset)."""
+        if bad.number != 0 or not math.isclose(d.time, STEPS_PER_PHASE * model.opt.timestep, rel_tol=1e-9):
             return np.full(3, np.nan)
         return d.sensordata[:3].copy()
 

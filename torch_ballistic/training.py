@@ -193,8 +193,9 @@ class Trainer:
         history: one dict per evaluation (:meth:`Evaluation.record <.records.Evaluation.record>`).
         timing: seconds spent in start-up, the learning loop, physics, evaluation, logging.
         run_id: a random id of this run, kept by checkpoints (a continued run keeps it).
-        draw_ahead: draw the next block's physics in a helper thread while a single lattice learns
-            on a linear plant (:mod:`~torch_ballistic.blocks`: the same numbers); False: never.
+        draw_ahead, side_by_side: helper threads, where they apply, with the same numbers: the next
+            block's physics on a linear plant (:mod:`~torch_ballistic.blocks`), a MuJoCo trial's
+            pulse read beside its hold (:mod:`~torch_ballistic.mjpair`); each off where False.
         interruptible: True while the trainer computes something it only keeps once done
             (a block's physics, an evaluation): an exception raised then (e.g. by a signal
             handler) abandons that work and leaves the trainer as it was, ready to
@@ -280,7 +281,7 @@ class Trainer:
         self._any_diverged = False
         self._points: dict[str, torch.Tensor] = {}  # fixed evaluation sets, made when first needed
         self._log = None  # the TensorBoardLogger of run(logdir=...), until closed
-        self.draw_ahead = True  # the next block's physics in a helper thread, where it applies (blocks.py)
+        self.draw_ahead = self.side_by_side = True  # helper threads, where they apply (blocks.py, mjpair.py)
         self._ahead: blocks.Ahead | None = None  # the block being drawn ahead
         self.timing.startup = time.perf_counter() - t0
 

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import compiled
+from . import compiled, mjpair
 from .lattice import ExtendedKohonenMap
 from .mjmodel import _quiet_mujoco
 from .plants import Linearized, MujocoPlant
@@ -75,33 +75,38 @@ def _fused(trainer: Any, b: dict, start: int, values: list[dict], done: list[int
     noise = None if b.get("noise") is None else b["noise"].numpy()  # (block, 1, 2, 3)
     if plant.sensor_noise != 0.0 and noise is None:
         return  # the plant would draw its noise from its own generator
-    with plant._lock, _quiet_mujoco(plant._mj):  # the plant's, held for the stretch
-        _Fused(trainer, b, noise).run(start, values, done)
+    with plant._lock, _quiet_mujoco(plant._mj), mjpair.side_by_side(trainer) as pair:  # the plant's, for the stretch
+        _Fused(trainer, b, noise, pair).run(start, values, done)
 
 
 class _Fused:
-    """One fused stretch: the block's arrays, the kernels' views, the plant's MuJoCo models."""
+    """One fused stretch: the block's arrays, the kernels' views, the plant's MuJoCo models, and
+    the helper that reads the pulse beside the hold (:mod:`~torch_ballistic.mjpair`), or None."""
 
-    def __init__(self, trainer: Any, b: dict, noise: np.ndarray | None) -> None:
-        self.trainer, self.plant, self.noise = trainer, trainer.plant, noise
+    def __init__(self, trainer: Any, b: dict, noise: np.ndarray | None, pair: mjpair.SideBySide | None) -> None:
+        self.trainer, self.plant, self.noise, self.pair = trainer, trainer.plant, noise, pair
         self.views, self.m = trainer.lattice._views(), trainer.lattice.out_features
         self.theta, self.u = b["theta"].numpy(), b["u"].numpy()  # (block, 1, n), (block, 1, 3)
         self.v_out, self.skipped_out = b["v"].numpy(), b["skipped"].numpy()
 
     def guard(self, x: np.ndarray) -> np.ndarray:
         """The trainer's ``_guard``, in numpy while no member has diverged."""
-        if np.abs(x).max(initial=0.0) < DIVERGED:
+        if not self.trainer._any_diverged and np.abs(x).max(initial=0.0) < DIVERGED:
             return x
         return self.trainer._guard(torch.from_numpy(x)).numpy()
 
     def reading(self, th, tau, hold, duration: float, k: int, which: int) -> np.ndarray:
         """MujocoPlant's direct reading (the plant's lock held for the stretch), and its noise."""
         plant = self.plant
-        v = plant._readings(th, plant._forces(tau, hold), duration)
+        return self.noisy(plant._readings(th, plant._forces(tau, hold), duration), k, which)
+
+    def noisy(self, v: np.ndarray, k: int, which: int) -> np.ndarray:
+        """A reading (1, 3) with the sensor's noise of trial k's reading ``which`` (0 pulse, 1 hold)."""
+        plant = self.plant
         return v if plant.sensor_noise == 0.0 else v + plant.sensor_noise * self.noise[k][:, which]
 
     def run(self, start: int, values: list[dict], done: list[int]) -> None:
-        trainer, plant, views, m, guard = self.trainer, self.plant, self.views, self.m, self.guard
+        trainer, plant, views, m, guard, pair = self.trainer, self.plant, self.views, self.m, self.guard, self.pair
         gravity, inv_hold = trainer.task.gravity, 1.0 / plant.hold_time
         names = ("eps", "eps_out", "sigma", "sigma_out")
         if values and not all(type(values[0][x]) is float for x in names):
@@ -119,14 +124,21 @@ class _Fused:
             g = compiled.hold(views, th[:, None], s, m) if gravity else None
             if tau is None:
                 return  # u not finite: likewise
-            hold = None
+            hold, tau0, posted = None, tau[:, 0], False
             if gravity:  # Ballistic.trial's order: g_s, the hold's reading, the gravity step
                 hold = guard(g[:, 0])
+                # the pulse's command as the guard below leaves it unless the hold's reading diverges
+                posted = pair is not None and np.abs(tau0).max(initial=0.0) < DIVERGED
+                if posted:  # its reading in the helper, beside the hold's
+                    pair.start(th[0], plant._forces(tau0, hold)[0], plant.pulse_duration)
                 v_h = guard(self.reading(th, None, hold, plant.hold_time, k, 1))
                 if not compiled.gravity(views, th, v_h, [par[1], par[3]], inv_hold, s, True):
                     raise RuntimeError("the gravity kernel refused a guarded trial")  # finite inputs: cannot happen
-            tau = guard(tau[:, 0])
-            v = guard(self.reading(th, tau, hold, plant.pulse_duration, k, 0))
+            tau = guard(tau0)
+            v = pair.finish(plant.pulse_duration)[None] if posted else None  # (always taken back once posted)
+            if v is None or tau is not tau0:  # not posted, or the guard changed τ: read it here
+                v = plant._readings(th, plant._forces(tau, hold), plant.pulse_duration)
+            v = guard(self.noisy(v, k, 0))
             skipped = compiled.update(views, th, uu, tau, v, par, s, True)
             if skipped is None:
                 raise RuntimeError("the update kernel refused a guarded trial")  # likewise

@@ -1,0 +1,81 @@
+"""The MuJoCo readings side by side (mjpair): the helper's readings are the direct path's, bit for bit."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+import torch_ballistic as tb
+from torch_ballistic import compiled, mjpair
+from torch_ballistic.plants import MujocoPlant
+
+pytestmark = pytest.mark.skipif(not compiled.available() or mjpair._lazy.get() is None,
+                                reason="the readings side by side cannot run here")  # fmt: skip
+
+SMALL = {"shape": (4, 6), "block": 64, "eval_every": 50, "plant_every": 100, "plant_directions": 2,
+         "n_directions": 8, "figures_at": (), "trials": 10}  # fmt: skip
+
+
+def _plant(**kw) -> MujocoPlant:
+    """The gravity preset's MuJoCo plant (the chapter's arm)."""
+    plant = tb.Trainer(tb.config_for("gravity", **{**SMALL, **kw})).plant
+    assert type(plant) is MujocoPlant
+    return plant
+
+
+def _commands(plant, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    n = plant.arm.n_joints
+    return rng.uniform(-2.0, 2.0, (count, n)), rng.normal(0.0, 20.0, (count, n))
+
+
+@pytest.mark.parametrize("hold_time", [None, 0.05])
+def test_the_helpers_readings_are_the_direct_paths(hold_time):
+    plant = _plant(hold_time=hold_time) if hold_time else _plant()
+    q, f = _commands(plant, 40, seed=3)
+    f[7] = 1e30  # an unstable motion: NaN both ways
+    with plant._lock, mjpair.SideBySide(plant) as pair:
+        for duration in (plant.pulse_duration, plant.hold_time):
+            model = plant._models[duration]
+            for b in range(len(q)):
+                pair.start(q[b], f[b], duration)
+                mine = plant._read_one(model, q[(b + 1) % len(q)], f[(b + 1) % len(q)])  # meanwhile, here
+                got = pair.finish(duration)
+                np.testing.assert_array_equal(got, plant._read_one(model, q[b], f[b]))
+                np.testing.assert_array_equal(mine, plant._read_one(model, q[(b + 1) % len(q)], f[(b + 1) % len(q)]))
+                assert bool(np.isnan(got).any()) is (b == 7)
+    assert np.isnan(plant._read_one(plant.model, q[7], f[7])).all()
+
+
+def test_the_helper_ends_with_its_stretch_even_after_an_exception():
+    plant = _plant()
+    q, f = _commands(plant, 1, seed=4)
+    before = threading.active_count()
+    with pytest.raises(KeyboardInterrupt), mjpair.SideBySide(plant) as pair:
+        pair.start(q[0], f[0], plant.pulse_duration)
+        raise KeyboardInterrupt  # a reading posted, never taken back
+    assert threading.active_count() == before
+    with mjpair.SideBySide(plant) as pair:  # and it starts again
+        pair.start(q[0], f[0], plant.pulse_duration)
+        np.testing.assert_array_equal(pair.finish(plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
+
+
+def test_side_by_side_applies_only_where_it_may(monkeypatch):
+    def trainer(**kw):
+        return tb.Trainer(tb.config_for("gravity", **{**SMALL, **kw.pop("cfg", {})}), **kw)
+
+    assert mjpair.applies(trainer()) is (mjpair.fastphysics.cores() >= 2)
+    monkeypatch.setattr(mjpair.fastphysics, "cores", lambda: 2)
+    assert mjpair.applies(trainer())
+    off = trainer()
+    off.side_by_side = False
+    assert not mjpair.applies(off)
+    assert not mjpair.applies(trainer(threads=1))  # a run given one thread
+    assert not mjpair.applies(trainer(cfg={"learn_gravity": False}))  # no hold: one reading a trial
+    one = trainer()
+    one.plant.threads = 1  # a plant given one thread
+    assert not mjpair.applies(one)
+    monkeypatch.setattr(mjpair.fastphysics, "cores", lambda: 1)
+    assert not mjpair.applies(trainer())

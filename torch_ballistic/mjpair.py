@@ -1,0 +1,154 @@
+"""Two MuJoCo readings side by side: the pulse and the hold of a fused MuJoCo trial, in two threads.
+
+A trial of the gravity task reads the MuJoCo arm twice from the same rest state at θ: the
+hold (g_s alone, for T_h) and the pulse (τ = A_s u on g_s, for Δt). Both commands are known
+before either reading (A_s and g_s as they stand before the trial's gravity step), so the
+readings are independent. Where :func:`applies`, the fused trials of
+:mod:`torch_ballistic.trialloop` post the pulse's reading to a helper thread and read the hold
+in their own thread meanwhile: a trial then waits for one reading instead of two (MuJoCo's
+16 RK4 steps cost about 110 µs here, each).
+
+The helper is a numba loop (``torch_ballistic._mjkernels``) that calls MuJoCo's C functions
+``mj_step`` and ``mj_forward`` (from the ``libmujoco`` the bindings load) on its own MjData and
+never takes the GIL: a hand-over is an atomic flag and, where the helper had gone to sleep, a
+POSIX semaphore (a wake-up of about 6 µs here, our measurement; a Python thread's hand-over,
+through the GIL, cost about 50 µs of the 110 it would save). An idle helper sleeps, so it leaves
+its CPU to the drawing process and the rest of the run; the stretch ends it. The helper's
+MjData is set and read by the caller exactly as the plant's direct path sets and reads its
+own (``MujocoPlant._rest`` and ``_sensed``), and the same MuJoCo calls run on the same
+inputs: the same readings, bit for bit (``tests/test_mjpair.py``, and whole runs in
+``tests/test_trialloop.py``).
+
+Off (one reading after the other) with fewer than two CPUs, a plant or trainer given one
+thread, in Ray's tasks, with ``Trainer.side_by_side = False``, outside Linux (the semaphores),
+and where numba or MuJoCo's library cannot be loaded (a RuntimeWarning says so once). MuJoCo's fatal errors
+(``mju_error``, e.g. out of memory) are not warnings: in the helper they would end the
+process, as they do in MuJoCo's own C programs; the plant's model (no contact, constraint or
+plugin) needs the same memory in every state.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import glob
+import os
+import sys
+import threading
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from . import compiled, fastphysics
+
+__all__ = ["SideBySide", "applies", "side_by_side"]
+
+
+def _library(mujoco) -> ctypes.CDLL:
+    """MuJoCo's C library as the Python bindings load it (the same file, so the same process-wide state)."""
+    folder = os.path.dirname(mujoco.__file__)
+    found = sorted(glob.glob(os.path.join(folder, "libmujoco.so*"))) or glob.glob(os.path.join(folder, "*.dylib"))
+    if not found:
+        raise OSError(f"no libmujoco beside the mujoco bindings in {folder}")
+    return ctypes.CDLL(found[0])
+
+
+def _build():
+    import mujoco
+
+    if not sys.platform.startswith("linux"):
+        raise OSError("the readings side by side use the C library's POSIX semaphores, on Linux")
+    K = compiled._load("_mjkernels")
+    lib, libc = _library(mujoco), ctypes.CDLL(None)
+    function = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
+    semaphore = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)
+    calls = _Calls(function(("mj_step", lib)), function(("mj_forward", lib)), semaphore(("sem_wait", libc)),
+                   semaphore(("sem_post", libc)), ctypes.CFUNCTYPE(ctypes.c_int)(("sched_yield", libc)),
+                   libc.sem_init, libc.sem_destroy)  # fmt: skip
+    calls.init.argtypes, calls.destroy.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint], [ctypes.c_void_p]
+    flag = np.full(1, K.STOP, np.int64)
+    K.serve(calls.step, calls.forward, calls.sleep, flag, np.zeros(1, np.int64), 0, 1, 0)  # returns at once:
+    K.wait(flag, calls.pause)  # (each kernel compiled or loaded now, so that a failure falls back)
+    K.post(calls.wake, flag, K.STOP, 0)
+    return K, calls
+
+
+class _Calls(NamedTuple):
+    step: Any  # mj_step(m, d)
+    forward: Any  # mj_forward(m, d)
+    sleep: Any  # sem_wait(sem)
+    wake: Any  # sem_post(sem)
+    pause: Any  # sched_yield()
+    init: Any  # sem_init(sem, 0, 0)
+    destroy: Any  # sem_destroy(sem)
+
+
+_lazy = compiled.Lazy(_build, "the MuJoCo readings side by side", "the two readings run one after the other")
+
+
+def applies(trainer: Any) -> bool:
+    """Whether a fused MuJoCo stretch of ``trainer`` reads side by side (see the module docstring)."""
+    plant = trainer.plant
+    if not (trainer.side_by_side and trainer.task.gravity and plant.threads >= 2 and plant.batch_threshold > 1):
+        return False
+    if (trainer.threads is not None and trainer.threads < 2) or fastphysics.cores() < 2:
+        return False
+    return _lazy.get() is not None
+
+
+class SideBySide:
+    """The helper of one MuJoCo plant (its own MjData), started for a stretch by ``with``.
+
+    :meth:`start` sets the helper's MjData at rest and posts the reading; :meth:`finish` waits
+    for it and gives the sensor's (3,) as the plant's direct path gives it. One reading at a time."""
+
+    def __init__(self, plant) -> None:
+        self.kernels, self._calls = _lazy.get()
+        mj = plant._mj
+        self.plant = plant
+        self.data = mj.MjData(plant.model)
+        self._bad = self.data.warning[mj.mjtWarning.mjWARN_BADQACC]
+        durations = list(plant._models)  # a plant's models: one per phase duration
+        self._k = {t: i + 1 for i, t in enumerate(durations)}
+        self._addresses = np.array([plant._models[t]._address for t in durations], np.int64)
+        self._flag = np.zeros(1, np.int64)
+        self._semaphore = np.zeros(8, np.int64)  # a sem_t (32 bytes on Linux), aligned
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> SideBySide:
+        from .plants import STEPS_PER_PHASE
+
+        c = self._calls
+        if c.init(self._semaphore.ctypes.data, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "sem_init failed")
+        self._flag[0] = 0
+        args = (c.step, c.forward, c.sleep, self._flag, self._addresses, self.data._address, STEPS_PER_PHASE,
+                self._semaphore.ctypes.data)  # fmt: skip
+        self._thread = threading.Thread(target=self.kernels.serve, args=args, name="torch_ballistic-mujoco",
+                                        daemon=True)  # fmt: skip
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        K, c = self.kernels, self._calls
+        K.wait(self._flag, c.pause)  # a reading posted and never taken back (an exception in between): let it end
+        K.post(c.wake, self._flag, K.STOP, self._semaphore.ctypes.data)
+        self._thread.join()
+        self._thread = None
+        c.destroy(self._semaphore.ctypes.data)
+
+    def start(self, q: np.ndarray, f: np.ndarray, duration: float) -> None:
+        """Post the reading of the constant torques f (n,) from rest at q (n,) for ``duration``."""
+        self.plant._rest(self.data, self._bad, q, f)
+        self.kernels.post(self._calls.wake, self._flag, self._k[duration], self._semaphore.ctypes.data)
+
+    def finish(self, duration: float) -> np.ndarray:
+        """The posted reading's sensor (3,), NaN where MuJoCo found the motion unstable."""
+        self.kernels.wait(self._flag, self._calls.pause)
+        return self.plant._sensed(self.data, self._bad, self.plant._models[duration])
+
+
+def side_by_side(trainer: Any):
+    """A context of a stretch: a :class:`SideBySide` of the trainer's plant running where
+    :func:`applies`, else None (an MjData and a thread per stretch: about 0.1 ms)."""
+    return SideBySide(trainer.plant) if applies(trainer) else contextlib.nullcontext()
