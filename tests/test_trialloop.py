@@ -19,18 +19,31 @@ def _state(trainer: tb.Trainer) -> dict:
     return {k: v for k, v in trainer.state_dict().items() if k != "run_id"}
 
 
-def _both(cfg, monkeypatch, side_by_side: bool = False) -> tuple[tb.Trainer, tb.Trainer]:
+def _both(cfg, monkeypatch, side_by_side: bool = False, compiled_trials: list | None = None):
     """A run fused and the same run through the task's calls; ``side_by_side``: the fused run's
-    pulses must have been read in the helper (else they must not)."""
+    pulses must have been read in the helper (else they must not); ``compiled_trials`` receives
+    the trials of each call of the compiled stretch, and the fused trials run in all."""
     fused = tb.Trainer(cfg)
     assert trialloop.fused_applies(fused)
-    calls, posted = [], []
-    original, start = trialloop._Fused.run, mjpair.SideBySide.start
-    monkeypatch.setattr(trialloop._Fused, "run", lambda self, *a: calls.append(1) or original(self, *a))
-    monkeypatch.setattr(mjpair.SideBySide, "start", lambda self, *a: posted.append(1) or start(self, *a))
+    calls, helpers, ran = [], [], [] if compiled_trials is None else compiled_trials
+    original, enter, stretch = trialloop._Fused.run, mjpair.SideBySide.__enter__, mjpair.run_compiled
+
+    def fused_run(self, start, values, done):
+        original(self, start, values, done)
+        calls.append(done[0])
+
+    def run_compiled(fused, start, values, done):
+        before = done[0]
+        stretch(fused, start, values, done)
+        ran.append(done[0] - before)
+
+    monkeypatch.setattr(trialloop._Fused, "run", fused_run)
+    monkeypatch.setattr(mjpair.SideBySide, "__enter__", lambda self: helpers.append(1) or enter(self))
+    monkeypatch.setattr(mjpair, "run_compiled", run_compiled)
     fused.run()
     assert calls  # the fused trials ran
-    assert bool(posted) is side_by_side
+    assert bool(helpers) is side_by_side
+    ran.append(sum(calls))
     monkeypatch.setattr(trialloop, "fused_applies", lambda trainer: False)
     plain = tb.Trainer(cfg).run()
     return fused, plain
@@ -52,9 +65,15 @@ def test_fused_trials_equal_the_tasks_calls(case, monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # (MuJoCo's warnings stay quiet: nothing is written here either)
     preset, overrides = CASES[case]
     cfg = tb.config_for(preset, **{**SMALL, **overrides})
-    fused, plain = _both(cfg, monkeypatch, side_by_side=PAIRED and cfg.learn_gravity)  # (no hold: one reading)
+    ran: list[int] = []
+    fused, plain = _both(cfg, monkeypatch, side_by_side=PAIRED and cfg.learn_gravity, compiled_trials=ran)
     assert_same(_state(fused), _state(plain))
     assert bool(fused.diverged.all()) is ("diverging" in case)
+    compiled_ran, fused_ran = sum(ran[:-1]), ran[-1]
+    if "diverging" in case:  # the compiled stretch stops before the trial whose readings diverge
+        assert compiled_ran < fused_ran
+    else:  # every fused trial compiled
+        assert compiled_ran == fused_ran == cfg.trials
     assert not list(tmp_path.iterdir())
 
 
@@ -93,6 +112,6 @@ def test_fused_trials_read_one_after_the_other_where_asked(monkeypatch):
     fused = tb.Trainer(cfg)
     fused.side_by_side = False
     with monkeypatch.context() as patch:
-        patch.setattr(mjpair.SideBySide, "start", lambda self, *a: pytest.fail("read in the helper"))
+        patch.setattr(mjpair.SideBySide, "__enter__", lambda self: pytest.fail("read in the helper"))
         fused.run()
     assert_same(_state(fused), _state(tb.Trainer(cfg).run()))

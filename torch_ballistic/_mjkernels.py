@@ -17,8 +17,15 @@ finds the helper asleep: no wake-up is lost, and an idle helper takes no CPU.
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 from numba import njit, types
 from numba.extending import intrinsic
+
+from ._kernels import all_finite, torque, update_scalars, winner
+from ._kernels import gravity as gravity_rule
+from .rule import OK
 
 ASLEEP = -2
 STOP = -1
@@ -119,3 +126,131 @@ def wait(flag, pause):
         polls += 1
         if polls > YIELD_AFTER:
             pause()
+
+
+# ------------------------------------------------------------------ a fused stretch of MuJoCo trials (trialloop)
+
+
+@njit(nogil=True, cache=True)
+def _rest(set_state, model, data, clock, qpos, qvel, qfrc, warnings, bad, qadr, dadr, q, f):
+    """``MujocoPlant._rest``: the MjData at rest at q under the torques f, its clock at 0 (``clock``
+    holds 0.0: ``mj_setState`` of the time alone) and its count of unstable accelerations cleared."""
+    set_state(model, data, clock.ctypes.data, 1)  # mjSTATE_TIME
+    for j in range(q.shape[0]):
+        qpos[qadr[j]] = q[j]
+        qfrc[dadr[j]] = f[j]
+    for j in range(qvel.shape[0]):
+        qvel[j] = 0.0
+    warnings[bad] = 0
+
+
+@njit(nogil=True, cache=True)
+def _sensed(get_state, model, data, clock, sensordata, warnings, bad, expected, out):
+    """``MujocoPlant._sensed`` into out (3,): NaN where the count was raised or the clock is not
+    ``expected`` (``math.isclose`` with rel_tol 1e-9)."""
+    get_state(model, data, clock.ctypes.data, 1)  # mjSTATE_TIME
+    t = clock[0]
+    close = t == expected or (abs(t - expected) <= 1e-9 * max(abs(t), abs(expected)) and math.isfinite(t))
+    for i in range(3):
+        out[i] = sensordata[i] if warnings[bad] == 0 and close else np.nan
+    clock[0] = 0.0
+
+
+@njit(nogil=True, cache=True)
+def _within(x, limit):
+    """Whether every |x_i| < limit (NaN is not): the trainer's guard lets x through unchanged."""
+    for i in range(x.shape[0]):
+        if not abs(x[i]) < limit:
+            return False
+    return True
+
+
+@njit(nogil=True, cache=True)
+def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, expected, views, theta, u, params, first, count,
+            dt, inv_hold, gravity_on, noise, sensor_noise, limit, v_out, skipped_out, progress):  # fmt: skip
+    """Trials first … first + count − 1 of a block, as ``trialloop._Fused.run`` runs them, for one
+    lattice on the MuJoCo plant: the same kernels on the same numbers and MuJoCo's same calls,
+    the hold read in this thread and the pulse in the helper (its reading ``pulse_k``; where its
+    flag ``helper[6]`` is empty, both here). Stops before a trial whose numbers a guard or check
+    would change or refuse (nothing of it written; the caller runs it its own way): returns the
+    trials done.
+
+    calls: (step, forward, set_state, get_state, wake, pause); mine, helper: (address, qpos,
+    qvel, qfrc_applied, sensordata, warning counts) of this thread's MjData and the helper's
+    (helper also (flag, semaphore, clock)); bad: the index of mjWARN_BADQACC; models: addresses
+    (pulse, hold); expected: their clocks after 16 steps; views: (w, A, g, shape); params
+    (count, 4): ε, ε′, σ, σ′ of each trial; limit: the guard's DIVERGED; progress[0]: the trials
+    done so far (kept as each finishes, for a caller that an exception interrupts)."""
+    step, forward, set_state, get_state, wake, pause = calls
+    w, A, g, shape = views
+    flag, semaphore = helper[6], helper[7]
+    paired = flag.shape[0] == 1
+    m = g.shape[2]
+    clock = np.zeros(1)
+    s = np.zeros((1, 1), np.int64)
+    tau = np.empty((1, m))
+    hold = np.empty(m)
+    f = np.empty(m)
+    f_hold = np.empty(m)
+    v = np.empty((1, 3))
+    v_h = np.empty((1, 3))
+    skipped = np.empty(1, np.bool_)
+    par_g = np.empty((1, 2))
+    for i in range(count):
+        k = first + i
+        th, uu = theta[k], u[k]  # (1, n), (1, 3)
+        if not (all_finite(th) and all_finite(uu)):
+            return i
+        s[0, 0] = winner(w[0], th[0])
+        torque(A[0, s[0, 0]], uu[0], tau[0])
+        if gravity_on:
+            for j in range(m):
+                hold[j] = g[0, s[0, 0], j]
+            if not (_within(hold, limit) and _within(tau[0], limit)):
+                return i
+            for j in range(m):
+                f[j] = tau[0, j] / dt + hold[j]
+                f_hold[j] = hold[j]
+        else:
+            if not _within(tau[0], limit):
+                return i
+            for j in range(m):
+                f[j] = tau[0, j] / dt + 0.0
+        if paired and gravity_on:  # the pulse in the helper, the hold here
+            _rest(set_state, models[0], helper[0], helper[8], helper[1], helper[2], helper[3], helper[5], bad,
+                  qadr, dadr, th[0], f)  # fmt: skip
+            post(wake, flag, pulse_k, semaphore)
+        else:
+            _rest(set_state, models[0], mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, th[0], f)
+            for _ in range(16):
+                step(models[0], mine[0])
+            forward(models[0], mine[0])
+            _sensed(get_state, models[0], mine[0], clock, mine[4], mine[5], bad, expected[0], v[0])
+        if gravity_on:
+            _rest(set_state, models[1], mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, th[0],
+                  f_hold)  # fmt: skip
+            for _ in range(16):
+                step(models[1], mine[0])
+            forward(models[1], mine[0])
+            _sensed(get_state, models[1], mine[0], clock, mine[4], mine[5], bad, expected[1], v_h[0])
+            if paired:
+                wait(flag, pause)
+                _sensed(get_state, models[0], helper[0], helper[8], helper[4], helper[5], bad, expected[0], v[0])
+        if sensor_noise != 0.0:
+            for j in range(3):
+                v[0, j] = v[0, j] + sensor_noise * noise[k, 0, 0, j]
+                v_h[0, j] = v_h[0, j] + sensor_noise * noise[k, 0, 1, j]
+        if not (_within(v[0], limit) and (not gravity_on or _within(v_h[0], limit))):
+            return i
+        if gravity_on:
+            par_g[0, 0], par_g[0, 1] = params[i, 1], params[i, 3]
+            if gravity_rule(w, A, g, th, v_h, par_g, inv_hold, shape, s, False, True) != OK:
+                return i  # (cannot happen: finite inputs and the schedules' parameters)
+        if update_scalars(w, A, th, uu, tau, v, params[i, 0], params[i, 1], params[i, 2], params[i, 3], shape, s,
+                          False, skipped, True) != OK:  # fmt: skip
+            return i  # (cannot happen: the gravity step wrote g alone)
+        for j in range(3):
+            v_out[k, 0, j] = v[0, j]
+        skipped_out[k, 0] = skipped[0]
+        progress[0] = i + 1
+    return count

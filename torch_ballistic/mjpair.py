@@ -62,9 +62,11 @@ def _build():
     lib, libc = _library(mujoco), ctypes.CDLL(None)
     function = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
     semaphore = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)
+    state = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int)
     calls = _Calls(function(("mj_step", lib)), function(("mj_forward", lib)), semaphore(("sem_wait", libc)),
                    semaphore(("sem_post", libc)), ctypes.CFUNCTYPE(ctypes.c_int)(("sched_yield", libc)),
-                   libc.sem_init, libc.sem_destroy)  # fmt: skip
+                   libc.sem_init, libc.sem_destroy, state(("mj_setState", lib)),
+                   state(("mj_getState", lib)))  # fmt: skip
     calls.init.argtypes, calls.destroy.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint], [ctypes.c_void_p]
     flag = np.full(1, K.STOP, np.int64)
     K.serve(calls.step, calls.forward, calls.sleep, flag, np.zeros(1, np.int64), 0, 1, 0)  # returns at once:
@@ -81,6 +83,8 @@ class _Calls(NamedTuple):
     pause: Any  # sched_yield()
     init: Any  # sem_init(sem, 0, 0)
     destroy: Any  # sem_destroy(sem)
+    set_state: Any  # mj_setState(m, d, state, sig)
+    get_state: Any  # mj_getState(m, d, state, sig)
 
 
 _lazy = compiled.Lazy(_build, "the MuJoCo readings side by side", "the two readings run one after the other")
@@ -113,6 +117,7 @@ class SideBySide:
         self._addresses = np.array([plant._models[t]._address for t in durations], np.int64)
         self._flag = np.zeros(1, np.int64)
         self._semaphore = np.zeros(8, np.int64)  # a sem_t (32 bytes on Linux), aligned
+        self.clock = np.zeros(1)  # the helper's MjData's time, for the compiled stretch
         self._thread: threading.Thread | None = None
 
     def __enter__(self) -> SideBySide:
@@ -152,3 +157,53 @@ def side_by_side(trainer: Any):
     """A context of a stretch: a :class:`SideBySide` of the trainer's plant running where
     :func:`applies`, else None (an MjData and a thread per stretch: about 0.1 ms)."""
     return SideBySide(trainer.plant) if applies(trainer) else contextlib.nullcontext()
+
+
+def compiled_applies(trainer: Any) -> bool:
+    """Whether a fused MuJoCo stretch of ``trainer`` runs compiled (:func:`run_compiled`): no effort
+    limits (their saturation is counted in torch), and the helper's kernels load here."""
+    return trainer.plant._effort_np is None and not trainer.saturating and _lazy.get() is not None
+
+
+def _views(d) -> tuple:
+    """An MjData as the compiled stretch takes it: its address and the arrays it sets and reads."""
+    return d._address, d.qpos, d.qvel, d.qfrc_applied, d.sensordata, d.warning.number
+
+
+def run_compiled(fused: Any, start: int, values: list[dict], done: list[int]) -> None:
+    """The trials of ``values`` (from ``start``) of a :class:`trialloop._Fused` stretch in one
+    compiled call (``_mjkernels.stretch``), up to the first that a guard or check would change;
+    ``done[0]`` counts those run. The same kernels and MuJoCo calls on the same numbers as
+    ``_Fused.run`` (tests/test_trialloop.py compares whole runs)."""
+    from .plants import STEPS_PER_PHASE
+    from .records import DIVERGED
+
+    K, c = _lazy.get()
+    trainer, plant, pair = fused.trainer, fused.plant, fused.pair
+    mj = plant._mj
+    names = ("eps", "eps_out", "sigma", "sigma_out")
+    params = np.array([[p[x] for x in names] for p in values[done[0] :]], dtype=np.float64).reshape(-1, 4)
+    mine = _views(plant._data)
+    if pair is not None:
+        helper = (*_views(pair.data), pair._flag, pair._semaphore.ctypes.data, pair.clock)
+        pulse_k = pair._k[plant.pulse_duration]
+    else:
+        helper = (*mine, np.zeros(0, np.int64), 0, np.zeros(1))
+        pulse_k = 0
+    models = [plant._models[plant.pulse_duration], plant._models[plant.hold_time]]
+    addresses = np.array([m._address for m in models], np.int64)
+    expected = np.array([STEPS_PER_PHASE * m.opt.timestep for m in models])
+    noise = fused.noise if fused.noise is not None else np.zeros((1, 1, 2, 3))
+    views = fused.views
+    first = start + done[0] - trainer._block.start
+    progress = np.zeros(1, np.int64)
+    try:
+        K.stretch(
+            (c.step, c.forward, c.set_state, c.get_state, c.wake, c.pause), mine, helper, pulse_k,
+            int(mj.mjtWarning.mjWARN_BADQACC), plant._qadr.astype(np.int64), plant._dadr.astype(np.int64), addresses,
+            expected, (views[0], views[1], views[2], views[3]), fused.theta, fused.u, params, first, params.shape[0],
+            float(plant.pulse_duration), 1.0 / plant.hold_time, bool(trainer.task.gravity), noise,
+            float(plant.sensor_noise), float(DIVERGED), fused.v_out, fused.skipped_out, progress,
+        )  # fmt: skip
+    finally:  # (also where a signal's exception comes as the call returns)
+        done[0] += int(progress[0])

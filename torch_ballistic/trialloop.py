@@ -111,8 +111,10 @@ class _Fused:
         names = ("eps", "eps_out", "sigma", "sigma_out")
         if values and not all(type(values[0][x]) is float for x in names):
             return  # (the task's calls take tensor parameters their own way; a schedule's type is the stretch's)
-        for i, p in enumerate(values):
-            k = start + i - trainer._block.start
+        if mjpair.compiled_applies(trainer):
+            mjpair.run_compiled(self, start, values, done)  # up to a trial that a guard would change
+        for i in range(done[0], len(values)):
+            p, k = values[i], start + i - trainer._block.start
             th, uu = self.theta[k], self.u[k]  # (1, n), (1, 3)
             par = [p[x] for x in names]
             # the winner s once: the gravity step below changes g alone, so s, and τ = A_s u, are the same
