@@ -159,3 +159,37 @@ def test_the_drawing_process_leaves_sigterm_and_sighup_to_the_run():
     finally:
         d.close()
     assert not d._process.is_alive()
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_one_or_two_drawing_processes_draw_the_same_images(processes, tmp_path, monkeypatch):
+    """Two processes (the default on two CPUs: the second forked by the first) share the figures."""
+    monkeypatch.setattr(drawer.fastphysics, "cores", lambda: processes)
+    pipes = []
+    original = drawer.Drawer.submit
+    monkeypatch.setattr(drawer.Drawer, "submit", lambda self, *a: original(self, *a) or pipes.append(dict(self._where)))
+    there = _logged(tmp_path / "process", "ballistic", True)
+    here = _logged(tmp_path / "here", "ballistic", False)
+    assert there[0].keys() == here[0].keys() and all(there[0][k] == here[0][k] for k in here[0])
+    assert {i for where in pipes for i in where.values()} == set(range(processes))  # each drew some
+
+
+def test_the_second_drawing_process_ends_with_the_first():
+    import time
+
+    d = drawer.Drawer(processes=2)
+    first = d._process.pid
+    children = Path(f"/proc/{first}/task/{first}/children")
+    if not children.exists():
+        d.close()
+        pytest.skip("this kernel does not list a process's children")
+    for _ in range(100):  # the first forks the second once matplotlib is imported
+        second = children.read_text().split()
+        if second:
+            break
+        time.sleep(0.05)
+    assert len(second) == 1
+    d.close()
+    assert not d._process.is_alive() and not Path(f"/proc/{second[0]}").exists()
+    with pytest.raises(ValueError, match="processes must be 1 or 2, got 3"):
+        drawer.Drawer(processes=3)
