@@ -36,7 +36,7 @@ def test_the_helpers_readings_are_the_direct_paths(hold_time):
     plant = _plant(hold_time=hold_time) if hold_time else _plant()
     q, f = _commands(plant, 40, seed=3)
     f[7] = 1e30  # an unstable motion: NaN both ways
-    with plant._lock, mjpair.SideBySide(plant) as pair:
+    with plant._lock, mjpair.SideBySide(plant, 16) as pair:
         for duration in (plant.pulse_duration, plant.hold_time):
             model = plant._models[duration]
             for b in range(len(q)):
@@ -53,11 +53,11 @@ def test_the_helper_ends_with_its_stretch_even_after_an_exception():
     plant = _plant()
     q, f = _commands(plant, 1, seed=4)
     before = threading.active_count()
-    with pytest.raises(KeyboardInterrupt), mjpair.SideBySide(plant) as pair:
+    with pytest.raises(KeyboardInterrupt), mjpair.SideBySide(plant, 16) as pair:
         pair.start(q[0], f[0], plant.pulse_duration)
         raise KeyboardInterrupt  # a reading posted, never taken back
     assert threading.active_count() == before
-    with mjpair.SideBySide(plant) as pair:  # and it starts again
+    with mjpair.SideBySide(plant, 16) as pair:  # and it starts again
         pair.start(q[0], f[0], plant.pulse_duration)
         np.testing.assert_array_equal(pair.finish(plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
 
@@ -79,3 +79,22 @@ def test_side_by_side_applies_only_where_it_may(monkeypatch):
     assert not mjpair.applies(one)
     monkeypatch.setattr(mjpair.fastphysics, "cores", lambda: 1)
     assert not mjpair.applies(trainer())
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_a_batch_two_at_a_time_reads_what_one_at_a_time_and_rollout_read(threads):
+    plant = _plant(hold_time=0.05)
+    plant.threads = threads
+    q, f = _commands(plant, 65, seed=5)  # odd: the last one alone
+    f[[3, 64]] = 1e30  # unstable motions: NaN every way
+    for duration, model in plant._models.items():
+        with plant._lock:
+            got = mjpair.read_batch(plant, model, duration, q, f, 16)
+            one = np.stack([plant._read_one(model, q[b], f[b]) for b in range(len(q))])
+            rolled = plant._rollout(model, q, f)
+        np.testing.assert_array_equal(got, one)
+        np.testing.assert_array_equal(got, rolled)
+        assert np.isnan(got).any(axis=1).nonzero()[0].tolist() == [3, 64]
+    assert mjpair.batch_applies(plant)
+    plant.threads = 3  # MuJoCo's rollout threads then
+    assert not mjpair.batch_applies(plant)

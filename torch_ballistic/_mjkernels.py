@@ -29,8 +29,8 @@ from .rule import OK
 
 ASLEEP = -2
 STOP = -1
-SPINS = 2000  # about a microsecond of polling before the helper sleeps (our choice: a wake-up costs ~6 µs here)
-YIELD_AFTER = 1000000000000  # the caller's polls before it lets another thread of its CPU run between polls
+SPINS = 50000  # some 20 µs of polling before the helper sleeps: a compiled stretch's gap between pulses
+YIELD_AFTER = 20000  # the caller's polls before it lets another thread of its CPU run between polls
 
 
 def _address(context, builder, signature, args):
@@ -166,8 +166,8 @@ def _within(x, limit):
 
 
 @njit(nogil=True, cache=True)
-def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, expected, views, theta, u, params, first, count,
-            dt, inv_hold, gravity_on, noise, sensor_noise, limit, v_out, skipped_out, progress):  # fmt: skip
+def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, steps, expected, views, theta, u, params, first,
+            count, dt, inv_hold, gravity_on, noise, sensor_noise, limit, v_out, skipped_out, progress):  # fmt: skip
     """Trials first … first + count − 1 of a block, as ``trialloop._Fused.run`` runs them, for one
     lattice on the MuJoCo plant: the same kernels on the same numbers and MuJoCo's same calls,
     the hold read in this thread and the pulse in the helper (its reading ``pulse_k``; where its
@@ -178,7 +178,7 @@ def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, expected, vie
     calls: (step, forward, set_state, get_state, wake, pause); mine, helper: (address, qpos,
     qvel, qfrc_applied, sensordata, warning counts) of this thread's MjData and the helper's
     (helper also (flag, semaphore, clock)); bad: the index of mjWARN_BADQACC; models: addresses
-    (pulse, hold); expected: their clocks after 16 steps; views: (w, A, g, shape); params
+    (pulse, hold); expected: their clocks after ``steps`` steps; views: (w, A, g, shape); params
     (count, 4): ε, ε′, σ, σ′ of each trial; limit: the guard's DIVERGED; progress[0]: the trials
     done so far (kept as each finishes, for a caller that an exception interrupts)."""
     step, forward, set_state, get_state, wake, pause = calls
@@ -222,14 +222,14 @@ def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, expected, vie
             post(wake, flag, pulse_k, semaphore)
         else:
             _rest(set_state, models[0], mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, th[0], f)
-            for _ in range(16):
+            for _ in range(steps):
                 step(models[0], mine[0])
             forward(models[0], mine[0])
             _sensed(get_state, models[0], mine[0], clock, mine[4], mine[5], bad, expected[0], v[0])
         if gravity_on:
             _rest(set_state, models[1], mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, th[0],
                   f_hold)  # fmt: skip
-            for _ in range(16):
+            for _ in range(steps):
                 step(models[1], mine[0])
             forward(models[1], mine[0])
             _sensed(get_state, models[1], mine[0], clock, mine[4], mine[5], bad, expected[1], v_h[0])
@@ -254,3 +254,30 @@ def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, expected, vie
         skipped_out[k, 0] = skipped[0]
         progress[0] = i + 1
     return count
+
+
+@njit(nogil=True, cache=True)
+def readings(calls, mine, helper, k, bad, qadr, dadr, model, steps, expected, q, f, out):
+    """out[b] (B, 3): the readings of the constant torques f[b] from rest at q[b] (B, n) with the
+    model at address ``model`` (the helper's ``k``-th), as ``MujocoPlant._read_one`` reads them,
+    two at a time: b here and b + 1 in the helper (where its flag ``helper[6]`` is empty, all here)."""
+    step, forward, set_state, get_state, wake, pause = calls
+    flag, semaphore = helper[6], helper[7]
+    paired = flag.shape[0] == 1
+    clock = np.zeros(1)
+    b = 0
+    while b < q.shape[0]:
+        there = paired and b + 1 < q.shape[0]
+        if there:
+            _rest(set_state, model, helper[0], helper[8], helper[1], helper[2], helper[3], helper[5], bad, qadr, dadr,
+                  q[b + 1], f[b + 1])  # fmt: skip
+            post(wake, flag, k, semaphore)
+        _rest(set_state, model, mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, q[b], f[b])
+        for _ in range(steps):
+            step(model, mine[0])
+        forward(model, mine[0])
+        _sensed(get_state, model, mine[0], clock, mine[4], mine[5], bad, expected, out[b])
+        if there:
+            wait(flag, pause)
+            _sensed(get_state, model, helper[0], helper[8], helper[4], helper[5], bad, expected, out[b + 1])
+        b += 2 if there else 1

@@ -106,8 +106,9 @@ class SideBySide:
     :meth:`start` sets the helper's MjData at rest and posts the reading; :meth:`finish` waits
     for it and gives the sensor's (3,) as the plant's direct path gives it. One reading at a time."""
 
-    def __init__(self, plant) -> None:
+    def __init__(self, plant, steps: int) -> None:
         self.kernels, self._calls = _lazy.get()
+        self.steps = steps  # a reading's steps (``plants.STEPS_PER_PHASE``)
         mj = plant._mj
         self.plant = plant
         self.data = mj.MjData(plant.model)
@@ -121,13 +122,11 @@ class SideBySide:
         self._thread: threading.Thread | None = None
 
     def __enter__(self) -> SideBySide:
-        from .plants import STEPS_PER_PHASE
-
         c = self._calls
         if c.init(self._semaphore.ctypes.data, 0, 0) != 0:
             raise OSError(ctypes.get_errno(), "sem_init failed")
         self._flag[0] = 0
-        args = (c.step, c.forward, c.sleep, self._flag, self._addresses, self.data._address, STEPS_PER_PHASE,
+        args = (c.step, c.forward, c.sleep, self._flag, self._addresses, self.data._address, self.steps,
                 self._semaphore.ctypes.data)  # fmt: skip
         self._thread = threading.Thread(target=self.kernels.serve, args=args, name="torch_ballistic-mujoco",
                                         daemon=True)  # fmt: skip
@@ -153,10 +152,10 @@ class SideBySide:
         return self.plant._sensed(self.data, self._bad, self.plant._models[duration])
 
 
-def side_by_side(trainer: Any):
+def side_by_side(trainer: Any, steps: int):
     """A context of a stretch: a :class:`SideBySide` of the trainer's plant running where
     :func:`applies`, else None (an MjData and a thread per stretch: about 0.1 ms)."""
-    return SideBySide(trainer.plant) if applies(trainer) else contextlib.nullcontext()
+    return SideBySide(trainer.plant, steps) if applies(trainer) else contextlib.nullcontext()
 
 
 def compiled_applies(trainer: Any) -> bool:
@@ -170,14 +169,12 @@ def _views(d) -> tuple:
     return d._address, d.qpos, d.qvel, d.qfrc_applied, d.sensordata, d.warning.number
 
 
-def run_compiled(fused: Any, start: int, values: list[dict], done: list[int]) -> None:
+def run_compiled(fused: Any, start: int, values: list[dict], done: list[int], steps: int, limit: float) -> None:
     """The trials of ``values`` (from ``start``) of a :class:`trialloop._Fused` stretch in one
     compiled call (``_mjkernels.stretch``), up to the first that a guard or check would change;
     ``done[0]`` counts those run. The same kernels and MuJoCo calls on the same numbers as
-    ``_Fused.run`` (tests/test_trialloop.py compares whole runs)."""
-    from .plants import STEPS_PER_PHASE
-    from .records import DIVERGED
-
+    ``_Fused.run`` (tests/test_trialloop.py compares whole runs); ``steps`` a reading's steps,
+    ``limit`` the trainer's guard (``records.DIVERGED``)."""
     K, c = _lazy.get()
     trainer, plant, pair = fused.trainer, fused.plant, fused.pair
     mj = plant._mj
@@ -192,7 +189,7 @@ def run_compiled(fused: Any, start: int, values: list[dict], done: list[int]) ->
         pulse_k = 0
     models = [plant._models[plant.pulse_duration], plant._models[plant.hold_time]]
     addresses = np.array([m._address for m in models], np.int64)
-    expected = np.array([STEPS_PER_PHASE * m.opt.timestep for m in models])
+    expected = np.array([steps * m.opt.timestep for m in models])
     noise = fused.noise if fused.noise is not None else np.zeros((1, 1, 2, 3))
     views = fused.views
     first = start + done[0] - trainer._block.start
@@ -201,9 +198,39 @@ def run_compiled(fused: Any, start: int, values: list[dict], done: list[int]) ->
         K.stretch(
             (c.step, c.forward, c.set_state, c.get_state, c.wake, c.pause), mine, helper, pulse_k,
             int(mj.mjtWarning.mjWARN_BADQACC), plant._qadr.astype(np.int64), plant._dadr.astype(np.int64), addresses,
-            expected, (views[0], views[1], views[2], views[3]), fused.theta, fused.u, params, first, params.shape[0],
+            steps, expected, (views[0], views[1], views[2], views[3]), fused.theta, fused.u, params, first,
+            params.shape[0],
             float(plant.pulse_duration), 1.0 / plant.hold_time, bool(trainer.task.gravity), noise,
-            float(plant.sensor_noise), float(DIVERGED), fused.v_out, fused.skipped_out, progress,
+            float(plant.sensor_noise), float(limit), fused.v_out, fused.skipped_out, progress,
         )  # fmt: skip
     finally:  # (also where a signal's exception comes as the call returns)
         done[0] += int(progress[0])
+
+
+def batch_applies(plant) -> bool:
+    """Whether a plant's batch of readings runs compiled (:func:`read_batch`): two threads at most
+    (more run in MuJoCo's rollout threads, which a compiled pair would not beat), on Linux with the
+    kernels loaded."""
+    return plant.threads <= 2 and _lazy.get() is not None
+
+
+def read_batch(plant, model, duration: float, q: np.ndarray, f: np.ndarray, steps: int) -> np.ndarray:
+    """The plant's readings (B, 3) of the torques f (B, n) from rest at q (B, n) for ``duration``
+    (its ``model``), as ``MujocoPlant._read_one`` reads them, two at a time in this thread and a
+    helper (one thread where the plant has one); the caller holds the plant's lock."""
+    K, c = _lazy.get()
+    out = np.empty((q.shape[0], 3))
+    q, f = np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(f, dtype=np.float64)
+    bad = int(plant._mj.mjtWarning.mjWARN_BADQACC)
+    qadr, dadr = plant._qadr.astype(np.int64), plant._dadr.astype(np.int64)
+    calls = (c.step, c.forward, c.set_state, c.get_state, c.wake, c.pause)
+    expected = steps * model.opt.timestep
+    if plant.threads < 2 or fastphysics.cores() < 2:
+        helper = (*_views(plant._data), np.zeros(0, np.int64), 0, np.zeros(1))
+        K.readings(calls, _views(plant._data), helper, 0, bad, qadr, dadr, model._address, steps, expected, q, f, out)
+        return out
+    with SideBySide(plant, steps) as pair:
+        helper = (*_views(pair.data), pair._flag, pair._semaphore.ctypes.data, pair.clock)
+        K.readings(calls, _views(plant._data), helper, pair._k[duration], bad, qadr, dadr, model._address, steps,
+                   expected, q, f, out)  # fmt: skip
+    return out

@@ -25,7 +25,7 @@ import torch
 from . import compiled, mjpair
 from .lattice import ExtendedKohonenMap
 from .mjmodel import _quiet_mujoco
-from .plants import Linearized, MujocoPlant
+from .plants import STEPS_PER_PHASE, Linearized, MujocoPlant
 from .records import DIVERGED
 from .schedules import trial_values
 from .tasks import Ballistic
@@ -75,7 +75,8 @@ def _fused(trainer: Any, b: dict, start: int, values: list[dict], done: list[int
     noise = None if b.get("noise") is None else b["noise"].numpy()  # (block, 1, 2, 3)
     if plant.sensor_noise != 0.0 and noise is None:
         return  # the plant would draw its noise from its own generator
-    with plant._lock, _quiet_mujoco(plant._mj), mjpair.side_by_side(trainer) as pair:  # the plant's, for the stretch
+    helper = mjpair.side_by_side(trainer, STEPS_PER_PHASE)  # (None where it does not apply)
+    with plant._lock, _quiet_mujoco(plant._mj), helper as pair:  # the plant's, for the stretch
         _Fused(trainer, b, noise, pair).run(start, values, done)
 
 
@@ -112,7 +113,7 @@ class _Fused:
         if values and not all(type(values[0][x]) is float for x in names):
             return  # (the task's calls take tensor parameters their own way; a schedule's type is the stretch's)
         if mjpair.compiled_applies(trainer):
-            mjpair.run_compiled(self, start, values, done)  # up to a trial that a guard would change
+            mjpair.run_compiled(self, start, values, done, STEPS_PER_PHASE, DIVERGED)  # up to a guard's trial
         for i in range(done[0], len(values)):
             p, k = values[i], start + i - trainer._block.start
             th, uu = self.theta[k], self.u[k]  # (1, n), (1, 3)
