@@ -353,3 +353,20 @@ def test_buffers_that_require_grad_take_the_torch_path():
     lat, theta, u, _, _ = problem("ballistic", (4, 5), 1, N=2)
     lat.A.requires_grad_(True)
     assert lat(theta[0], u[0]).shape == (1, 3)
+
+
+def test_the_cache_folder_is_named_by_the_kernels_sources(tmp_path):
+    """numba checks only a cached function's own file: a kernel inlining another module's would keep
+    its old code, so the cache folder changes with any kernel source or the rule's constants."""
+    import pathlib
+    import shutil
+
+    package = pathlib.Path(compiled.__file__).parent
+    for name in ("_kernels.py", "_mjkernels.py", "_physics_kernels.py", "rule.py"):
+        shutil.copy(package / name, tmp_path / name)
+    first = compiled._sources_digest(str(tmp_path))
+    assert first == compiled._sources_digest(str(package))
+    for name in ("_kernels.py", "rule.py"):
+        (tmp_path / name).write_text((tmp_path / name).read_text() + "\n# changed\n")
+        assert compiled._sources_digest(str(tmp_path)) != first
+        first = compiled._sources_digest(str(tmp_path))

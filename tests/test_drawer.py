@@ -165,13 +165,38 @@ def test_the_drawing_process_leaves_sigterm_and_sighup_to_the_run():
 def test_one_or_two_drawing_processes_draw_the_same_images(processes, tmp_path, monkeypatch):
     """Two processes (the default on two CPUs: the second forked by the first) share the figures."""
     monkeypatch.setattr(drawer.fastphysics, "cores", lambda: processes)
-    pipes = []
-    original = drawer.Drawer.submit
-    monkeypatch.setattr(drawer.Drawer, "submit", lambda self, *a: original(self, *a) or pipes.append(dict(self._where)))
+    pipes, drawn = [], []
+    submit, results = drawer.Drawer.submit, drawer.Drawer.results
+    monkeypatch.setattr(drawer.Drawer, "submit", lambda self, *a: submit(self, *a) or pipes.append(dict(self._where)))
+    monkeypatch.setattr(drawer.Drawer, "results", lambda self, wait: drawn.extend(results(self, wait)) or drawn[-0:])
     there = _logged(tmp_path / "process", "ballistic", True)
     here = _logged(tmp_path / "here", "ballistic", False)
     assert there[0].keys() == here[0].keys() and all(there[0][k] == here[0][k] for k in here[0])
-    assert {i for where in pipes for i in where.values()} == set(range(processes))  # each drew some
+    assert {i for where in pipes for i in where.values()} == set(range(processes))  # each was given some
+    assert len(drawn) == 6 and all(d.summary is not None for d in drawn)  # and drew them (none left to the run)
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_a_drawing_process_that_raises_leaves_the_rest_to_the_run(processes, monkeypatch):
+    """An exception that the first process does not catch ends it (its pipe closed first), and
+    the run gets its figures back undrawn instead of waiting for them."""
+    import threading
+
+    monkeypatch.setattr(drawer.figures, "draw", lambda recipe: "a figure")
+    monkeypatch.setattr(drawer.canvas, "figure_to_array", lambda fig: np.zeros((4, 4, 3), np.uint8))
+    monkeypatch.setattr(drawer.canvas, "save_figure", lambda fig, png: (_ for _ in ()).throw(ValueError("no")))
+    d = drawer.Drawer(processes=processes)
+    d.submit("what", "figures/x", None, "x.png")  # to the first process
+    out: list = []
+    waiting = threading.Thread(target=lambda: out.append(d.results(wait=True)), daemon=True)
+    waiting.start()
+    waiting.join(30)
+    try:
+        assert not waiting.is_alive(), "the run still waits for the figure"
+        assert d.failed and [(r.what, r.summary) for r in out[0]] == [("what", None)]
+    finally:
+        d.close()
+    assert not d._process.is_alive()
 
 
 def test_the_second_drawing_process_ends_with_the_first():

@@ -9,6 +9,7 @@ import pytest
 
 import torch_ballistic as tb
 from torch_ballistic import compiled, mjpair
+from torch_ballistic.mjmodel import _quiet_mujoco
 from torch_ballistic.plants import MujocoPlant
 
 pytestmark = pytest.mark.skipif(not compiled.available() or mjpair._lazy.get() is None,
@@ -32,11 +33,12 @@ def _commands(plant, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("hold_time", [None, 0.05])
-def test_the_helpers_readings_are_the_direct_paths(hold_time):
+def test_the_helpers_readings_are_the_direct_paths(hold_time, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # (MuJoCo's warnings quiet: no MUJOCO_LOG.TXT written anywhere)
     plant = _plant(hold_time=hold_time) if hold_time else _plant()
     q, f = _commands(plant, 40, seed=3)
     f[7] = 1e30  # an unstable motion: NaN both ways
-    with plant._lock, mjpair.SideBySide(plant, 16) as pair:
+    with plant._lock, _quiet_mujoco(plant._mj), mjpair.SideBySide(plant, 16) as pair:
         for duration in (plant.pulse_duration, plant.hold_time):
             model = plant._models[duration]
             for b in range(len(q)):
@@ -46,7 +48,8 @@ def test_the_helpers_readings_are_the_direct_paths(hold_time):
                 np.testing.assert_array_equal(got, plant._read_one(model, q[b], f[b]))
                 np.testing.assert_array_equal(mine, plant._read_one(model, q[(b + 1) % len(q)], f[(b + 1) % len(q)]))
                 assert bool(np.isnan(got).any()) is (b == 7)
-    assert np.isnan(plant._read_one(plant.model, q[7], f[7])).all()
+        assert np.isnan(plant._read_one(plant.model, q[7], f[7])).all()
+    assert not list(tmp_path.iterdir())
 
 
 def test_the_helper_ends_with_its_stretch_even_after_an_exception():
@@ -60,6 +63,39 @@ def test_the_helper_ends_with_its_stretch_even_after_an_exception():
     with mjpair.SideBySide(plant, 16) as pair:  # and it starts again
         pair.start(q[0], f[0], plant.pulse_duration)
         np.testing.assert_array_equal(pair.finish(plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
+
+
+def test_a_helper_whose_start_is_interrupted_ends(monkeypatch):
+    """A signal's exception while the thread starts (Thread.start waits for it) ends the helper too."""
+    plant = _plant()
+    q, f = _commands(plant, 1, seed=6)
+    before = threading.active_count()
+    start = threading.Thread.start
+
+    def interrupted(self):
+        start(self)
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patch:
+        patch.setattr(threading.Thread, "start", interrupted)
+        with pytest.raises(KeyboardInterrupt), mjpair.SideBySide(plant, 16):
+            pytest.fail("entered")
+    for _ in range(100):
+        if threading.active_count() == before:
+            break
+        threading.Event().wait(0.02)
+    assert threading.active_count() == before
+    for _ in range(3):  # new helpers (their semaphores perhaps where the old one was) read as ever
+        with mjpair.SideBySide(plant, 16) as pair:
+            threading.Event().wait(0.01)  # asleep
+            pair.start(q[0], f[0], plant.pulse_duration)
+            np.testing.assert_array_equal(pair.finish(plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
+
+
+def test_nothing_compiled_with_the_kernels_switched_off(monkeypatch):
+    trainer = tb.Trainer(tb.config_for("gravity", **SMALL))
+    monkeypatch.setitem(compiled._env, "off", True)  # TORCH_BALLISTIC_NO_COMPILE=1
+    assert not mjpair.applies(trainer) and not mjpair.compiled_applies(trainer)
 
 
 def test_side_by_side_applies_only_where_it_may(monkeypatch):
@@ -79,22 +115,3 @@ def test_side_by_side_applies_only_where_it_may(monkeypatch):
     assert not mjpair.applies(one)
     monkeypatch.setattr(mjpair.fastphysics, "cores", lambda: 1)
     assert not mjpair.applies(trainer())
-
-
-@pytest.mark.parametrize("threads", [1, 2])
-def test_a_batch_two_at_a_time_reads_what_one_at_a_time_and_rollout_read(threads):
-    plant = _plant(hold_time=0.05)
-    plant.threads = threads
-    q, f = _commands(plant, 65, seed=5)  # odd: the last one alone
-    f[[3, 64]] = 1e30  # unstable motions: NaN every way
-    for duration, model in plant._models.items():
-        with plant._lock:
-            got = mjpair.read_batch(plant, model, duration, q, f, 16)
-            one = np.stack([plant._read_one(model, q[b], f[b]) for b in range(len(q))])
-            rolled = plant._rollout(model, q, f)
-        np.testing.assert_array_equal(got, one)
-        np.testing.assert_array_equal(got, rolled)
-        assert np.isnan(got).any(axis=1).nonzero()[0].tolist() == [3, 64]
-    assert mjpair.batch_applies(plant)
-    plant.threads = 3  # MuJoCo's rollout threads then
-    assert not mjpair.batch_applies(plant)

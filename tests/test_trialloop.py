@@ -115,3 +115,18 @@ def test_fused_trials_read_one_after_the_other_where_asked(monkeypatch):
         patch.setattr(mjpair.SideBySide, "__enter__", lambda self: pytest.fail("read in the helper"))
         fused.run()
     assert_same(_state(fused), _state(tb.Trainer(cfg).run()))
+
+
+def test_a_stretch_that_cannot_compile_runs_in_python(monkeypatch):
+    from numba.core.errors import TypingError
+
+    cfg = tb.config_for("gravity", **{**SMALL, "trials": 30})
+    K = mjpair._lazy.get()[0]
+    monkeypatch.setitem(mjpair._stretch, "ok", True)
+    monkeypatch.setattr(K, "stretch", lambda *a: (_ for _ in ()).throw(TypingError("no")))
+    fused = tb.Trainer(cfg)
+    with pytest.warns(RuntimeWarning, match="the compiled MuJoCo stretch cannot compile here"):
+        fused.run()
+    assert not mjpair.compiled_applies(fused)
+    monkeypatch.setattr(trialloop, "fused_applies", lambda trainer: False)
+    assert_same(_state(fused), _state(tb.Trainer(cfg).run()))

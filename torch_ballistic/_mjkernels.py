@@ -23,7 +23,7 @@ import numpy as np
 from numba import njit, types
 from numba.extending import intrinsic
 
-from ._kernels import all_finite, torque, update_scalars, winner
+from ._kernels import all_finite, params_ok, torque, update_scalars, winner
 from ._kernels import gravity as gravity_rule
 from .rule import OK
 
@@ -242,42 +242,17 @@ def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, steps, expect
                 v_h[0, j] = v_h[0, j] + sensor_noise * noise[k, 0, 1, j]
         if not (_within(v[0], limit) and (not gravity_on or _within(v_h[0], limit))):
             return i
+        if not params_ok(params[i, 0], params[i, 1], params[i, 2], params[i, 3]):
+            return i  # (the update would refuse them: nothing written, the caller's calls say so)
         if gravity_on:
             par_g[0, 0], par_g[0, 1] = params[i, 1], params[i, 3]
             if gravity_rule(w, A, g, th, v_h, par_g, inv_hold, shape, s, False, True) != OK:
                 return i  # (cannot happen: finite inputs and the schedules' parameters)
         if update_scalars(w, A, th, uu, tau, v, params[i, 0], params[i, 1], params[i, 2], params[i, 3], shape, s,
                           False, skipped, True) != OK:  # fmt: skip
-            return i  # (cannot happen: the gravity step wrote g alone)
+            return i  # (cannot happen: parameters and inputs checked)
         for j in range(3):
             v_out[k, 0, j] = v[0, j]
         skipped_out[k, 0] = skipped[0]
         progress[0] = i + 1
     return count
-
-
-@njit(nogil=True, cache=True)
-def readings(calls, mine, helper, k, bad, qadr, dadr, model, steps, expected, q, f, out):
-    """out[b] (B, 3): the readings of the constant torques f[b] from rest at q[b] (B, n) with the
-    model at address ``model`` (the helper's ``k``-th), as ``MujocoPlant._read_one`` reads them,
-    two at a time: b here and b + 1 in the helper (where its flag ``helper[6]`` is empty, all here)."""
-    step, forward, set_state, get_state, wake, pause = calls
-    flag, semaphore = helper[6], helper[7]
-    paired = flag.shape[0] == 1
-    clock = np.zeros(1)
-    b = 0
-    while b < q.shape[0]:
-        there = paired and b + 1 < q.shape[0]
-        if there:
-            _rest(set_state, model, helper[0], helper[8], helper[1], helper[2], helper[3], helper[5], bad, qadr, dadr,
-                  q[b + 1], f[b + 1])  # fmt: skip
-            post(wake, flag, k, semaphore)
-        _rest(set_state, model, mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, q[b], f[b])
-        for _ in range(steps):
-            step(model, mine[0])
-        forward(model, mine[0])
-        _sensed(get_state, model, mine[0], clock, mine[4], mine[5], bad, expected, out[b])
-        if there:
-            wait(flag, pause)
-            _sensed(get_state, model, helper[0], helper[8], helper[4], helper[5], bad, expected, out[b + 1])
-        b += 2 if there else 1

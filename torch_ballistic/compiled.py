@@ -29,12 +29,14 @@ Each lattice chooses its execution (``ExtendedKohonenMap(..., compiled=None | Tr
 False)``); :func:`available` says whether the kernels run here: numba imports, and
 ``TORCH_BALLISTIC_NO_COMPILE`` is not set to a true value. numba is imported on first
 use. Kernels are cached on disk, in ``$NUMBA_CACHE_DIR`` where that is set, else in
-``$XDG_CACHE_HOME/torch_ballistic/numba`` (``~/.cache/torch_ballistic/numba``), so only
+``$XDG_CACHE_HOME/torch_ballistic/numba`` (``~/.cache/torch_ballistic/numba``), in a
+folder named by a digest of the kernels' sources (a new version compiles afresh), so only
 the first run on a machine compiles them (a few seconds).
 """
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import math
 import os
@@ -156,12 +158,26 @@ def _cache_folder() -> str:
     return folder if _writable(folder) else tempfile.mkdtemp(prefix="torch_ballistic-numba-")
 
 
+def _sources_digest(here: str | None = None) -> str:
+    """A digest of the kernels' sources and the rule's constants, the name of the folder their machine
+    code is cached in: numba checks only a cached function's own file, so a kernel that calls
+    (inlines) another module's kernel or reads the rule's constants would otherwise keep their old
+    code after they changed. ``here``: the package folder (a copy's, in tests)."""
+    here = here or os.path.dirname(os.path.abspath(__file__))
+    digest = hashlib.sha1()
+    for name in sorted(n for n in os.listdir(here) if n.endswith("kernels.py")) + ["rule.py"]:
+        with open(os.path.join(here, name), "rb") as f:
+            digest.update(name.encode() + b"\0" + f.read())
+    return digest.hexdigest()[:16]
+
+
 def _load(module: str = "_kernels"):
     """A kernels' module of this package, imported with numba's cache directory at :func:`cache_dir`
     (a fresh temporary folder where that is not writable: numba would fall back to the package folder)."""
     import numba.core.config as config  # imports numba (about 0.1 s)
 
-    folder = _cache_folder()
+    folder = os.path.join(_cache_folder(), _sources_digest())
+    os.makedirs(folder, exist_ok=True)
     previous = config.CACHE_DIR
     config.CACHE_DIR = folder  # read when the kernels are decorated: never the package folder
     try:

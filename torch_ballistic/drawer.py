@@ -71,11 +71,13 @@ def _serve(conn, second, parents) -> None:  # the first drawing process
             try:
                 _draw_jobs(second)
             finally:
+                second.close()
                 os._exit(0)
         second.close()
     try:
         _draw_jobs(conn)
-    finally:
+    finally:  # its pipe closed first (an exception's too): the run sees it end, draws the rest itself and
+        conn.close()  # closes the second's pipe, so that the second ends and is waited for here
         if child:
             os.waitpid(child, 0)
 

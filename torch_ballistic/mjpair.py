@@ -35,6 +35,7 @@ import glob
 import os
 import sys
 import threading
+import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -59,7 +60,7 @@ def _build():
     if not sys.platform.startswith("linux"):
         raise OSError("the readings side by side use the C library's POSIX semaphores, on Linux")
     K = compiled._load("_mjkernels")
-    lib, libc = _library(mujoco), ctypes.CDLL(None)
+    lib, libc = _library(mujoco), ctypes.CDLL(None, use_errno=True)
     function = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
     semaphore = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)
     state = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int)
@@ -93,11 +94,16 @@ _lazy = compiled.Lazy(_build, "the MuJoCo readings side by side", "the two readi
 def applies(trainer: Any) -> bool:
     """Whether a fused MuJoCo stretch of ``trainer`` reads side by side (see the module docstring)."""
     plant = trainer.plant
+    if compiled._env_off():  # TORCH_BALLISTIC_NO_COMPILE: no numba at all
+        return False
     if not (trainer.side_by_side and trainer.task.gravity and plant.threads >= 2 and plant.batch_threshold > 1):
         return False
     if (trainer.threads is not None and trainer.threads < 2) or fastphysics.cores() < 2:
         return False
     return _lazy.get() is not None
+
+
+_abandoned: list = []  # helpers whose thread could not be joined (see SideBySide.__exit__)
 
 
 class SideBySide:
@@ -126,19 +132,32 @@ class SideBySide:
         if c.init(self._semaphore.ctypes.data, 0, 0) != 0:
             raise OSError(ctypes.get_errno(), "sem_init failed")
         self._flag[0] = 0
-        args = (c.step, c.forward, c.sleep, self._flag, self._addresses, self.data._address, self.steps,
-                self._semaphore.ctypes.data)  # fmt: skip
-        self._thread = threading.Thread(target=self.kernels.serve, args=args, name="torch_ballistic-mujoco",
-                                        daemon=True)  # fmt: skip
-        self._thread.start()
+        self._thread = threading.Thread(target=self._serve, name="torch_ballistic-mujoco", daemon=True)
+        try:
+            self._thread.start()
+        except BaseException:  # (a signal's exception while it starts: the helper may run already)
+            self.__exit__()
+            raise
         return self
 
+    def _serve(self) -> None:
+        """The helper thread (a bound method: this object, its MjData and semaphore, live as long)."""
+        c = self._calls
+        self.kernels.serve(c.step, c.forward, c.sleep, self._flag, self._addresses, self.data._address, self.steps,
+                           self._semaphore.ctypes.data)  # fmt: skip
+
     def __exit__(self, *exc) -> None:
+        if self._thread is None:
+            return
         K, c = self.kernels, self._calls
         K.wait(self._flag, c.pause)  # a reading posted and never taken back (an exception in between): let it end
         K.post(c.wake, self._flag, K.STOP, self._semaphore.ctypes.data)
-        self._thread.join()
-        self._thread = None
+        thread, self._thread = self._thread, None
+        try:
+            thread.join()
+        except RuntimeError:  # its start interrupted before it said so: it returns on its own (STOP is
+            _abandoned.append(self)  # posted), with this semaphore and MjData, kept for it
+            return
         c.destroy(self._semaphore.ctypes.data)
 
     def start(self, q: np.ndarray, f: np.ndarray, duration: float) -> None:
@@ -158,10 +177,17 @@ def side_by_side(trainer: Any, steps: int):
     return SideBySide(trainer.plant, steps) if applies(trainer) else contextlib.nullcontext()
 
 
+_stretch = {"ok": True}  # False once the compiled stretch failed to compile here (warned once)
+
+
 def compiled_applies(trainer: Any) -> bool:
     """Whether a fused MuJoCo stretch of ``trainer`` runs compiled (:func:`run_compiled`): no effort
-    limits (their saturation is counted in torch), and the helper's kernels load here."""
-    return trainer.plant._effort_np is None and not trainer.saturating and _lazy.get() is not None
+    limits (their saturation is counted in torch), the plant's batches from two readings on (one
+    reading is read directly), and the helper's kernels load here."""
+    plant = trainer.plant
+    if compiled._env_off() or plant._effort_np is not None or trainer.saturating or plant.batch_threshold <= 1:
+        return False  # (a threshold of 1 would send one reading to MuJoCo's rollout, which reads otherwise)
+    return _stretch["ok"] and _lazy.get() is not None
 
 
 def _views(d) -> tuple:
@@ -175,6 +201,8 @@ def run_compiled(fused: Any, start: int, values: list[dict], done: list[int], st
     ``done[0]`` counts those run. The same kernels and MuJoCo calls on the same numbers as
     ``_Fused.run`` (tests/test_trialloop.py compares whole runs); ``steps`` a reading's steps,
     ``limit`` the trainer's guard (``records.DIVERGED``)."""
+    from numba.core.errors import NumbaError
+
     K, c = _lazy.get()
     trainer, plant, pair = fused.trainer, fused.plant, fused.pair
     mj = plant._mj
@@ -203,34 +231,9 @@ def run_compiled(fused: Any, start: int, values: list[dict], done: list[int], st
             float(plant.pulse_duration), 1.0 / plant.hold_time, bool(trainer.task.gravity), noise,
             float(plant.sensor_noise), float(limit), fused.v_out, fused.skipped_out, progress,
         )  # fmt: skip
+    except NumbaError as exc:  # it could not compile here: the Python loop runs the fused trials
+        _stretch["ok"] = False
+        warnings.warn(f"the compiled MuJoCo stretch cannot compile here ({type(exc).__name__}); its trials run in "
+                      "Python instead (the same results, slower)", RuntimeWarning, stacklevel=2)  # fmt: skip
     finally:  # (also where a signal's exception comes as the call returns)
         done[0] += int(progress[0])
-
-
-def batch_applies(plant) -> bool:
-    """Whether a plant's batch of readings runs compiled (:func:`read_batch`): two threads at most
-    (more run in MuJoCo's rollout threads, which a compiled pair would not beat), on Linux with the
-    kernels loaded."""
-    return plant.threads <= 2 and _lazy.get() is not None
-
-
-def read_batch(plant, model, duration: float, q: np.ndarray, f: np.ndarray, steps: int) -> np.ndarray:
-    """The plant's readings (B, 3) of the torques f (B, n) from rest at q (B, n) for ``duration``
-    (its ``model``), as ``MujocoPlant._read_one`` reads them, two at a time in this thread and a
-    helper (one thread where the plant has one); the caller holds the plant's lock."""
-    K, c = _lazy.get()
-    out = np.empty((q.shape[0], 3))
-    q, f = np.ascontiguousarray(q, dtype=np.float64), np.ascontiguousarray(f, dtype=np.float64)
-    bad = int(plant._mj.mjtWarning.mjWARN_BADQACC)
-    qadr, dadr = plant._qadr.astype(np.int64), plant._dadr.astype(np.int64)
-    calls = (c.step, c.forward, c.set_state, c.get_state, c.wake, c.pause)
-    expected = steps * model.opt.timestep
-    if plant.threads < 2 or fastphysics.cores() < 2:
-        helper = (*_views(plant._data), np.zeros(0, np.int64), 0, np.zeros(1))
-        K.readings(calls, _views(plant._data), helper, 0, bad, qadr, dadr, model._address, steps, expected, q, f, out)
-        return out
-    with SideBySide(plant, steps) as pair:
-        helper = (*_views(pair.data), pair._flag, pair._semaphore.ctypes.data, pair.clock)
-        K.readings(calls, _views(plant._data), helper, pair._k[duration], bad, qadr, dadr, model._address, steps,
-                   expected, q, f, out)  # fmt: skip
-    return out

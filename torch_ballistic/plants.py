@@ -53,7 +53,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from . import fastphysics, mjpair
+from . import fastphysics
 from .arm import Arm
 from .mjmodel import NEGLIGIBLE as NEGLIGIBLE
 from .mjmodel import _quiet_mujoco, mujoco_model
@@ -343,8 +343,6 @@ class MujocoPlant(_Base):
         (``_simulate`` itself, and the fused trials of :mod:`torch_ballistic.trialloop`)."""
         model = self._models[duration]
         if q.shape[0] >= self.batch_threshold:
-            if mjpair.batch_applies(self):  # two at a time, compiled
-                return mjpair.read_batch(self, model, duration, q, f, STEPS_PER_PHASE)
             return self._rollout(model, q, f)
         out = np.empty((q.shape[0], 3))
         for b in range(q.shape[0]):
