@@ -26,6 +26,18 @@ def _plant(**kw) -> MujocoPlant:
     return plant
 
 
+def _start(pair: mjpair.SideBySide, q: np.ndarray, f: np.ndarray, duration: float) -> None:
+    """Post a reading to the helper as the compiled stretch does: its MjData at rest, the flag set."""
+    pair.plant._rest(pair.data, pair._bad, q, f)
+    pair.kernels.post(pair._calls.wake, pair._flag, pair._k[duration], pair._semaphore.ctypes.data)
+
+
+def _finish(pair: mjpair.SideBySide, duration: float) -> np.ndarray:
+    """Wait for the helper's reading and read its sensor as the compiled stretch does."""
+    pair.kernels.wait(pair._flag, pair._calls.pause)
+    return pair.plant._sensed(pair.data, pair._bad, pair.plant._models[duration])
+
+
 def _commands(plant, count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     n = plant.arm.n_joints
@@ -42,9 +54,9 @@ def test_the_helpers_readings_are_the_direct_paths(hold_time, tmp_path, monkeypa
         for duration in (plant.pulse_duration, plant.hold_time):
             model = plant._models[duration]
             for b in range(len(q)):
-                pair.start(q[b], f[b], duration)
+                _start(pair, q[b], f[b], duration)
                 mine = plant._read_one(model, q[(b + 1) % len(q)], f[(b + 1) % len(q)])  # meanwhile, here
-                got = pair.finish(duration)
+                got = _finish(pair, duration)
                 np.testing.assert_array_equal(got, plant._read_one(model, q[b], f[b]))
                 np.testing.assert_array_equal(mine, plant._read_one(model, q[(b + 1) % len(q)], f[(b + 1) % len(q)]))
                 assert bool(np.isnan(got).any()) is (b == 7)
@@ -57,12 +69,12 @@ def test_the_helper_ends_with_its_stretch_even_after_an_exception():
     q, f = _commands(plant, 1, seed=4)
     before = threading.active_count()
     with pytest.raises(KeyboardInterrupt), mjpair.SideBySide(plant, 16) as pair:
-        pair.start(q[0], f[0], plant.pulse_duration)
+        _start(pair, q[0], f[0], plant.pulse_duration)
         raise KeyboardInterrupt  # a reading posted, never taken back
     assert threading.active_count() == before
     with mjpair.SideBySide(plant, 16) as pair:  # and it starts again
-        pair.start(q[0], f[0], plant.pulse_duration)
-        np.testing.assert_array_equal(pair.finish(plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
+        _start(pair, q[0], f[0], plant.pulse_duration)
+        np.testing.assert_array_equal(_finish(pair, plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
 
 
 def test_a_helper_whose_start_is_interrupted_ends(monkeypatch):
@@ -88,8 +100,8 @@ def test_a_helper_whose_start_is_interrupted_ends(monkeypatch):
     for _ in range(3):  # new helpers (their semaphores perhaps where the old one was) read as ever
         with mjpair.SideBySide(plant, 16) as pair:
             threading.Event().wait(0.01)  # asleep
-            pair.start(q[0], f[0], plant.pulse_duration)
-            np.testing.assert_array_equal(pair.finish(plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
+            _start(pair, q[0], f[0], plant.pulse_duration)
+            np.testing.assert_array_equal(_finish(pair, plant.pulse_duration), plant._read_one(plant.model, q[0], f[0]))
 
 
 def test_nothing_compiled_with_the_kernels_switched_off(monkeypatch):

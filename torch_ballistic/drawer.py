@@ -83,7 +83,7 @@ def _serve(conn, second, parents) -> None:  # the first drawing process
 
 
 def _draw_jobs(conn) -> None:
-    """Draw the figures that come through ``conn`` until it ends (or None comes)."""
+    """Draw the figures that come through ``conn`` until it ends (or None comes); the caller closes it."""
     from torch.utils.tensorboard.summary import image
 
     while True:
@@ -107,7 +107,6 @@ def _draw_jobs(conn) -> None:
             conn.send((key, None, (exc.errno, exc.strerror or str(exc), exc.filename or png)))
             continue
         conn.send((key, summary, None))
-    conn.close()
 
 
 class Drawer:

@@ -3,10 +3,11 @@
 A trial of the gravity task reads the MuJoCo arm twice from the same rest state at θ: the
 hold (g_s alone, for T_h) and the pulse (τ = A_s u on g_s, for Δt). Both commands are known
 before either reading (A_s and g_s as they stand before the trial's gravity step), so the
-readings are independent. Where :func:`applies`, the fused trials of
-:mod:`torch_ballistic.trialloop` post the pulse's reading to a helper thread and read the hold
-in their own thread meanwhile: a trial then waits for one reading instead of two (MuJoCo's
-16 RK4 steps cost about 110 µs here, each).
+readings are independent. Where :func:`applies`, the compiled stretch of fused trials
+(:func:`run_compiled`, ``_mjkernels.stretch``, for :mod:`torch_ballistic.trialloop`) posts the
+pulse's reading to a helper thread and reads the hold in its own thread meanwhile: a trial
+then waits for one reading instead of two (MuJoCo's 16 RK4 steps cost about 110 µs here, each).
+A trial the stretch leaves to Python reads one reading after the other.
 
 The helper is a numba loop (``torch_ballistic._mjkernels``) that calls MuJoCo's C functions
 ``mj_step`` and ``mj_forward`` (from the ``libmujoco`` the bindings load) on its own MjData and
@@ -42,7 +43,7 @@ import numpy as np
 
 from . import compiled, fastphysics
 
-__all__ = ["SideBySide", "applies", "side_by_side"]
+__all__ = ["SideBySide", "applies", "compiled_applies", "run_compiled", "side_by_side"]
 
 
 def _library(mujoco) -> ctypes.CDLL:
@@ -92,25 +93,20 @@ _lazy = compiled.Lazy(_build, "the MuJoCo readings side by side", "the two readi
 
 
 def applies(trainer: Any) -> bool:
-    """Whether a fused MuJoCo stretch of ``trainer`` reads side by side (see the module docstring)."""
-    plant = trainer.plant
-    if compiled._env_off():  # TORCH_BALLISTIC_NO_COMPILE: no numba at all
+    """Whether a fused MuJoCo stretch of ``trainer`` reads side by side (see the module docstring):
+    it runs compiled (:func:`compiled_applies`), with gravity (two readings a trial), and two
+    threads are allowed and there."""
+    if not (compiled_applies(trainer) and trainer.side_by_side and trainer.task.gravity):
         return False
-    if not (trainer.side_by_side and trainer.task.gravity and plant.threads >= 2 and plant.batch_threshold > 1):
-        return False
-    if (trainer.threads is not None and trainer.threads < 2) or fastphysics.cores() < 2:
-        return False
-    return _lazy.get() is not None
+    return trainer.plant.threads >= 2 and (trainer.threads is None or trainer.threads >= 2) and fastphysics.cores() >= 2
 
 
 _abandoned: list = []  # helpers whose thread could not be joined (see SideBySide.__exit__)
 
 
 class SideBySide:
-    """The helper of one MuJoCo plant (its own MjData), started for a stretch by ``with``.
-
-    :meth:`start` sets the helper's MjData at rest and posts the reading; :meth:`finish` waits
-    for it and gives the sensor's (3,) as the plant's direct path gives it. One reading at a time."""
+    """The helper of one MuJoCo plant (its own MjData), started for a stretch by ``with``; the
+    compiled stretch (``_mjkernels.stretch``) posts it one reading at a time."""
 
     def __init__(self, plant, steps: int) -> None:
         self.kernels, self._calls = _lazy.get()
@@ -160,16 +156,6 @@ class SideBySide:
             return
         c.destroy(self._semaphore.ctypes.data)
 
-    def start(self, q: np.ndarray, f: np.ndarray, duration: float) -> None:
-        """Post the reading of the constant torques f (n,) from rest at q (n,) for ``duration``."""
-        self.plant._rest(self.data, self._bad, q, f)
-        self.kernels.post(self._calls.wake, self._flag, self._k[duration], self._semaphore.ctypes.data)
-
-    def finish(self, duration: float) -> np.ndarray:
-        """The posted reading's sensor (3,), NaN where MuJoCo found the motion unstable."""
-        self.kernels.wait(self._flag, self._calls.pause)
-        return self.plant._sensed(self.data, self._bad, self.plant._models[duration])
-
 
 def side_by_side(trainer: Any, steps: int):
     """A context of a stretch: a :class:`SideBySide` of the trainer's plant running where
@@ -196,7 +182,7 @@ def _views(d) -> tuple:
 
 
 def run_compiled(fused: Any, start: int, values: list[dict], done: list[int], steps: int, limit: float) -> None:
-    """The trials of ``values`` (from ``start``) of a :class:`trialloop._Fused` stretch in one
+    """The trials of ``values`` (from ``start``) of a ``trialloop._Fused`` stretch in one
     compiled call (``_mjkernels.stretch``), up to the first that a guard or check would change;
     ``done[0]`` counts those run. The same kernels and MuJoCo calls on the same numbers as
     ``_Fused.run`` (tests/test_trialloop.py compares whole runs); ``steps`` a reading's steps,

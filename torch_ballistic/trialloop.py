@@ -82,7 +82,9 @@ def _fused(trainer: Any, b: dict, start: int, values: list[dict], done: list[int
 
 class _Fused:
     """One fused stretch: the block's arrays, the kernels' views, the plant's MuJoCo models, and
-    the helper that reads the pulse beside the hold (:mod:`~torch_ballistic.mjpair`), or None."""
+    the helper that reads the pulse beside the hold in the compiled stretch
+    (:mod:`~torch_ballistic.mjpair`), or None; the trials that stretch leaves run here, one
+    reading after the other."""
 
     def __init__(self, trainer: Any, b: dict, noise: np.ndarray | None, pair: mjpair.SideBySide | None) -> None:
         self.trainer, self.plant, self.noise, self.pair = trainer, trainer.plant, noise, pair
@@ -99,15 +101,11 @@ class _Fused:
     def reading(self, th, tau, hold, duration: float, k: int, which: int) -> np.ndarray:
         """MujocoPlant's direct reading (the plant's lock held for the stretch), and its noise."""
         plant = self.plant
-        return self.noisy(plant._readings(th, plant._forces(tau, hold), duration), k, which)
-
-    def noisy(self, v: np.ndarray, k: int, which: int) -> np.ndarray:
-        """A reading (1, 3) with the sensor's noise of trial k's reading ``which`` (0 pulse, 1 hold)."""
-        plant = self.plant
+        v = plant._readings(th, plant._forces(tau, hold), duration)
         return v if plant.sensor_noise == 0.0 else v + plant.sensor_noise * self.noise[k][:, which]
 
     def run(self, start: int, values: list[dict], done: list[int]) -> None:
-        trainer, plant, views, m, guard, pair = self.trainer, self.plant, self.views, self.m, self.guard, self.pair
+        trainer, plant, views, m, guard = self.trainer, self.plant, self.views, self.m, self.guard
         gravity, inv_hold = trainer.task.gravity, 1.0 / plant.hold_time
         names = ("eps", "eps_out", "sigma", "sigma_out")
         if values and not all(type(values[0][x]) is float for x in names):
@@ -127,21 +125,14 @@ class _Fused:
             g = compiled.hold(views, th[:, None], s, m) if gravity else None
             if tau is None:
                 return  # u not finite: likewise
-            hold, tau0, posted = None, tau[:, 0], False
+            hold = None
             if gravity:  # Ballistic.trial's order: g_s, the hold's reading, the gravity step
                 hold = guard(g[:, 0])
-                # the pulse's command as the guard below leaves it unless the hold's reading diverges
-                posted = pair is not None and np.abs(tau0).max(initial=0.0) < DIVERGED
-                if posted:  # its reading in the helper, beside the hold's
-                    pair.start(th[0], plant._forces(tau0, hold)[0], plant.pulse_duration)
                 v_h = guard(self.reading(th, None, hold, plant.hold_time, k, 1))
                 if not compiled.gravity(views, th, v_h, [par[1], par[3]], inv_hold, s, True):
                     raise RuntimeError("the gravity kernel refused a guarded trial")  # finite inputs: cannot happen
-            tau = guard(tau0)
-            v = pair.finish(plant.pulse_duration)[None] if posted else None  # (always taken back once posted)
-            if v is None or tau is not tau0:  # not posted, or the guard changed τ: read it here
-                v = plant._readings(th, plant._forces(tau, hold), plant.pulse_duration)
-            v = guard(self.noisy(v, k, 0))
+            tau = guard(tau[:, 0])
+            v = guard(self.reading(th, tau, hold, plant.pulse_duration, k, 0))
             skipped = compiled.update(views, th, uu, tau, v, par, s, True)
             if skipped is None:
                 raise RuntimeError("the update kernel refused a guarded trial")  # likewise
