@@ -10,7 +10,8 @@ Every row is measured in the same run, on this machine:
 (b) ``mujoco trial``: one trial of ``--preset gravity`` (the MuJoCo arm, both readings, the
     learning of A and g) in µs, without evaluations, with its two readings side by side where
     that applies (``torch_ballistic.mjpair``) and one after the other, alternated; beside it a
-    reading's bare MuJoCo calls (16 RK4 steps and the sensor, from rest, in one reused MjData):
+    reading's bare MuJoCo calls (16 RK4 steps and the sensor, from rest, in one reused MjData),
+    as the plant runs them (MuJoCo's profiling timers off) and as MuJoCo comes (timers kept):
     what is left beyond the readings a trial waits for is the kernels and Python;
 (c) ``process``: ``python train.py`` and ``python train.py --preset gravity`` as whole
     processes, median of ``--runs``, after a first run that fills the kernel cache.
@@ -61,6 +62,7 @@ def mujoco_row(trials: int, repeat: int) -> dict:
     import torch
 
     from torch_ballistic import mjpair
+    from torch_ballistic.mjmodel import _quiet_mujoco
     from torch_ballistic.training import Trainer, config_for
 
     cfg = config_for("gravity", trials=10**6, eval_every=10**9, plant_every=10**9, figures_at=())
@@ -77,21 +79,29 @@ def mujoco_row(trials: int, repeat: int) -> dict:
     plant = tr.plant
     m, d = plant.model, mujoco.MjData(plant.model)
     q = tr.lattice.w[0].detach().to(torch.float64).numpy()
-    bare = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(trials):
-            d.time = 0.0
-            d.qpos[:] = q
-            d.qvel[:] = 0.0
-            d.qfrc_applied[:] = 0.1
-            mujoco.mj_step(m, d, 16)
-            mujoco.mj_forward(m, d)
-        bare = min(bare, (time.perf_counter() - t0) / trials)
+
+    def reading() -> float:
+        best = float("inf")
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            for _ in range(trials):
+                d.time = 0.0
+                d.qpos[:] = q
+                d.qvel[:] = 0.0
+                d.qfrc_applied[:] = 0.1
+                mujoco.mj_step(m, d, 16)
+                mujoco.mj_forward(m, d)
+            best = min(best, (time.perf_counter() - t0) / trials)
+        return best
+
+    timed = reading()  # MuJoCo as it comes: its profiling timers kept
+    with _quiet_mujoco(mujoco):  # as the plant reads: no timers (mjmodel._quiet_mujoco)
+        bare = reading()
     waited = bare if paired else 2 * bare  # what a trial waits for MuJoCo
     return {"row": "mujoco", "us_per_trial": best[True] * 1e6, "side_by_side": paired,
             "us_per_trial_one_after_the_other": best[False] * 1e6, "bare_reading_us": bare * 1e6,
-            "bare_readings_us": 2 * bare * 1e6, "python_us": (best[True] - waited) * 1e6}  # fmt: skip
+            "bare_reading_timers_kept_us": timed * 1e6, "bare_readings_us": 2 * bare * 1e6,
+            "python_us": (best[True] - waited) * 1e6}  # fmt: skip
 
 
 def process_seconds(args: list[str], runs: int) -> list[float]:
@@ -181,7 +191,8 @@ def main(argv=None) -> int:
         how = "side by side" if m["side_by_side"] else "one after the other (side by side does not apply here)"
         print(f"MuJoCo trial (--preset gravity, 3 joints): {m['us_per_trial']:.0f} µs, its readings {how}; "
               f"one after the other {m['us_per_trial_one_after_the_other']:.0f} µs; a reading's bare MuJoCo calls "
-              f"{m['bare_reading_us']:.0f} µs; the rest (kernels, Python) {m['python_us']:.0f} µs")  # fmt: skip
+              f"{m['bare_reading_us']:.0f} µs ({m['bare_reading_timers_kept_us']:.0f} µs with MuJoCo's timers); "
+              f"the rest (kernels, Python) {m['python_us']:.0f} µs")  # fmt: skip
     for name, r in out["process"].items():
         runs = ", ".join(f"{t:.2f}" for t in r["runs_s"])
         print(f"{name}: {r['median_s']:.2f} s whole process (median of {len(r['runs_s'])}: {runs})")

@@ -81,6 +81,42 @@ def test_mujoco_reads_one_command_and_batches_alike():
     assert torch.equal(MujocoPlant(arm, threads=1).pulse(theta, tau, hold), batch)  # thread count changes nothing
 
 
+def test_mujoco_reads_without_its_timers_the_same_bits_and_restores_them():
+    """The plant turns MuJoCo's profiling timers off while it reads (mjmodel._quiet_mujoco):
+    the readings are those of MuJoCo's own calls with the timers kept, and the timers run again
+    after the block."""
+    import mujoco
+    import numpy as np
+
+    from torch_ballistic import mjmodel
+
+    arm = tb.Arm.default(dtype=F64)
+    theta = configurations("ritter", 70, seed=7)
+    tau, hold = _commands(70, seed=8)
+    plant = MujocoPlant(arm, threads=2)
+    slot = mjmodel._timer(mujoco)
+    assert slot is not None and slot.value  # MuJoCo keeps timers by default: a clock callback is set
+    before = slot.value
+    m, d = plant.model, mujoco.MjData(plant.model)
+    f = (tau / plant.pulse_duration + hold).numpy()
+    timed = np.empty((70, 3))
+    for i in range(70):  # MuJoCo's own calls, timers kept, in the plant's order (16 steps, then the sensor)
+        d.time, d.qpos[:], d.qvel[:], d.qfrc_applied[:] = 0.0, theta[i].numpy(), 0.0, f[i]
+        mujoco.mj_step(m, d, 16)
+        mujoco.mj_forward(m, d)
+        timed[i] = d.sensordata[:3]
+    step = int(mujoco.mjtTimer.mjTIMER_STEP)
+    assert d.timer[step].duration > 0
+    one = torch.stack([plant.pulse(theta[i : i + 1], tau[i : i + 1], hold[i : i + 1])[0] for i in range(70)])
+    assert torch.equal(one, torch.from_numpy(timed))
+    assert plant._data.timer[step].number > 0 and plant._data.timer[step].duration == 0.0  # timed nothing
+    assert torch.equal(plant.pulse(theta, tau, hold), one)  # a batch, in MuJoCo's threads
+    assert slot.value == before  # restored: MuJoCo elsewhere keeps its timers again
+    spent = d.timer[step].duration
+    mujoco.mj_step(m, d)
+    assert d.timer[step].duration > spent
+
+
 @pytest.mark.parametrize("kind", ["pulse", "mujoco"])
 def test_plants_converge_to_the_impulse_model_without_gravity(kind):
     arm = tb.Arm.default(dtype=F64, gravity=(0.0, 0.0, 0.0))

@@ -8,6 +8,9 @@ the plant sets while it simulates.
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import glob
+import os
 import threading
 from typing import TYPE_CHECKING
 
@@ -23,8 +26,29 @@ NEGLIGIBLE = 1e-9
 none (point masses, massless links): MuJoCo needs them positive. Their effect on the
 readings is of this relative order."""
 
-_quiet = {"depth": 0, "saved": None}
+_quiet = {"depth": 0, "saved": None, "timer": None}
 _quiet_lock = threading.Lock()
+_timer_slot: list = []  # [the ctypes view of MuJoCo's ``mjcb_time``, or None where it cannot be found]
+
+
+def _library(mujoco) -> ctypes.CDLL:
+    """MuJoCo's C library as the Python bindings load it (the same file, so the same process-wide state)."""
+    folder = os.path.dirname(mujoco.__file__)
+    found = sorted(glob.glob(os.path.join(folder, "libmujoco.so*"))) or glob.glob(os.path.join(folder, "*.dylib"))
+    if not found:
+        raise OSError(f"no libmujoco beside the mujoco bindings in {folder}")
+    return ctypes.CDLL(found[0])
+
+
+def _timer(mujoco) -> ctypes.c_void_p | None:
+    """MuJoCo's process-wide timer callback ``mjcb_time`` (a C function pointer, as a ctypes
+    variable in its library), or None where the library or the symbol cannot be found."""
+    if not _timer_slot:
+        try:
+            _timer_slot.append(ctypes.c_void_p.in_dll(_library(mujoco), "mjcb_time"))
+        except (OSError, ValueError):
+            _timer_slot.append(None)
+    return _timer_slot[0]
 
 
 def _ignore_warning(message: str) -> None:
@@ -34,17 +58,25 @@ def _ignore_warning(message: str) -> None:
 @contextlib.contextmanager
 def _quiet_mujoco(mujoco):
     """Within it, MuJoCo's warnings (``mju_warning``: "Nan, Inf or huge value in QACC …") are
-    neither printed nor appended to ``MUJOCO_LOG.TXT`` in the current directory.
+    neither printed nor appended to ``MUJOCO_LOG.TXT`` in the current directory, and MuJoCo's
+    profiling timers (``MjData.timer``) are not kept.
 
     The MuJoCo plant reads an unstable motion from the simulation itself (a NaN reading, which
     the trainer takes as a diverged member), so the warning says nothing new, and an unstable
-    command would print it once per reading. The warning handler is process-wide: it is set when
-    the first block (of any thread) begins and the one before is restored when the last ends.
+    command would print it once per reading. The timers: MuJoCo reads the clock about twenty
+    times in each of the 65 ``mj_forward`` of a reading, which cost 40 % of the reading here
+    (116 → 68 µs, our measurement); they only fill ``MjData.timer``, and no reading depends on
+    them (the same bits, tests/test_plants.py). Both are process-wide: they are set when the
+    first block (of any thread) begins and the ones before are restored when the last ends, so
+    MuJoCo used elsewhere in the process meanwhile keeps no timers either.
     """
     with _quiet_lock:
         if _quiet["depth"] == 0:
             _quiet["saved"] = mujoco.get_mju_user_warning()
             mujoco.set_mju_user_warning(_ignore_warning)
+            slot = _timer(mujoco)
+            if slot is not None:
+                _quiet["timer"], slot.value = slot.value, None
         _quiet["depth"] += 1
     try:
         yield
@@ -54,6 +86,9 @@ def _quiet_mujoco(mujoco):
             if _quiet["depth"] == 0:
                 mujoco.set_mju_user_warning(_quiet["saved"])
                 _quiet["saved"] = None
+                slot = _timer(mujoco)
+                if slot is not None:
+                    slot.value, _quiet["timer"] = _quiet["timer"], None
 
 
 def _urdf_root(urdf: str) -> str:

@@ -32,8 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import glob
-import os
 import sys
 import threading
 import warnings
@@ -41,18 +39,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from . import compiled, fastphysics
+from . import compiled, fastphysics, mjmodel
 
 __all__ = ["SideBySide", "applies", "compiled_applies", "run_compiled", "side_by_side"]
-
-
-def _library(mujoco) -> ctypes.CDLL:
-    """MuJoCo's C library as the Python bindings load it (the same file, so the same process-wide state)."""
-    folder = os.path.dirname(mujoco.__file__)
-    found = sorted(glob.glob(os.path.join(folder, "libmujoco.so*"))) or glob.glob(os.path.join(folder, "*.dylib"))
-    if not found:
-        raise OSError(f"no libmujoco beside the mujoco bindings in {folder}")
-    return ctypes.CDLL(found[0])
 
 
 def _build():
@@ -61,7 +50,7 @@ def _build():
     if not sys.platform.startswith("linux"):
         raise OSError("the readings side by side use the C library's POSIX semaphores, on Linux")
     K = compiled._load("_mjkernels")
-    lib, libc = _library(mujoco), ctypes.CDLL(None, use_errno=True)
+    lib, libc = mjmodel._library(mujoco), ctypes.CDLL(None, use_errno=True)
     function = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
     semaphore = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p)
     state = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int)
