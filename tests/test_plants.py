@@ -420,3 +420,37 @@ def test_free_flight_keeps_its_course_with_the_compensation():
     assert len(fig.axes) == 1 and len(fig.axes[0].lines) >= 2 * theta.shape[0]
     with pytest.raises(ValueError, match=r"must be two arrays of one shape \(S, T, 3\)"):
         plots.free_flight({"+y": (held, held[..., :2])})
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_mujoco_models_without_springs_and_dampers_read_the_same_bits(name):
+    """mujoco_model turns MuJoCo's springs and dampers off where gravity is not compensated (none
+    is left): every reading, unstable ones included, is the same as with them on."""
+    import mujoco
+    import numpy as np
+
+    from torch_ballistic.mjmodel import _quiet_mujoco, mujoco_model
+
+    arm = make_arm(name)
+    bits = int(mujoco.mjtDisableBit.mjDSBL_SPRING) | int(mujoco.mjtDisableBit.mjDSBL_DAMPER)
+    model, qadr, dadr = mujoco_model(arm, 0.02 / 16)
+    assert model.opt.disableflags & bits == bits
+    assert mujoco_model(arm, 0.02 / 16, compensate_gravity=True)[0].opt.disableflags & bits == 0  # gravcomp is passive
+    plain = mujoco_model(arm, 0.02 / 16)[0]
+    plain.opt.disableflags &= ~bits
+    g = np.random.default_rng(11)
+    q = g.uniform(-2.5, 2.5, (300, arm.n_joints))
+    f = g.normal(0.0, 30.0, (300, arm.n_joints)) * np.logspace(0, 8, 300)[:, None]  # up to unstable commands
+    out = {}
+    with _quiet_mujoco(mujoco):
+        for key, m in (("off", model), ("on", plain)):
+            d, rows = mujoco.MjData(m), []
+            for i in range(300):
+                mujoco.mj_resetData(m, d)
+                d.qpos[qadr], d.qfrc_applied[dadr] = q[i], f[i]
+                mujoco.mj_step(m, d, 16)
+                mujoco.mj_forward(m, d)
+                rows.append(np.concatenate([d.sensordata[:3], d.qpos, d.qvel, [d.time]]))
+            out[key] = np.array(rows)
+    assert np.isfinite(out["on"]).all(axis=1).sum() > 100 and (out["on"][:, -1] < 0.019).any()  # both kinds
+    assert np.array_equal(out["off"], out["on"], equal_nan=True)

@@ -106,7 +106,8 @@ def mujoco_model(arm: Arm, timestep: float, compensate_gravity: bool = False):
 
     Bodies without mass or inertia get ``NEGLIGIBLE`` ones (1e-9); geoms are dropped,
     joint damping, friction, armature and stiffness set to 0 (the torch model has
-    none), and contacts and joint limits disabled (the arm moves freely through the air);
+    none), and contacts and joint limits disabled (the arm moves freely through the air), and
+    without gravity compensation MuJoCo's springs and dampers too (none is left);
     gravity is the arm's; RK4 with the given step; a site at the end link's origin
     carries a velocity sensor (``framelinvel``, world frame). With ``compensate_gravity``
     every body's weight is cancelled by MuJoCo's gravity compensation (``gravcomp``), as a
@@ -159,7 +160,10 @@ def mujoco_model(arm: Arm, timestep: float, compensate_gravity: bool = False):
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_RK4
     spec.option.timestep = timestep
     spec.option.gravity = [float(x) for x in arm.gravity.tolist()]
-    for flag in ("mjDSBL_CONTACT", "mjDSBL_LIMIT", "mjDSBL_CONSTRAINT", "mjDSBL_ACTUATION", "mjDSBL_WARMSTART"):
+    off = ["mjDSBL_CONTACT", "mjDSBL_LIMIT", "mjDSBL_CONSTRAINT", "mjDSBL_ACTUATION", "mjDSBL_WARMSTART"]
+    if not compensate_gravity:  # none is left (zeroed above): MuJoCo skips its passive forces then, 7 % of a
+        off += ["mjDSBL_SPRING", "mjDSBL_DAMPER"]  # reading here, the same bits; gravcomp is a passive force too
+    for flag in off:
         spec.option.disableflags |= int(getattr(mujoco.mjtDisableBit, flag))
     model = spec.compile()
     names = [model.joint(j).name for j in range(model.njnt)]
