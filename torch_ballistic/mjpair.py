@@ -6,14 +6,14 @@ before either reading (A_s and g_s as they stand before the trial's gravity step
 readings are independent. Where :func:`applies`, the compiled stretch of fused trials
 (:func:`run_compiled`, ``_mjkernels.stretch``, for :mod:`torch_ballistic.trialloop`) posts the
 pulse's reading to a helper thread and reads the hold in its own thread meanwhile: a trial
-then waits for one reading instead of two (MuJoCo's 16 RK4 steps cost about 110 µs here, each).
+then waits for one reading instead of two (MuJoCo's 16 RK4 steps cost about 60 µs here, each).
 A trial the stretch leaves to Python reads one reading after the other.
 
 The helper is a numba loop (``torch_ballistic._mjkernels``) that calls MuJoCo's C functions
 ``mj_step`` and ``mj_forward`` (from the ``libmujoco`` the bindings load) on its own MjData and
 never takes the GIL: a hand-over is an atomic flag and, where the helper had gone to sleep, a
 POSIX semaphore (a wake-up of about 6 µs here, our measurement; a Python thread's hand-over,
-through the GIL, cost about 50 µs of the 110 it would save). An idle helper sleeps, so it leaves
+through the GIL, cost about 50 µs, measured when a reading cost 110). An idle helper sleeps, so it leaves
 its CPU to the drawing process and the rest of the run; the stretch ends it. The helper's
 MjData is set and read by the caller exactly as the plant's direct path sets and reads its
 own (``MujocoPlant._rest`` and ``_sensed``), and the same MuJoCo calls run on the same
