@@ -19,7 +19,7 @@ import torch_ballistic as tb
 from torch_ballistic import plots
 from torch_ballistic.lattice import ExtendedKohonenMap
 from torch_ballistic.metrics import drift, gravity_error, plant_velocity_error
-from torch_ballistic.plants import MujocoPlant, PulsePlant, free_flight, make_plant
+from torch_ballistic.plants import MujocoPlant, PulsePlant, free_flight, make_plant, mujoco_model
 from torch_ballistic.training import Trainer, config_for, plain_loop
 
 F64 = torch.float64
@@ -57,6 +57,9 @@ def test_mujoco_models_the_same_arm_whatever_the_urdf_adds():
 
     damped = BOX_ARM_URDF.replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 1"/><dynamics damping="2" friction="1"/>', 1)
     arm = tb.Arm.from_urdf(damped, "hand", dtype=F64)
+    for compensated in (False, True):  # (without compensation MuJoCo's dampers are off too: the zeros checked)
+        model = mujoco_model(arm, 1e-3, compensate_gravity=compensated)[0]
+        assert not model.dof_damping.any() and not model.jnt_stiffness.any() and not model.dof_frictionloss.any()
     theta = configurations("boxes", 20, seed=1)
     tau, hold = _commands(20, seed=2)
     assert _relative(MujocoPlant(arm).pulse(theta, tau, hold), PulsePlant(arm).pulse(theta, tau, hold)) < 1e-6
@@ -81,22 +84,38 @@ def test_mujoco_reads_one_command_and_batches_alike():
     assert torch.equal(MujocoPlant(arm, threads=1).pulse(theta, tau, hold), batch)  # thread count changes nothing
 
 
-def test_mujoco_reads_without_its_timers_the_same_bits_and_restores_them():
-    """The plant turns MuJoCo's profiling timers off while it reads (mjmodel._quiet_mujoco):
-    the readings are those of MuJoCo's own calls with the timers kept, and the timers run again
-    after the block."""
+@pytest.fixture
+def mujoco_clock():
+    """MuJoCo's clock slot (``mjcb_time``), a clock in it: MuJoCo 4.1's bindings set one as they are
+    imported; where none is set, a Python clock for the test."""
+    import time
+
     import mujoco
-    import numpy as np
 
     from torch_ballistic import mjmodel
+
+    slot = mjmodel._timer(mujoco)
+    assert slot is not None  # found beside the bindings
+    own = not slot.value
+    if own:
+        mujoco.set_mjcb_time(time.perf_counter)
+    yield slot
+    if own:
+        mujoco.set_mjcb_time(None)
+
+
+def test_mujoco_reads_without_its_timers_the_same_bits_and_restores_them(mujoco_clock):
+    """The plant turns MuJoCo's profiling timers off while it reads (mjmodel._quiet_mujoco):
+    the readings are those of MuJoCo's own calls with the timers kept, one by one and in
+    MuJoCo's threads, and the timers run again after the block."""
+    import mujoco
+    import numpy as np
 
     arm = tb.Arm.default(dtype=F64)
     theta = configurations("ritter", 70, seed=7)
     tau, hold = _commands(70, seed=8)
     plant = MujocoPlant(arm, threads=2)
-    slot = mjmodel._timer(mujoco)
-    assert slot is not None and slot.value  # MuJoCo keeps timers by default: a clock callback is set
-    before = slot.value
+    slot, before = mujoco_clock, mujoco_clock.value
     m, d = plant.model, mujoco.MjData(plant.model)
     f = (tau / plant.pulse_duration + hold).numpy()
     timed = np.empty((70, 3))
@@ -111,10 +130,63 @@ def test_mujoco_reads_without_its_timers_the_same_bits_and_restores_them():
     assert torch.equal(one, torch.from_numpy(timed))
     assert plant._data.timer[step].number > 0 and plant._data.timer[step].duration == 0.0  # timed nothing
     assert torch.equal(plant.pulse(theta, tau, hold), one)  # a batch, in MuJoCo's threads
+    assert all(p.timer[step].number > 0 and p.timer[step].duration == 0.0 for p in plant._pool)
     assert slot.value == before  # restored: MuJoCo elsewhere keeps its timers again
     spent = d.timer[step].duration
     mujoco.mj_step(m, d)
     assert d.timer[step].duration > spent
+
+
+def test_mujocos_timers_off_in_nested_blocks_threads_and_errors_and_a_clock_set_meanwhile_stays(mujoco_clock):
+    import threading
+    import time
+
+    import mujoco
+
+    from torch_ballistic.mjmodel import _quiet_mujoco
+
+    slot, before, warning = mujoco_clock, mujoco_clock.value, mujoco.get_mju_user_warning()
+    with _quiet_mujoco(mujoco):
+        with _quiet_mujoco(mujoco):
+            assert slot.value is None
+        assert slot.value is None  # the outer block still reads untimed
+    assert slot.value == before and mujoco.get_mju_user_warning() is warning
+    with pytest.raises(RuntimeError, match="inside"):
+        with _quiet_mujoco(mujoco):
+            raise RuntimeError("inside")
+    assert slot.value == before and mujoco.get_mju_user_warning() is warning
+    barrier, seen = threading.Barrier(4), []
+
+    def block():  # four threads within blocks at once, leaving one after another
+        with _quiet_mujoco(mujoco):
+            barrier.wait()
+            seen.append(slot.value)
+        barrier.wait()
+        seen.append(slot.value)
+
+    threads = [threading.Thread(target=block) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert seen[:4] == [None] * 4 and seen[4:] == [before] * 4 and slot.value == before
+    m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><joint/><geom size=".1"/></body></worldbody></mujoco>')
+    d, step = mujoco.MjData(m), int(mujoco.mjtTimer.mjTIMER_STEP)
+    try:
+        clock = time.perf_counter
+        mujoco.set_mjcb_time(clock)  # a Python clock, set outside a block
+        python_clock = slot.value
+        with _quiet_mujoco(mujoco):
+            mujoco.set_mjcb_time(None)  # the bindings' own again (none, before MuJoCo 4.1), set meanwhile: it stays
+        assert mujoco.get_mjcb_time() is None and slot.value != python_clock
+        mujoco.mj_step(m, d)  # (the Python clock's pointer put back would raise "py_mjcb_time is null")
+        with _quiet_mujoco(mujoco):
+            mujoco.set_mjcb_time(clock)  # a clock of one's own, set meanwhile: it stays
+        assert mujoco.get_mjcb_time() is clock and slot.value == python_clock
+        mujoco.mj_step(m, d)
+        assert d.timer[step].duration > 0
+    finally:
+        mujoco.set_mjcb_time(None)
 
 
 @pytest.mark.parametrize("kind", ["pulse", "mujoco"])

@@ -26,7 +26,7 @@ NEGLIGIBLE = 1e-9
 none (point masses, massless links): MuJoCo needs them positive. Their effect on the
 readings is of this relative order."""
 
-_quiet = {"depth": 0, "saved": None, "timer": None}
+_quiet = {"depth": 0, "saved": None, "timer": None, "callback": None}
 _quiet_lock = threading.Lock()
 _timer_slot: list = []  # [the ctypes view of MuJoCo's ``mjcb_time``, or None where it cannot be found]
 
@@ -42,11 +42,12 @@ def _library(mujoco) -> ctypes.CDLL:
 
 def _timer(mujoco) -> ctypes.c_void_p | None:
     """MuJoCo's process-wide timer callback ``mjcb_time`` (a C function pointer, as a ctypes
-    variable in its library), or None where the library or the symbol cannot be found."""
+    variable in its library), or None where the library or the symbol cannot be found (the
+    timers are then left as they are)."""
     if not _timer_slot:
         try:
             _timer_slot.append(ctypes.c_void_p.in_dll(_library(mujoco), "mjcb_time"))
-        except (OSError, ValueError):
+        except Exception:  # (no library beside the bindings, no such symbol, bindings without a file)
             _timer_slot.append(None)
     return _timer_slot[0]
 
@@ -63,19 +64,22 @@ def _quiet_mujoco(mujoco):
 
     The MuJoCo plant reads an unstable motion from the simulation itself (a NaN reading, which
     the trainer takes as a diverged member), so the warning says nothing new, and an unstable
-    command would print it once per reading. The timers: MuJoCo reads the clock about twenty
-    times in each of the 65 ``mj_forward`` of a reading, which cost 40 % of the reading here
-    (116 → 68 µs, our measurement); they only fill ``MjData.timer``, and no reading depends on
-    them (the same bits, tests/test_plants.py). Both are process-wide: they are set when the
-    first block (of any thread) begins and the ones before are restored when the last ends, so
-    MuJoCo used elsewhere in the process meanwhile keeps no timers either.
+    command would print it once per reading. The timers: MuJoCo 4.1's bindings set a clock
+    (``mjcb_time``) as they are imported, and MuJoCo reads it about 25 times in each of the 65
+    ``mj_forward`` of a reading: 40 % of the reading here (116 → 68 µs, our measurement). They
+    only fill ``MjData.timer``, and no reading depends on them (the same bits,
+    tests/test_plants.py). Both are process-wide: they are set when the first block (of any
+    thread) begins and the ones before are restored when the last ends, so MuJoCo used elsewhere
+    in the process meanwhile keeps no timers either (and a step running elsewhere as the last
+    block ends times nonsense). A clock set meanwhile (``mujoco.set_mjcb_time``) is left as set.
     """
     with _quiet_lock:
         if _quiet["depth"] == 0:
+            slot = _timer(mujoco)  # (found before anything is changed)
             _quiet["saved"] = mujoco.get_mju_user_warning()
             mujoco.set_mju_user_warning(_ignore_warning)
-            slot = _timer(mujoco)
             if slot is not None:
+                _quiet["callback"] = mujoco.get_mjcb_time()
                 _quiet["timer"], slot.value = slot.value, None
         _quiet["depth"] += 1
     try:
@@ -85,10 +89,10 @@ def _quiet_mujoco(mujoco):
             _quiet["depth"] -= 1
             if _quiet["depth"] == 0:
                 mujoco.set_mju_user_warning(_quiet["saved"])
-                _quiet["saved"] = None
                 slot = _timer(mujoco)
-                if slot is not None:
-                    slot.value, _quiet["timer"] = _quiet["timer"], None
+                if slot is not None and slot.value is None and mujoco.get_mjcb_time() is _quiet["callback"]:
+                    slot.value = _quiet["timer"]  # (not where someone set a clock of their own meanwhile)
+                _quiet.update(saved=None, timer=None, callback=None)
 
 
 def _urdf_root(urdf: str) -> str:
@@ -162,7 +166,7 @@ def mujoco_model(arm: Arm, timestep: float, compensate_gravity: bool = False):
     spec.option.gravity = [float(x) for x in arm.gravity.tolist()]
     off = ["mjDSBL_CONTACT", "mjDSBL_LIMIT", "mjDSBL_CONSTRAINT", "mjDSBL_ACTUATION", "mjDSBL_WARMSTART"]
     if not compensate_gravity:  # none is left (zeroed above): MuJoCo skips its passive forces then, 7 % of a
-        off += ["mjDSBL_SPRING", "mjDSBL_DAMPER"]  # reading here, the same bits; gravcomp is a passive force too
+        off += ["mjDSBL_SPRING", "mjDSBL_DAMPER"]  # reading here, the same bits; gravcomp is one of them, kept
     for flag in off:
         spec.option.disableflags |= int(getattr(mujoco.mjtDisableBit, flag))
     model = spec.compile()
