@@ -13,8 +13,8 @@ The helper is a numba loop (``torch_ballistic._mjkernels``) that calls MuJoCo's 
 ``mj_step`` and ``mj_forward`` (from the ``libmujoco`` the bindings load) on its own MjData and
 never takes the GIL: a hand-over is an atomic flag and, where the helper had gone to sleep, a
 POSIX semaphore (a wake-up of about 6 µs here, our measurement; a Python thread's hand-over,
-through the GIL, cost about 50 µs, measured when a reading cost 110). An idle helper sleeps, so it leaves
-its CPU to the drawing process and the rest of the run; the stretch ends it. The helper's
+through the GIL, cost about 50 µs, measured when a reading cost 110). An idle helper sleeps, so
+it leaves its CPU to the drawing process and the rest of the run; the stretch ends it. The helper's
 MjData is set and read by the caller exactly as the plant's direct path sets and reads its
 own (``MujocoPlant._rest`` and ``_sensed``), and the same MuJoCo calls run on the same
 inputs: the same readings, bit for bit (``tests/test_mjpair.py``, and whole runs in
