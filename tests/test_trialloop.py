@@ -32,9 +32,9 @@ def _both(cfg, monkeypatch, side_by_side: bool = False, compiled_trials: list | 
         original(self, start, values, done)
         calls.append(done[0])
 
-    def run_compiled(fused, start, values, done, *args):
+    def run_compiled(fused, start, params, done, *args):
         before = done[0]
-        stretch(fused, start, values, done, *args)
+        stretch(fused, start, params, done, *args)
         ran.append(done[0] - before)
 
     monkeypatch.setattr(trialloop._Fused, "run", fused_run)

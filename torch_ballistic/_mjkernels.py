@@ -157,6 +157,17 @@ def _sensed(get_state, model, data, clock, sensordata, warnings, bad, expected, 
 
 
 @njit(nogil=True, cache=True)
+def _read(step, forward, set_state, get_state, model, mine, clock, bad, qadr, dadr, steps, expected, q, f, out):
+    """One reading in this thread into out (3,), as ``MujocoPlant._read_one``: :func:`_rest`,
+    ``steps`` calls of ``mj_step``, one of ``mj_forward``, :func:`_sensed`."""
+    _rest(set_state, model, mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, q, f)
+    for _ in range(steps):
+        step(model, mine[0])
+    forward(model, mine[0])
+    _sensed(get_state, model, mine[0], clock, mine[4], mine[5], bad, expected, out)
+
+
+@njit(nogil=True, cache=True)
 def _within(x, limit):
     """Whether every |x_i| < limit (NaN is not): the trainer's guard lets x through unchanged."""
     for i in range(x.shape[0]):
@@ -191,7 +202,6 @@ def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, steps, expect
     tau = np.empty((1, m))
     hold = np.empty(m)
     f = np.empty(m)
-    f_hold = np.empty(m)
     v = np.empty((1, 3))
     v_h = np.empty((1, 3))
     skipped = np.empty(1, np.bool_)
@@ -210,7 +220,6 @@ def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, steps, expect
                 return i
             for j in range(m):
                 f[j] = tau[0, j] / dt + hold[j]
-                f_hold[j] = hold[j]
         else:
             if not _within(tau[0], limit):
                 return i
@@ -221,18 +230,11 @@ def stretch(calls, mine, helper, pulse_k, bad, qadr, dadr, models, steps, expect
                   qadr, dadr, th[0], f)  # fmt: skip
             post(wake, flag, pulse_k, semaphore)
         else:
-            _rest(set_state, models[0], mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, th[0], f)
-            for _ in range(steps):
-                step(models[0], mine[0])
-            forward(models[0], mine[0])
-            _sensed(get_state, models[0], mine[0], clock, mine[4], mine[5], bad, expected[0], v[0])
-        if gravity_on:
-            _rest(set_state, models[1], mine[0], clock, mine[1], mine[2], mine[3], mine[5], bad, qadr, dadr, th[0],
-                  f_hold)  # fmt: skip
-            for _ in range(steps):
-                step(models[1], mine[0])
-            forward(models[1], mine[0])
-            _sensed(get_state, models[1], mine[0], clock, mine[4], mine[5], bad, expected[1], v_h[0])
+            _read(step, forward, set_state, get_state, models[0], mine, clock, bad, qadr, dadr, steps, expected[0],
+                  th[0], f, v[0])  # fmt: skip
+        if gravity_on:  # the hold: g_s alone
+            _read(step, forward, set_state, get_state, models[1], mine, clock, bad, qadr, dadr, steps, expected[1],
+                  th[0], hold, v_h[0])  # fmt: skip
             if paired:
                 wait(flag, pause)
                 _sensed(get_state, models[0], helper[0], helper[8], helper[4], helper[5], bad, expected[0], v[0])

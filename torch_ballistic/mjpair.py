@@ -170,19 +170,18 @@ def _views(d) -> tuple:
     return d._address, d.qpos, d.qvel, d.qfrc_applied, d.sensordata, d.warning.number
 
 
-def run_compiled(fused: Any, start: int, values: list[dict], done: list[int], steps: int, limit: float) -> None:
-    """The trials of ``values`` (from ``start``) of a ``trialloop._Fused`` stretch in one
-    compiled call (``_mjkernels.stretch``), up to the first that a guard or check would change;
-    ``done[0]`` counts those run. The same kernels and MuJoCo calls on the same numbers as
-    ``_Fused.run`` (tests/test_trialloop.py compares whole runs); ``steps`` a reading's steps,
-    ``limit`` the trainer's guard (``records.DIVERGED``)."""
+def run_compiled(fused: Any, start: int, params: np.ndarray, done: list[int], steps: int, limit: float) -> None:
+    """The trials (from ``start``) of a ``trialloop._Fused`` stretch, ``params`` (trials, 4) their
+    ε, ε′, σ, σ′, in one compiled call (``_mjkernels.stretch``), up to the first that a guard or
+    check would change; ``done[0]`` counts those run. The same kernels and MuJoCo calls on the
+    same numbers as ``_Fused.run`` (tests/test_trialloop.py compares whole runs); ``steps`` a
+    reading's steps, ``limit`` the trainer's guard (``records.DIVERGED``)."""
     from numba.core.errors import NumbaError
 
     K, c = _lazy.get()
     trainer, plant, pair = fused.trainer, fused.plant, fused.pair
     mj = plant._mj
-    names = ("eps", "eps_out", "sigma", "sigma_out")
-    params = np.array([[p[x] for x in names] for p in values[done[0] :]], dtype=np.float64).reshape(-1, 4)
+    params = params[done[0] :]
     mine = _views(plant._data)
     if pair is not None:
         helper = (*_views(pair.data), pair._flag, pair._semaphore.ctypes.data, pair.clock)

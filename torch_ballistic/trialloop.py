@@ -32,6 +32,8 @@ from .tasks import Ballistic
 
 __all__ = ["fused_applies", "run_trials"]
 
+PARAMETERS = ("eps", "eps_out", "sigma", "sigma_out")  # a trial's schedules, in the kernels' order
+
 
 def fused_applies(trainer: Any) -> bool:
     """Whether the trainer's trials may run fused (see the module docstring)."""
@@ -47,7 +49,7 @@ def fused_applies(trainer: Any) -> bool:
              torch.nn.modules.module._global_forward_pre_hooks)  # fmt: skip
     if any(hooks) or plant.arm.dtype is not torch.float64 or plant.arm.device.type != "cpu":
         return False
-    return lat._views() is not None and set(trainer.schedules) == {"eps", "eps_out", "sigma", "sigma_out"}
+    return lat._views() is not None and set(trainer.schedules) == set(PARAMETERS)
 
 
 def run_trials(trainer: Any, start: int, stop: int, done: list[int]) -> None:
@@ -93,9 +95,7 @@ class _Fused:
         self.v_out, self.skipped_out = b["v"].numpy(), b["skipped"].numpy()
 
     def guard(self, x: np.ndarray) -> np.ndarray:
-        """The trainer's ``_guard``, in numpy while no member has diverged."""
-        if not self.trainer._any_diverged and np.abs(x).max(initial=0.0) < DIVERGED:
-            return x
+        """The trainer's ``_guard`` of a numpy array (x itself where it lets x through)."""
         return self.trainer._guard(torch.from_numpy(x)).numpy()
 
     def reading(self, th, tau, hold, duration: float, k: int, which: int) -> np.ndarray:
@@ -107,15 +107,15 @@ class _Fused:
     def run(self, start: int, values: list[dict], done: list[int]) -> None:
         trainer, plant, views, m, guard = self.trainer, self.plant, self.views, self.m, self.guard
         gravity, inv_hold = trainer.task.gravity, 1.0 / plant.hold_time
-        names = ("eps", "eps_out", "sigma", "sigma_out")
-        if values and not all(type(values[0][x]) is float for x in names):
+        if values and not all(type(values[0][x]) is float for x in PARAMETERS):
             return  # (the task's calls take tensor parameters their own way; a schedule's type is the stretch's)
         if mjpair.compiled_applies(trainer):
-            mjpair.run_compiled(self, start, values, done, STEPS_PER_PHASE, DIVERGED)  # up to a guard's trial
+            params = np.array([[p[x] for x in PARAMETERS] for p in values], dtype=np.float64).reshape(-1, 4)
+            mjpair.run_compiled(self, start, params, done, STEPS_PER_PHASE, DIVERGED)  # up to a guard's trial
         for i in range(done[0], len(values)):
             p, k = values[i], start + i - trainer._block.start
             th, uu = self.theta[k], self.u[k]  # (1, n), (1, 3)
-            par = [p[x] for x in names]
+            par = [p[x] for x in PARAMETERS]
             # the winner s once: the gravity step below changes g alone, so s, and τ = A_s u, are the same
             # after it as before, and the update searches w as it stands (unchanged until the update)
             s = compiled.winners(views, th[:, None])
