@@ -4,7 +4,7 @@ Every row is measured in the same run, on this machine:
 
 (a) ``physics``: the block physics of a ``ballistic`` run (inverse kinematics of the trial
     points and P = J M⁻¹, by the compiled kernels where they apply) per lattice-trial, at
-    E = 1, 16, 256 members, for the chapter's arm (n = 3) and UR5 (n = 6, where
+    E = 1, 16, 256 members, for the default arm (n = 3) and UR5 (n = 6, where
     ``example-robot-data`` is installed), each in a fresh subprocess; with the torch
     operations alone (``TORCH_BALLISTIC_NO_COMPILE=1``) beside it for the ratio;
 (b) ``mujoco trial``: one trial of ``--preset gravity`` (the MuJoCo arm, both readings, the

@@ -1,6 +1,6 @@
 """Benchmark: P(θ) = J M⁻¹ by the torch path against the compiled kernels.
 
-For the chapter's arm (n = 3) and UR5 (n = 6, where ``example-robot-data`` is installed), at
+For the default arm (n = 3) and UR5 (n = 6, where ``example-robot-data`` is installed), at
 B = 1, 64, 1 024 and 16 384 configurations in float64 on the CPU, prints the time per
 configuration of ``Arm.pulse_matrix`` (pytorch-kinematics' forward kinematics, J, M and a
 solve in torch) and of :func:`torch_ballistic.fastphysics.pulse_matrix` (the numba kernels,
@@ -40,7 +40,7 @@ def min_time(fn, repeat: int, min_time: float = 0.05) -> float:
 
 
 def arm_of(name: str) -> tb.Arm | None:
-    """The chapter's arm, or a robot of :data:`torch_ballistic.robots.ROBOTS` (None where its files are missing)."""
+    """The default arm, or a robot of :data:`torch_ballistic.robots.ROBOTS` (None where its files are missing)."""
     if name == "chapter":
         return tb.Arm.default()
     try:

@@ -6,7 +6,7 @@ readout (10 000 trials); then every readout setting is applied to the learned ma
 measured on the table (``eval/table_velocity_error``'s points and directions). The table
 lists the median over the seeds and its ratio to the winner's readout, best first.
 
-    python bench/tune_readout.py                     # seeds 100-102, the chapter's arm
+    python bench/tune_readout.py                     # seeds 100-102, the default arm
     python bench/tune_readout.py --robot ur5         # a real arm (n joints), its own defaults
     python bench/tune_readout.py --quick             # one seed, fewer settings
 """
@@ -56,7 +56,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seeds", default="100,101,102")
     p.add_argument("--trials", type=int, default=10_000)
-    p.add_argument("--robot", default="", help="ur5 or panda (default: the chapter's arm)")
+    p.add_argument("--robot", default="", help="ur5 or panda (default: the default arm)")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--top", type=int, default=20, help="rows of the table (best first)")
     a = p.parse_args(argv)
